@@ -1,0 +1,155 @@
+"""Implicit Q-learning (Kostrikov, Nair, Levine 2022) on any input representation.
+
+Used twice by ORDER: as the decision head h(a|z) on z = Φ(s), and on raw states for the
+zero-fill / last-value-fill baselines. Defaults are the reference locomotion settings
+(expectile 0.7, inverse temperature 3, γ 0.99, τ 0.005, Adam 3e-4, (256, 256) ReLU MLPs,
+cosine-decayed actor learning rate, exp-advantage clipped at 100).
+
+One update, in the reference's order: V by expectile regression on min(target Q1, Q2);
+the actor by advantage-weighted regression with the new V; the twin Q by TD on r + γ(1−d)V(s');
+then Polyak averaging of the target Q. `make_train` fuses n updates into one `lax.scan` with
+batches drawn on device from a dataset held on device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from order_jax import training
+from order_jax.nets import GaussianActor, TwinQ, ValueNet, gaussian_log_prob
+
+
+@dataclass(frozen=True)
+class IQLConfig:
+    hidden: Sequence[int] = (256, 256)
+    expectile: float = 0.7
+    beta: float = 3.0              # inverse temperature of the advantage weights
+    discount: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    batch_size: int = 256
+    steps: int = 1_000_000         # length of the actor's cosine schedule
+    exp_adv_max: float = 100.0
+
+
+class Batch(NamedTuple):
+    observations: Any
+    actions: Any
+    rewards: Any
+    next_observations: Any
+    dones: Any                     # 1.0 where the transition ends in a true terminal
+
+
+class IQLState(NamedTuple):
+    actor: training.TrainState
+    critic: training.TrainState
+    target_critic: Any
+    value: training.TrainState
+    step: Any
+
+
+def as_batch(data) -> Batch:
+    """Any object or mapping with the five transition fields -> Batch."""
+    get = (lambda k: data[k]) if isinstance(data, dict) else (lambda k: getattr(data, k))
+    return Batch(*(jnp.asarray(get(k)) for k in Batch._fields))
+
+
+def _nets(cfg: IQLConfig, act_dim: int):
+    return GaussianActor(tuple(cfg.hidden), act_dim), TwinQ(tuple(cfg.hidden)), ValueNet(tuple(cfg.hidden))
+
+
+def _optimizers(cfg: IQLConfig):
+    actor_opt = optax.adam(optax.cosine_decay_schedule(cfg.actor_lr, max(cfg.steps, 1)))
+    return actor_opt, optax.adam(cfg.critic_lr), optax.adam(cfg.value_lr)
+
+
+def init(key, cfg: IQLConfig, obs_dim: int, act_dim: int) -> IQLState:
+    actor, critic, value = _nets(cfg, act_dim)
+    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+    k_a, k_q, k_v = jax.random.split(key, 3)
+    x, a = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    q_params = critic.init(k_q, x, a)
+    return IQLState(
+        actor=training.create(actor.init(k_a, x), actor_opt),
+        critic=training.create(q_params, critic_opt),
+        target_critic=q_params,
+        value=training.create(value.init(k_v, x), value_opt),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def expectile_loss(diff, expectile: float):
+    """|τ − 1(diff < 0)| · diff², with diff = Q − V: over-estimates of V cost (1 − τ)."""
+    weight = jnp.where(diff > 0, expectile, 1.0 - expectile)
+    return weight * diff**2
+
+
+def act(cfg: IQLConfig, actor_params, x, act_dim: int | None = None):
+    """Deterministic action tanh(mean) for inputs x [..., obs_dim]."""
+    if act_dim is None:
+        act_dim = actor_params["params"]["Dense_0"]["bias"].shape[0]
+    mean, _ = GaussianActor(tuple(cfg.hidden), act_dim).apply(actor_params, x)
+    return mean
+
+
+def update(cfg: IQLConfig, state: IQLState, batch: Batch, key=None):
+    """One IQL update. Pure; returns (state, metrics)."""
+    del key  # the deterministic AWR update needs no randomness
+    act_dim = batch.actions.shape[-1]
+    actor, critic, value = _nets(cfg, act_dim)
+    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+
+    tq1, tq2 = critic.apply(state.target_critic, batch.observations, batch.actions)
+    target_q = jnp.minimum(tq1, tq2)
+
+    def value_loss(p):
+        v = value.apply(p, batch.observations)
+        return expectile_loss(target_q - v, cfg.expectile).mean(), v
+
+    (v_loss, v), v_grads = jax.value_and_grad(value_loss, has_aux=True)(state.value.params)
+    new_value = training.apply_gradients(state.value, v_grads, value_opt)
+
+    v_new = value.apply(new_value.params, batch.observations)
+    weights = jnp.minimum(jnp.exp(cfg.beta * (target_q - v_new)), cfg.exp_adv_max)
+
+    def actor_loss(p):
+        mean, log_std = actor.apply(p, batch.observations)
+        return -(weights * gaussian_log_prob(mean, log_std, batch.actions)).mean()
+
+    a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    new_actor = training.apply_gradients(state.actor, a_grads, actor_opt)
+
+    next_v = value.apply(new_value.params, batch.next_observations)
+    td_target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
+
+    def critic_loss(p):
+        q1, q2 = critic.apply(p, batch.observations, batch.actions)
+        return ((q1 - td_target) ** 2 + (q2 - td_target) ** 2).mean(), q1
+
+    (q_loss, q1), q_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
+    new_critic = training.apply_gradients(state.critic, q_grads, critic_opt)
+    new_target = optax.incremental_update(new_critic.params, state.target_critic, cfg.tau)
+
+    metrics = {"iql/value_loss": v_loss, "iql/actor_loss": a_loss, "iql/critic_loss": q_loss,
+               "iql/v": v.mean(), "iql/q": q1.mean(), "iql/adv_weight": weights.mean()}
+    return IQLState(new_actor, new_critic, new_target, new_value, state.step + 1), metrics
+
+
+def sample_batch(key, data: Batch, batch_size: int) -> Batch:
+    """Uniform transition batch, drawn on device."""
+    idx = jax.random.randint(key, (batch_size,), 0, data.rewards.shape[0])
+    return jax.tree.map(lambda x: x[idx], data)
+
+
+def make_train(cfg: IQLConfig, data):
+    """train(state, key, n) -> (state, metrics[n]): n updates in one scan; `data` stays on device."""
+    data = as_batch(data)
+    return training.scan_updates(lambda s, b, k: update(cfg, s, b, k),
+                                 lambda k: sample_batch(k, data, cfg.batch_size))

@@ -1,0 +1,98 @@
+"""Missing-factor scenarios and fills."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from order_jax import masks
+
+
+@pytest.mark.parametrize("scenario", [0, 1])
+@pytest.mark.parametrize("eta", [0.1, 0.5, 0.8])
+def test_observed_fraction_within_binomial_tolerance(scenario, eta):
+    B, T, M = 128, 40, 11
+    m = masks.sample_masks(jax.random.PRNGKey(0), scenario, eta, B, T, M)
+    assert m.shape == (B, T, M)
+    # Independent Bernoulli draws: per entry (dynamic) or per (trajectory, factor) (reduction).
+    n = B * T * M if scenario == 0 else B * M
+    sd = np.sqrt(eta * (1 - eta) / n)
+    assert abs(float(m.mean()) - (1 - eta)) < 5 * sd
+
+
+def test_factor_reduction_constant_over_time_dynamic_not():
+    red = masks.sample_masks(jax.random.PRNGKey(1), "reduction", 0.5, 16, 30, 6)
+    dyn = masks.sample_masks(jax.random.PRNGKey(1), "dynamic", 0.5, 16, 30, 6)
+    assert bool(jnp.all(red == red[:, :1]))
+    assert not bool(jnp.all(dyn == dyn[:, :1]))
+
+
+def test_masks_differ_across_keys_and_repeat_for_same_key():
+    a = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
+    b = masks.sample_masks(jax.random.PRNGKey(3), 0, 0.5, 8, 10, 5)
+    c = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
+    assert not bool(jnp.all(a == b))
+    np.testing.assert_array_equal(a, c)
+    # Trajectories in one batch get different masks too.
+    assert not bool(jnp.all(a[0] == a[1]))
+
+
+@pytest.mark.parametrize("scenario", [0, 1])
+def test_eta_zero_and_one(scenario):
+    assert bool(jnp.all(masks.sample_masks(jax.random.PRNGKey(4), scenario, 0.0, 4, 5, 3) == 1))
+    assert bool(jnp.all(masks.sample_masks(jax.random.PRNGKey(4), scenario, 1.0, 4, 5, 3) == 0))
+
+
+@pytest.mark.parametrize("eta", [-0.1, 1.5, float("nan")])
+def test_eta_outside_unit_interval_is_an_error(eta):
+    with pytest.raises(ValueError, match="must lie in"):
+        masks.sample_masks(jax.random.PRNGKey(0), 0, eta, 2, 3, 4)
+    with pytest.raises(ValueError, match="must lie in"):
+        masks.dynamic_missing(jax.random.PRNGKey(0), eta, 3, 4)
+
+
+def test_unknown_scenario_is_an_error():
+    with pytest.raises(ValueError, match="unknown scenario"):
+        masks.sample_masks(jax.random.PRNGKey(0), "sometimes", 0.5, 2, 3, 4)
+
+
+def test_per_trajectory_eta():
+    eta = jnp.array([0.0, 1.0, 0.0, 1.0])
+    m = masks.sample_masks(jax.random.PRNGKey(5), 0, eta, 4, 20, 3)
+    np.testing.assert_array_equal(m.mean(axis=(1, 2)), [1.0, 0.0, 1.0, 0.0])
+
+
+def test_training_masks_alternate_scenarios_and_draw_eta_in_range():
+    B, T, M = 64, 25, 8
+    even = masks.training_masks(jax.random.PRNGKey(6), 0, B, T, M, (0.2, 0.6))
+    odd = masks.training_masks(jax.random.PRNGKey(6), 1, B, T, M, (0.2, 0.6))
+    assert not bool(jnp.all(even == even[:, :1]))   # dynamic missing
+    assert bool(jnp.all(odd == odd[:, :1]))         # factor reduction
+    frac_missing = 1 - even.mean(axis=(1, 2))
+    # Each trajectory's missing fraction reflects its own η ∈ [0.2, 0.6] (T*M = 200 draws each).
+    assert float(frac_missing.min()) > 0.2 - 0.12 and float(frac_missing.max()) < 0.6 + 0.12
+    assert float(frac_missing.std()) > 0.05
+    jitted = jax.jit(masks.training_masks, static_argnums=(2, 3, 4))
+    np.testing.assert_array_equal(jitted(jax.random.PRNGKey(6), 1, B, T, M, (0.2, 0.6)), odd)
+
+
+def test_fill_last_matches_python_reference():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(3, 12, 4)).astype(np.float32)
+    mask = (rng.uniform(size=(3, 12, 4)) > 0.6).astype(np.float32)
+    ref = np.zeros_like(obs)
+    for b in range(3):
+        last = np.zeros(4, np.float32)
+        for t in range(12):
+            for i in range(4):
+                if mask[b, t, i]:
+                    last[i] = obs[b, t, i]
+            ref[b, t] = last
+    np.testing.assert_array_equal(np.asarray(masks.fill_last(jnp.asarray(obs), jnp.asarray(mask))), ref)
+
+
+def test_fills_never_leak_masked_values():
+    obs = jnp.array([[1.0, jnp.nan], [jnp.nan, 4.0]])
+    mask = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(masks.fill_zeros(obs, mask), [[1.0, 0.0], [0.0, 4.0]])
+    np.testing.assert_array_equal(masks.fill_last(obs, mask), [[1.0, 0.0], [1.0, 4.0]])

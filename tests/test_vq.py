@@ -1,0 +1,94 @@
+"""Per-factor VQ-VAE: quantisation, straight-through gradients, loss terms, training."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from order_jax import training, vq
+
+
+def test_quantize_matches_bruteforce_numpy():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(7, 5, 3)).astype(np.float32)
+    cb = rng.normal(size=(11, 3)).astype(np.float32)
+    z_q, idx = vq.quantize(jnp.asarray(z), jnp.asarray(cb))
+    ref = np.array([[np.argmin([np.sum((v - c) ** 2) for c in cb]) for v in row] for row in z])
+    np.testing.assert_array_equal(np.asarray(idx), ref)
+    np.testing.assert_allclose(np.asarray(z_q), cb[ref], rtol=1e-6, atol=1e-6)
+
+
+def test_straight_through_gradient_is_identity():
+    key = jax.random.PRNGKey(1)
+    z_e = jax.random.normal(key, (6, 2))
+    cb = jax.random.normal(jax.random.PRNGKey(2), (5, 2))
+    w = jnp.arange(12.0).reshape(6, 2)
+
+    def f(z):
+        return jnp.sum(w * z**2)
+
+    g_through = jax.grad(lambda z: f(vq.quantize(z, cb)[0]))(z_e)
+    code = cb[vq.quantize(z_e, cb)[1]]
+    np.testing.assert_allclose(g_through, jax.grad(f)(code), rtol=1e-6)
+    assert not np.allclose(g_through, jax.grad(f)(z_e))  # the gradient is taken at the code
+
+
+def _small():
+    cfg = vq.VQConfig(num_codes=6, code_dim=2, enc_hidden=(8,), dec_hidden=(16,))
+    obs = jax.random.normal(jax.random.PRNGKey(3), (64, 4))
+    return cfg, vq.init(jax.random.PRNGKey(4), cfg, 4), obs
+
+
+def _norm(tree):
+    return float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(tree)))
+
+
+def test_codebook_term_moves_only_codebook_and_commitment_only_encoder():
+    cfg, params, obs = _small()
+    g_cb = jax.grad(lambda p: vq.loss_terms(p, cfg, obs)[1])(params)
+    g_commit = jax.grad(lambda p: vq.loss_terms(p, cfg, obs)[2])(params)
+    assert _norm(g_cb["codebook"]) > 0 and _norm(g_cb["enc"]) == 0 and _norm(g_cb["dec"]) == 0
+    assert _norm(g_commit["enc"]) > 0 and _norm(g_commit["codebook"]) == 0 and _norm(g_commit["dec"]) == 0
+    g_recon = jax.grad(lambda p: vq.loss_terms(p, cfg, obs)[0])(params)
+    # Reconstruction reaches the encoder only through the straight-through estimator.
+    assert _norm(g_recon["enc"]) > 0 and _norm(g_recon["dec"]) > 0 and _norm(g_recon["codebook"]) == 0
+    assert _norm(g_recon["norm"]) == 0
+
+
+def test_vqvae_learns_low_dim_data_with_most_codes_used():
+    key = jax.random.PRNGKey(0)
+    u = jax.random.uniform(key, (4096, 2), minval=-1, maxval=1)
+    obs = jnp.concatenate([u, jnp.sin(3 * u[:, :1]), u[:, 1:] ** 2 * 2.0], axis=1) * jnp.array([1.0, 5.0, 0.3, 2.0])
+    cfg = vq.VQConfig(num_codes=16, code_dim=2, enc_hidden=(32,), dec_hidden=(64, 64), batch_size=256, lr=3e-3)
+    params = vq.init_from_data(jax.random.PRNGKey(1), cfg, obs)
+    state = training.create(params, vq.optimizer(cfg))
+    state, metrics = vq.make_train(cfg, obs)(state, jax.random.PRNGKey(2), 600)
+    _, m = vq.loss(state.params, cfg, obs)
+    # Data are standardised, so the per-factor variance is 1.
+    assert float(m["vq/recon"]) < 0.05, m
+    assert float(m["vq/dead_codes"]) < 0.25, m
+    assert float(m["vq/perplexity"]) > 8.0, m
+    assert float(metrics["vq/loss"][-1]) < float(metrics["vq/loss"][0])
+    # Decoding the codes gives back the state in original units.
+    err = jnp.mean((vq.decode(state.params, cfg, vq.lookup(state.params, vq.encode_indices(state.params, cfg, obs))) - obs) ** 2, axis=0)
+    assert bool(jnp.all(err < 0.05 * jnp.var(obs, axis=0))), err
+
+
+def test_kmeans_init_uses_every_code_on_spread_data():
+    cfg = vq.VQConfig(num_codes=8, code_dim=2, enc_hidden=(16,), dec_hidden=(16,))
+    obs = jax.random.uniform(jax.random.PRNGKey(5), (2048, 3))
+    params = vq.init_from_data(jax.random.PRNGKey(6), cfg, obs)
+    _, m = vq.loss(params, cfg, obs)
+    rand = vq.init(jax.random.PRNGKey(6), cfg, 3, obs.mean(0), obs.std(0))
+    _, m_rand = vq.loss(rand, cfg, obs)
+    assert float(m["vq/dead_codes"]) <= 0.125
+    assert float(m["vq/perplexity"]) > float(m_rand["vq/perplexity"])
+
+
+def test_lookup_and_represent_shapes():
+    cfg, params, obs = _small()
+    idx = vq.encode_indices(params, cfg, obs)
+    assert idx.shape == (64, 4) and idx.dtype == jnp.int32
+    z = vq.lookup(params, idx)
+    assert z.shape == (64, 4, 2)
+    np.testing.assert_allclose(z[:, 2], params["codebook"][2][idx[:, 2]])
+    assert vq.represent(params, cfg, obs).shape == (64, 8)
