@@ -320,3 +320,27 @@ def test_minari_nan_rejected(tmp_path):
         f["episode_0/rewards"][2] = np.nan
     with pytest.raises(DatasetError, match=r"'rewards'.*finite"):
         read_minari(tmp_path / "ds")
+
+
+def test_obs_size_checked_against_real_env_specs(tmp_path):
+    """The real order_jax.envs.get_spec: hopper 11/3, walker2d 17/6."""
+    path = tmp_path / "d.h5"
+    write_dataset(path, make_arrays(m=11, a=3), {"env": "hopper"})
+    arrays, _ = read_dataset(path, env="hopper")
+    assert arrays["observations"].shape[1] == 11
+    with pytest.raises(DatasetError, match=r"'observations'.*observation size 17 \(environment 'walker2d'\).*got size 11"):
+        read_d4rl(path, env="walker2d")
+
+
+def test_corrupt_data_chunk(tmp_path):
+    """Header intact but compressed array bytes damaged: the read itself fails, cleanly."""
+    path = tmp_path / "d.h5"
+    write_dataset(path, make_arrays(n=2000), {})
+    with h5py.File(path) as f:
+        info = f["observations"].id.get_chunk_info(0)
+    raw = bytearray(path.read_bytes())
+    raw[info.byte_offset : info.byte_offset + 64] = b"\xff" * 64
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError) as e:
+        read_dataset(path)
+    assert e.value.field == "observations" and "read failed" in str(e.value)
