@@ -101,6 +101,9 @@ def test_roundtrip_identical_arrays_and_metadata(tmp_path):
     assert meta_back == meta
     with h5py.File(path) as f:  # really compressed
         assert f["observations"].compression == "gzip"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's private 0600
 
 
 def test_roundtrip_numpy_metadata_becomes_plain(tmp_path):
