@@ -1,0 +1,790 @@
+"""Behaviour policies (brax PPO in MJX) and D4RL-style dataset recording in batched MJX rollouts.
+
+CLI:  python -m order_jax.data.collect --env hopper --level medium --transitions N --out FILE
+
+Holds:
+  PPOSettings, default_ppo_settings(env)   the PPO settings measured to work here (DESIGN.md).
+  train_behaviour(env, run_dir, ...)        resumable brax PPO run; writes a checkpoint and a
+                                            progress line (eval return) every eval interval.
+  list_checkpoints(run_dir), load_params(path, env, settings), save_policy(...)
+  choose_checkpoints(ckpts, level, ...)     which policies make a level (medium / best / replay).
+  make_policy(env, settings) -> act(params, obs [M], key) -> action [A]  (tanh-Gaussian PPO
+                                            policy; stochastic, as D4RL records its data).
+  record(env, act, params_list, n_per_policy, ...)  vmap over envs x lax.scan over steps;
+                                            D4RL arrays (observations, actions, rewards,
+                                            next_observations, terminals, timeouts).
+  episode_returns(rewards, terminals, timeouts, complete_only=True)
+  evaluate_policy(env, act, params, episodes, ...)  returns of full episodes (done-masked scan).
+  collect(env, level, transitions, out, ...)  the whole thing; used by the CLI.
+
+Design notes:
+  * brax 0.14.2's trainers call `jax.device_put_replicated`, which jax 0.10.2 no longer exports;
+    `_patch_jax()` re-exports jax's own internal implementation before the trainers are used
+    (the DESIGN.md shim; no version pin needed).
+  * The CLI asks XLA for 2 host devices (before jax initialises its backend): PPO pmaps over
+    them, recording shards its env batch over them with `jax.shard_map`. Each env carries its
+    own key, so the recorded data do not depend on the number of devices.
+  * brax PPO does not expose its rollouts, so `medium-replay` is made by re-recording every
+    checkpoint from the start of training up to the medium one, an equal share each (the
+    checkpoints are equally spaced in env steps, so each stage of training gets the share of
+    data its replay buffer would have held).
+  * Resume: brax PPO can restore network + normaliser params (`restore_params`) but not the
+    optimiser state or its step counter; a resumed run restarts Adam from the last
+    checkpoint's params and we offset the step count ourselves.
+  * Each of the B parallel env streams ends with a partial episode; its last transition is
+    marked `timeouts=1` (truncated by the end of recording), as D4RL marks its final one.
+    Behaviour-return statistics use complete episodes only (terminal, or 1000 steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import glob
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+LEVELS = ("random", "medium", "medium-replay", "medium-expert")
+COLLECT_VERSION = 1
+_CKPT_RE = re.compile(r"step_(\d{10})\.msgpack$")
+
+
+def _patch_jax():
+    """brax 0.14.2 trainers need `jax.device_put_replicated` (removed from jax's namespace)."""
+    import jax
+
+    if not hasattr(jax, "device_put_replicated"):
+        from jax._src import api as _api
+
+        jax.device_put_replicated = _api.device_put_replicated
+
+
+def _atomic_write_bytes(path: str, data: bytes) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _atomic_write_json(path: str, obj: Any) -> None:
+    _atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+# ---------------------------------------------------------------------------------------------
+# PPO settings
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOSettings:
+    """brax PPO settings (DESIGN.md: ~11k env-steps/s on MJX hopper, 2 host devices)."""
+
+    num_timesteps: int = 3_000_000
+    num_evals: int = 41            # eval + checkpoint every num_timesteps / (num_evals - 1)
+    num_envs: int = 128
+    unroll_length: int = 20
+    batch_size: int = 64
+    num_minibatches: int = 8
+    num_updates_per_batch: int = 4
+    learning_rate: float = 3e-4
+    discounting: float = 0.99
+    entropy_cost: float = 1e-3
+    normalize_observations: bool = True
+    hidden: tuple[int, ...] = (256, 256)
+    num_eval_envs: int = 32
+    episode_length: int = 1000
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PPOSettings":
+        d = dict(d)
+        d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+def default_ppo_settings(env: str) -> PPOSettings:
+    if env == "hopper":   # 3169 return at 2.6M steps (DESIGN.md)
+        return PPOSettings(num_timesteps=3_000_000, num_evals=41)
+    if env == "walker2d":  # ~1600-2000 at 5-6M steps
+        return PPOSettings(num_timesteps=6_000_000, num_evals=41)
+    if env == "halfcheetah":  # trained without NaN only with default physics, discount 0.95
+        return PPOSettings(num_timesteps=2_000_000, num_evals=41, discounting=0.95)
+    from order_jax.envs import get_spec
+
+    get_spec(env)  # raises the unknown-env error
+    raise AssertionError("unreachable")
+
+
+# ---------------------------------------------------------------------------------------------
+# networks, params, checkpoints
+
+
+def _networks(env: str, settings: PPOSettings):
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    from order_jax.envs import get_spec
+
+    spec = get_spec(env)
+    normalize = running_statistics.normalize if settings.normalize_observations else (
+        lambda x, y: x)
+    return ppo_networks.make_ppo_networks(
+        spec.obs_dim, spec.act_dim, preprocess_observations_fn=normalize,
+        policy_hidden_layer_sizes=settings.hidden, value_hidden_layer_sizes=settings.hidden)
+
+
+def _network_factory(settings: PPOSettings):
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    return functools.partial(ppo_networks.make_ppo_networks,
+                             policy_hidden_layer_sizes=settings.hidden,
+                             value_hidden_layer_sizes=settings.hidden)
+
+
+def _param_template(env: str, settings: PPOSettings, with_value: bool = True):
+    import jax
+    import jax.numpy as jnp
+    from brax.training import specs
+    from brax.training.acme import running_statistics
+
+    from order_jax.envs import get_spec
+
+    nets = _networks(env, settings)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    norm = running_statistics.init_state(specs.Array((get_spec(env).obs_dim,), jnp.float32))
+    policy = nets.policy_network.init(k1)
+    if not with_value:
+        return (norm, policy)
+    return (norm, policy, nets.value_network.init(k2))
+
+
+def params_to_bytes(params) -> bytes:
+    import jax
+    from flax import serialization
+
+    return serialization.to_bytes(jax.device_get(params))
+
+
+def load_params(path: str, env: str, settings: PPOSettings):
+    """(normaliser, policy[, value]) params from a checkpoint or an exported policy file."""
+    from flax import serialization
+
+    with open(path, "rb") as f:
+        data = f.read()
+    raw = serialization.msgpack_restore(data)
+    with_value = len(raw) == 3
+    try:
+        return serialization.from_bytes(_param_template(env, settings, with_value), data)
+    except Exception as e:  # wrong env / network sizes: say which file and what was expected
+        raise ValueError(f"{path}: not a PPO checkpoint for env {env!r} with hidden "
+                         f"{settings.hidden}: {e}") from e
+
+
+def save_policy(path: str, params, info: dict) -> None:
+    """Writes normaliser + policy params (no value net: smaller) and a .json sidecar."""
+    _atomic_write_bytes(path, params_to_bytes(tuple(params[:2])))
+    _atomic_write_json(os.path.splitext(path)[0] + ".json", info)
+
+
+def list_checkpoints(run_dir: str) -> list[dict]:
+    """Checkpoints with their eval returns, sorted by env step: [{step, path, eval_return,
+    eval_return_std, wall_s}]. Only checkpoints with a progress record are listed."""
+    prog = {}
+    ppath = os.path.join(run_dir, "progress.jsonl")
+    if os.path.exists(ppath):
+        with open(ppath) as f:
+            for line in f:
+                line = line.strip()
+                if line:
+                    rec = json.loads(line)
+                    prog[int(rec["step"])] = rec
+    out = []
+    for p in sorted(glob.glob(os.path.join(run_dir, "ckpt", "step_*.msgpack"))):
+        m = _CKPT_RE.search(p)
+        if m and int(m.group(1)) in prog:
+            rec = dict(prog[int(m.group(1))])
+            rec["path"] = p
+            out.append(rec)
+    return sorted(out, key=lambda r: r["step"])
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+
+
+def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None, seed: int = 0,
+                    log: Callable[[str], None] = print) -> list[dict]:
+    """Trains (or resumes, or just returns) a PPO behaviour run in `run_dir`.
+
+    Writes run_dir/config.json, run_dir/ckpt/step_XXXXXXXXXX.msgpack (normaliser, policy,
+    value) and one progress.jsonl line per evaluation; run_dir/DONE when finished.
+    Returns list_checkpoints(run_dir).
+    """
+    import jax
+
+    from order_jax.envs import get_spec, make_env
+
+    spec = get_spec(env)
+    settings = settings or default_ppo_settings(env)
+    os.makedirs(os.path.join(run_dir, "ckpt"), exist_ok=True)
+    cfg = {"env": env, "seed": seed, "ppo": settings.as_dict(),
+           "physics": spec.physics.as_dict(), "collect_version": COLLECT_VERSION}
+    cpath = os.path.join(run_dir, "config.json")
+    if os.path.exists(cpath):
+        with open(cpath) as f:
+            old = json.load(f)
+        if old != cfg:
+            raise ValueError(f"{cpath}: run directory holds a different run ({old}); expected "
+                             f"{cfg}. Use another --run-dir.")
+    else:
+        _atomic_write_json(cpath, cfg)
+    if os.path.exists(os.path.join(run_dir, "DONE")):
+        log(f"[collect] {run_dir}: training already finished")
+        return list_checkpoints(run_dir)
+
+    _patch_jax()
+    from brax.training.agents.ppo import train as ppo
+
+    env_steps_per_iter = settings.batch_size * settings.unroll_length * settings.num_minibatches
+    n_after_init = max(settings.num_evals - 1, 1)
+    iters_per_eval = -(-settings.num_timesteps // (n_after_init * env_steps_per_iter))
+    interval = iters_per_eval * env_steps_per_iter
+    total = interval * n_after_init
+
+    ckpts = list_checkpoints(run_dir)
+    start = ckpts[-1]["step"] if ckpts else 0
+    restore = load_params(ckpts[-1]["path"], env, settings) if ckpts else None
+    if start >= total:
+        _atomic_write_bytes(os.path.join(run_dir, "DONE"), b"")
+        return ckpts
+    remaining_evals = (total - start) // interval
+    if restore is not None:
+        log(f"[collect] resuming {run_dir} from step {start} (optimiser state restarts)")
+
+    t0 = time.time()
+    prev_wall = ckpts[-1].get("wall_s", 0.0) if ckpts else 0.0
+    pending_params: dict[int, Any] = {}
+    pending_metrics: dict[int, dict] = {}
+    done_steps = {c["step"] for c in ckpts}
+
+    def _flush(local_step: int):
+        step = start + local_step
+        if local_step not in pending_params or local_step not in pending_metrics:
+            return
+        params = pending_params.pop(local_step)
+        m = pending_metrics.pop(local_step)
+        if step in done_steps:
+            return
+        ret = float(m.get("eval/episode_reward", np.nan))
+        rec = {"step": step, "eval_return": ret,
+               "eval_return_std": float(m.get("eval/episode_reward_std", np.nan)),
+               "eval_length": float(m.get("eval/avg_episode_length", np.nan)),
+               "normalized": float(spec_score(ret)),
+               "wall_s": round(prev_wall + time.time() - t0, 1)}
+        if not np.isfinite(ret):
+            raise FloatingPointError(f"PPO eval return is {ret} at step {step} ({env}, physics "
+                                     f"{spec.physics.as_dict()}): the simulation diverged")
+        _atomic_write_bytes(os.path.join(run_dir, "ckpt", f"step_{step:010d}.msgpack"),
+                            params_to_bytes(params))
+        with open(os.path.join(run_dir, "progress.jsonl"), "a") as f:
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        done_steps.add(step)
+        log(f"[collect] {env} step {step:>9d}  eval return {ret:8.1f} ± "
+            f"{rec['eval_return_std']:6.1f}  (normalised {rec['normalized']:5.1f})  "
+            f"len {rec['eval_length']:6.1f}  wall {rec['wall_s']:7.1f} s")
+
+    def spec_score(r):
+        return 100.0 * (r - spec.d4rl_random) / (spec.d4rl_expert - spec.d4rl_random)
+
+    def progress_fn(step, metrics):
+        pending_metrics[int(step)] = {k: float(v) for k, v in metrics.items()
+                                      if k.startswith("eval/")}
+        _flush(int(step))
+
+    def policy_params_fn(step, make_policy, params):
+        pending_params[int(step)] = jax.device_get(params)
+        _flush(int(step))
+
+    ppo.train(
+        environment=make_env(env),
+        num_timesteps=total - start,
+        num_evals=remaining_evals + 1,
+        num_envs=settings.num_envs,
+        episode_length=settings.episode_length,
+        unroll_length=settings.unroll_length,
+        batch_size=settings.batch_size,
+        num_minibatches=settings.num_minibatches,
+        num_updates_per_batch=settings.num_updates_per_batch,
+        learning_rate=settings.learning_rate,
+        discounting=settings.discounting,
+        entropy_cost=settings.entropy_cost,
+        normalize_observations=settings.normalize_observations,
+        network_factory=_network_factory(settings),
+        num_eval_envs=settings.num_eval_envs,
+        deterministic_eval=False,  # the data are recorded with the stochastic policy
+        seed=seed + start // interval,
+        restore_params=restore,
+        progress_fn=progress_fn,
+        policy_params_fn=policy_params_fn,
+    )
+    _atomic_write_bytes(os.path.join(run_dir, "DONE"), b"")
+    return list_checkpoints(run_dir)
+
+
+# ---------------------------------------------------------------------------------------------
+# choosing policies for a level
+
+
+def choose_checkpoints(ckpts: Sequence[dict], level: str, medium_fraction: float = 1 / 3,
+                       medium_return: float | None = None, medium_step: int | None = None):
+    """{'medium': ckpt, 'best': ckpt, 'replay': [ckpts from step 0 to medium]}.
+
+    medium: the checkpoint whose eval return is closest to `medium_return` if given, else to
+    medium_fraction * best eval return (earliest wins ties), or exactly `medium_step`.
+    """
+    if not ckpts:
+        raise ValueError("no behaviour checkpoints to choose from")
+    best = max(ckpts, key=lambda c: c["eval_return"])
+    if medium_step is not None:
+        match = [c for c in ckpts if c["step"] == medium_step]
+        if not match:
+            raise ValueError(f"no checkpoint at step {medium_step}; have "
+                             f"{[c['step'] for c in ckpts]}")
+        medium = match[0]
+    else:
+        target = medium_return if medium_return is not None else \
+            medium_fraction * best["eval_return"]
+        upto_best = [c for c in ckpts if c["step"] <= best["step"]]
+        medium = min(upto_best, key=lambda c: (abs(c["eval_return"] - target), c["step"]))
+    replay = [c for c in ckpts if c["step"] <= medium["step"]]
+    return {"medium": medium, "best": best, "replay": replay}
+
+
+# ---------------------------------------------------------------------------------------------
+# policies and rollouts
+
+
+def make_policy(env: str, settings: PPOSettings, deterministic: bool = False):
+    """act(params, obs [M], key) -> action [A] for a PPO (normaliser, policy) params pair."""
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    make = ppo_networks.make_inference_fn(_networks(env, settings))
+
+    def act(params, obs, key):
+        a, _ = make((params[0], params[1]), deterministic=deterministic)(obs[None], key)
+        return a[0]
+
+    return act
+
+
+def random_policy(env: str):
+    """act(params, obs, key) -> uniform action in [-1, 1]^A (params ignored)."""
+    import jax
+
+    from order_jax.envs import get_spec
+
+    a_dim = get_spec(env).act_dim
+
+    def act(params, obs, key):
+        return jax.random.uniform(key, (a_dim,), minval=-1.0, maxval=1.0)
+
+    return act
+
+
+def _device_mesh():
+    import jax
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(jax.devices()), ("b",))
+
+
+_RECORDERS: dict = {}
+
+
+def make_recorder(env_obj, act: Callable, num_envs: int, num_steps: int, episode_length: int):
+    """A jitted recorder(params, keys [B, 2]) -> dict of [B, T, ...] arrays.
+
+    Every env runs T steps; after a terminal or the `episode_length`-th step of an episode it
+    is reset (fresh random start from its own key) inside the scan. Transitions are those of
+    the step taken, next_observations the state reached before any reset.
+    The batch is sharded over all jax devices with shard_map (no cross-env communication).
+    """
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import PartitionSpec as P
+
+    def one_env(params, key):
+        k0, key = jax.random.split(key)
+        state = env_obj.reset(k0)
+
+        def body(carry, _):
+            state, t, key = carry
+            key, k_act, k_reset = jax.random.split(key, 3)
+            obs = state.obs
+            action = jnp.clip(act(params, obs, k_act), -1.0, 1.0)
+            nstate = env_obj.step(state, action)
+            t1 = t + 1
+            terminal = nstate.done > 0
+            timeout = jnp.logical_and(t1 >= episode_length, jnp.logical_not(terminal))
+            end = jnp.logical_or(terminal, timeout)
+            rstate = env_obj.reset(k_reset)
+            carry_state = jax.tree_util.tree_map(lambda r, n: jnp.where(end, r, n),
+                                                 rstate, nstate)
+            out = {"observations": obs, "actions": action, "rewards": nstate.reward,
+                   "next_observations": nstate.obs, "terminals": terminal,
+                   "timeouts": timeout}
+            return (carry_state, jnp.where(end, 0, t1), key), out
+
+        _, out = jax.lax.scan(body, (state, jnp.int32(0), key), None, length=num_steps)
+        return out  # [T, ...]
+
+    batched = jax.vmap(one_env, in_axes=(None, 0))
+    mesh = _device_mesh()
+    ndev = mesh.devices.size
+    if num_envs % ndev:
+        raise ValueError(f"num_envs={num_envs} must be divisible by the {ndev} jax devices")
+    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P(), P("b")), out_specs=P("b"),
+                            check_vma=False)
+    return jax.jit(sharded)
+
+
+def _flatten_streams(out: dict, n: int) -> dict[str, np.ndarray]:
+    """[B, T, ...] streams -> first n transitions of the concatenated streams; the last
+    transition of every stream (and the very last kept one) gets timeouts=1 unless it is
+    already terminal, so no episode runs across a stream boundary."""
+    out = {k: np.asarray(v) for k, v in out.items()}
+    b, t = out["rewards"].shape
+    end = np.zeros((b, t), bool)
+    end[:, -1] = True
+    out["timeouts"] = np.logical_or(out["timeouts"], np.logical_and(end, ~out["terminals"]))
+    flat = {k: v.reshape((b * t,) + v.shape[2:])[:n] for k, v in out.items()}
+    if not flat["terminals"][-1]:
+        flat["timeouts"][-1] = True
+    return flat
+
+
+def record(env: str, act: Callable, params_list: Sequence[Any], n_per_policy: int,
+           key, num_envs: int = 64, env_obj=None, log: Callable[[str], None] = print,
+           cache_key: Any = None):
+    """Records n_per_policy transitions from each params in params_list (same shapes: one
+    compile). Returns (arrays dict of float32 / bool numpy, per-policy stats list).
+    cache_key (hashable, naming the policy kind): keep the compiled recorder for reuse."""
+    import jax
+
+    from order_jax.envs import get_spec, make_env
+
+    spec = get_spec(env)
+    num_steps = -(-n_per_policy // num_envs)
+    ckey = None if cache_key is None else (env, spec.physics, cache_key, num_envs, num_steps)
+    if ckey is not None and ckey in _RECORDERS:
+        rec = _RECORDERS[ckey]  # same env + policy kind + shapes: reuse the compiled program
+    else:
+        env_obj = env_obj if env_obj is not None else make_env(env)
+        rec = make_recorder(env_obj, act, num_envs, num_steps, spec.episode_length)
+        if ckey is not None:
+            _RECORDERS[ckey] = rec
+    parts, stats = [], []
+    for i, params in enumerate(params_list):
+        key, k = jax.random.split(key)
+        t0 = time.time()
+        out = jax.device_get(rec(params, jax.random.split(k, num_envs)))
+        dt = time.time() - t0
+        flat = _flatten_streams(out, n_per_policy)
+        for name in ("observations", "next_observations", "rewards", "actions"):
+            if not np.all(np.isfinite(flat[name])):
+                raise FloatingPointError(
+                    f"{env}: non-finite {name} in recorded rollouts (physics "
+                    f"{spec.physics.as_dict()}): the simulation diverged")
+        rets, lens = episode_returns(flat["rewards"], flat["terminals"], flat["timeouts"],
+                                     spec.episode_length)
+        stats.append({"n": int(n_per_policy), "episodes": int(len(rets)),
+                      "mean_return": float(np.mean(rets)) if len(rets) else float("nan"),
+                      "wall_s": round(dt, 2), "steps_per_s": round(num_envs * num_steps / dt)})
+        log(f"[collect] recorded {n_per_policy} transitions ({i + 1}/{len(params_list)}) in "
+            f"{dt:.1f} s, {len(rets)} complete episodes, mean return "
+            f"{stats[-1]['mean_return']:.1f}")
+        parts.append(flat)
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    for k in ("observations", "next_observations", "actions", "rewards"):
+        arrays[k] = arrays[k].astype(np.float32)
+    for k in ("terminals", "timeouts"):
+        arrays[k] = arrays[k].astype(bool)
+    return arrays, stats
+
+
+def episode_returns(rewards, terminals, timeouts, episode_length: int = 1000,
+                    complete_only: bool = True):
+    """(returns [E], lengths [E]) of the episodes split at terminals | timeouts. With
+    complete_only, only episodes that end in a terminal or last `episode_length` steps
+    count (the partial episodes cut by the end of recording are left out)."""
+    rewards = np.asarray(rewards, np.float64)
+    ends = np.flatnonzero(np.logical_or(terminals, timeouts))
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    csum = np.concatenate([[0.0], np.cumsum(rewards)])
+    rets = csum[ends + 1] - csum[starts]
+    lens = ends - starts + 1
+    if complete_only:
+        keep = np.logical_or(np.asarray(terminals)[ends], lens >= episode_length)
+        rets, lens = rets[keep], lens[keep]
+    return rets, lens
+
+
+def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
+                    episode_length: int = 1000):
+    """Returns [episodes] and lengths of full episodes (no reset; reward stops at done)."""
+    import jax
+    import jax.numpy as jnp
+
+    def one(key):
+        k0, key = jax.random.split(key)
+        state = env_obj.reset(k0)
+
+        def body(carry, _):
+            state, alive, ret, length, key = carry
+            key, k = jax.random.split(key)
+            nstate = env_obj.step(state, jnp.clip(act(params, state.obs, k), -1.0, 1.0))
+            ret = ret + alive * nstate.reward
+            length = length + alive
+            alive = alive * (1.0 - nstate.done)
+            return (nstate, alive, ret, length, key), None
+
+        init = (state, jnp.float32(1.0), jnp.float32(0.0), jnp.float32(0.0), key)
+        (_, _, ret, length, _), _ = jax.lax.scan(body, init, None, length=episode_length)
+        return ret, length
+
+    return jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole collection
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for p in ("order-jax", "jax", "brax", "mujoco", "mujoco-mjx", "flax"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def default_run_dir(env: str, seed: int) -> str:
+    root = os.environ.get("ORDER_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                           "order_jax"))
+    return os.path.join(root, "behaviour", f"{env}-ppo-seed{seed}")
+
+
+def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | None = None,
+            seed: int = 0, num_envs: int = 64, settings: PPOSettings | None = None,
+            medium_fraction: float = 1 / 3, medium_return: float | None = None,
+            medium_step: int | None = None, export_policies: str | None = None,
+            command: str | None = None, log: Callable[[str], None] = print) -> dict:
+    """Trains/resumes the behaviour run if the level needs it, records, writes `out`.
+    Returns the metadata written."""
+    import jax
+
+    from order_jax.data.formats import write_dataset
+    from order_jax.envs import get_spec, make_env, normalized_score
+
+    spec = get_spec(env)
+    if level not in LEVELS:
+        raise ValueError(f"unknown level {level!r}; expected one of {', '.join(LEVELS)}")
+    if transitions < 2:
+        raise ValueError(f"--transitions must be >= 2, got {transitions}")
+    t_start = time.time()
+    settings = settings or default_ppo_settings(env)
+    env_obj = None  # loaded by record() unless a compiled recorder is cached
+    key = jax.random.PRNGKey(seed)
+    meta: dict[str, Any] = {
+        "env": env, "level": level, "physics": spec.physics.as_dict(),
+        "episode_length": spec.episode_length, "obs_dim": spec.obs_dim,
+        "act_dim": spec.act_dim, "factor_names": list(spec.factor_names),
+        "d4rl_ref": {"random": spec.d4rl_random, "expert": spec.d4rl_expert},
+        "version": {"collect": COLLECT_VERSION, **_versions()},
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": command,
+    }
+    collection = {"seed": seed, "num_envs": num_envs, "devices": jax.device_count(),
+                  "stochastic_policy": level != "random",
+                  "stream_end": "last transition of each parallel env stream marked "
+                                "timeouts=1 (truncated by the end of recording)"}
+    train_wall = None
+    if level == "random":
+        arrays, stats = record(env, random_policy(env), [None], transitions, key, num_envs,
+                               env_obj, log, cache_key="random")
+        parts = [{"policy": "uniform random actions in [-1, 1]", **stats[0]}]
+    else:
+        run_dir = run_dir or default_run_dir(env, seed)
+        t0 = time.time()
+        ckpts = train_behaviour(env, run_dir, settings, seed, log)
+        train_wall = ckpts[-1]["wall_s"] if ckpts else None
+        chosen = choose_checkpoints(ckpts, level, medium_fraction, medium_return, medium_step)
+        if level == "medium":
+            use = [chosen["medium"]]
+            ns = [transitions]
+        elif level == "medium-expert":
+            use = [chosen["medium"], chosen["best"]]
+            ns = [transitions // 2, transitions - transitions // 2]
+        else:  # medium-replay
+            use = chosen["replay"]
+            k = len(use)
+            ns = [transitions // k + (1 if i < transitions % k else 0) for i in range(k)]
+        act = make_policy(env, settings)
+        params = [load_params(c["path"], env, settings) for c in use]
+        parts_arrays, stats = [], []
+        # equal n per policy keeps one compiled recorder; record max(ns) and trim
+        arr_all, st_all = record(env, act, params, max(ns), key, num_envs, env_obj, log,
+                                 cache_key=("ppo", settings.hidden,
+                                            settings.normalize_observations))
+        off = 0
+        for n, s in zip(ns, st_all):
+            part = {k: v[off:off + n].copy() for k, v in arr_all.items()}
+            if not part["terminals"][-1]:
+                part["timeouts"][-1] = True
+            parts_arrays.append(part)
+            off += max(ns)
+        arrays = {k: np.concatenate([p[k] for p in parts_arrays]) for k in arrays_keys()}
+        parts = []
+        for c, n, p in zip(use, ns, parts_arrays):
+            r, _ = episode_returns(p["rewards"], p["terminals"], p["timeouts"],
+                                   spec.episode_length)
+            parts.append({"checkpoint_step": c["step"], "ppo_eval_return": c["eval_return"],
+                          "n": n, "episodes": int(len(r)),
+                          "mean_return": float(np.mean(r)) if len(r) else float("nan")})
+        collection.update({
+            "behaviour_run_dir": os.path.abspath(run_dir),
+            "ppo": settings.as_dict(),
+            "best_checkpoint": {k: chosen["best"][k] for k in ("step", "eval_return")},
+            "medium_checkpoint": {k: chosen["medium"][k] for k in ("step", "eval_return")},
+            "medium_rule": (f"step {medium_step}" if medium_step is not None else
+                            f"eval return closest to {medium_return}" if medium_return
+                            is not None else f"eval return closest to {medium_fraction:.4g} x "
+                                             "best eval return"),
+            "ppo_train_wall_s": train_wall,
+        })
+        if level == "medium-replay":
+            collection["replay_note"] = (
+                "brax PPO does not expose its rollouts: the successive checkpoints from step 0 "
+                "to the medium one were re-recorded, an equal share each")
+        if export_policies:
+            for name, c in (("medium", chosen["medium"]), ("expert", chosen["best"])):
+                p = os.path.join(export_policies, f"{env}-{name}.msgpack")
+                save_policy(p, load_params(c["path"], env, settings),
+                            {"env": env, "role": name, "step": c["step"],
+                             "ppo_eval_return": c["eval_return"], "ppo": settings.as_dict(),
+                             "physics": spec.physics.as_dict(), "seed": seed})
+                log(f"[collect] exported {p} ({os.path.getsize(p) / 1e6:.2f} MB)")
+    rets, lens = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"],
+                                 spec.episode_length)
+    meta["behaviour"] = {
+        "mean_return": float(np.mean(rets)) if len(rets) else float("nan"),
+        "std_return": float(np.std(rets)) if len(rets) else float("nan"),
+        "stderr_return": float(np.std(rets) / np.sqrt(len(rets))) if len(rets) else float("nan"),
+        "normalized_score": float(normalized_score(env, np.mean(rets))) if len(rets)
+        else float("nan"),
+        "episodes_complete": int(len(rets)), "mean_length": float(np.mean(lens))
+        if len(lens) else float("nan"),
+        "returns_over": "complete episodes only (terminal or 1000 steps)",
+        "parts": parts,
+    }
+    collection["transitions"] = int(arrays["rewards"].shape[0])
+    collection["wall_s"] = round(time.time() - t_start, 1)
+    meta["collection"] = collection
+    write_dataset(out, arrays, meta)
+    log(f"[collect] wrote {out}: {collection['transitions']} transitions, behaviour return "
+        f"{meta['behaviour']['mean_return']:.1f} (normalised "
+        f"{meta['behaviour']['normalized_score']:.1f}) over {len(rets)} episodes, "
+        f"{collection['wall_s']} s")
+    return meta
+
+
+def arrays_keys():
+    return ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m order_jax.data.collect",
+        description="Train a brax PPO behaviour policy in MJX (resumable) and record a "
+                    "D4RL-style dataset (observations, actions, rewards, next_observations, "
+                    "terminals, timeouts + metadata) in batched, scanned MJX rollouts.")
+    p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
+    p.add_argument("--level", required=True, choices=LEVELS)
+    p.add_argument("--transitions", type=int, required=True, help="number of transitions N")
+    p.add_argument("--out", required=True, help="output HDF5 file (written atomically)")
+    p.add_argument("--run-dir", default=None,
+                   help="behaviour-policy run directory (checkpoints, progress.jsonl); reused "
+                        "and resumed across levels. Default ~/.cache/order_jax/behaviour/"
+                        "ENV-ppo-seedS (or $ORDER_JAX_CACHE)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-envs", type=int, default=64, help="parallel envs while recording")
+    p.add_argument("--ppo-steps", type=int, default=None, help="PPO env steps (default per env)")
+    p.add_argument("--medium-fraction", type=float, default=1 / 3,
+                   help="medium = checkpoint with eval return closest to this x best (D4RL)")
+    p.add_argument("--medium-return", type=float, default=None,
+                   help="medium = checkpoint with eval return closest to this value instead")
+    p.add_argument("--medium-step", type=int, default=None, help="medium = this checkpoint")
+    p.add_argument("--export-policies", default=None,
+                   help="folder to write ENV-medium.msgpack / ENV-expert.msgpack policies to")
+    p.add_argument("--devices", type=int, default=2,
+                   help="host CPU devices for PPO pmap and recording (XLA_FLAGS)")
+    a = p.parse_args(argv)
+    from order_jax.envs import get_spec
+
+    try:
+        get_spec(a.env)
+    except ValueError as e:
+        p.error(str(e))
+    settings = default_ppo_settings(a.env)
+    if a.ppo_steps is not None:
+        settings = dataclasses.replace(settings, num_timesteps=a.ppo_steps)
+    collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, seed=a.seed,
+            num_envs=a.num_envs, settings=settings, medium_fraction=a.medium_fraction,
+            medium_return=a.medium_return, medium_step=a.medium_step,
+            export_policies=a.export_policies,
+            command=" ".join(["python -m order_jax.data.collect"] + list(argv or sys.argv[1:])),
+            log=lambda s: print(s, flush=True))
+    return 0
+
+
+def _set_host_devices(argv: Sequence[str]) -> None:
+    """Must run before jax creates its CPU backend (XLA reads the flag only then)."""
+    n = 2
+    for i, s in enumerate(argv):
+        if s == "--devices" and i + 1 < len(argv):
+            n = int(argv[i + 1])
+        elif s.startswith("--devices="):
+            n = int(s.split("=", 1)[1])
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+if __name__ == "__main__":
+    _set_host_devices(sys.argv[1:])
+    sys.exit(main())

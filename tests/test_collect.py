@@ -1,0 +1,165 @@
+"""Tests for order_jax.data.collect and the embedded hopper-medium dataset.
+
+- the embedded default loads through read_dataset, its behaviour returns (recomputed from
+  rewards and episode boundaries) match its metadata, and it is a medium-level dataset;
+- episode splitting (complete episodes only) against a hand-made example;
+- a tiny random-level collection (one jit of the scanned recorder): shapes, dtypes, terminals
+  vs the env's termination rule, timeouts only at the 1000-step limit or a stream end,
+  next_observations continuity inside episodes, metadata, and a same-seed rerun identical.
+"""
+
+import os
+
+import numpy as np
+import pytest
+
+from order_jax.data import collect
+from order_jax.data.formats import read_dataset
+
+ASSETS = os.path.join(os.path.dirname(collect.__file__), "..", "assets")
+EMBEDDED = os.path.join(ASSETS, "hopper-medium.hdf5")
+
+
+def test_episode_returns_complete_only():
+    r = np.arange(10, dtype=np.float32)
+    term = np.zeros(10, bool)
+    tout = np.zeros(10, bool)
+    term[2] = True          # episode 0..2 terminates
+    tout[6] = True          # 3..6 reaches the (test) limit of 4 steps
+    tout[9] = True          # 7..9 cut after 3 steps by the end of recording: left out
+    rets, lens = collect.episode_returns(r, term, tout, episode_length=4)
+    np.testing.assert_allclose(rets, [0 + 1 + 2, 3 + 4 + 5 + 6])
+    np.testing.assert_array_equal(lens, [3, 4])
+    rets_all, lens_all = collect.episode_returns(r, term, tout, 4, complete_only=False)
+    np.testing.assert_allclose(rets_all, [3, 18, 24])
+    np.testing.assert_array_equal(lens_all, [3, 4, 3])
+
+
+def test_flatten_streams_marks_stream_ends():
+    b, t = 2, 4
+    out = {"rewards": np.ones((b, t), np.float32),
+           "terminals": np.zeros((b, t), bool), "timeouts": np.zeros((b, t), bool)}
+    out["terminals"][1, 3] = True
+    flat = collect._flatten_streams(out, 7)
+    assert flat["rewards"].shape == (7,)
+    # stream 0 ends at flat index 3 (timeout), stream 1 is cut at 6 (timeout)
+    np.testing.assert_array_equal(np.flatnonzero(flat["timeouts"]), [3, 6])
+    assert not flat["terminals"][:7].any()
+    flat8 = collect._flatten_streams(out, 8)
+    np.testing.assert_array_equal(np.flatnonzero(flat8["timeouts"]), [3])
+    assert flat8["terminals"][7]
+
+
+def test_choose_checkpoints():
+    ck = [{"step": s, "eval_return": r, "path": f"p{s}"}
+          for s, r in [(0, 10), (1, 500), (2, 1000), (3, 3000), (4, 2900)]]
+    ch = collect.choose_checkpoints(ck, "medium")
+    assert ch["best"]["step"] == 3 and ch["medium"]["step"] == 2   # closest to 1000
+    assert [c["step"] for c in ch["replay"]] == [0, 1, 2]
+    assert collect.choose_checkpoints(ck, "medium", medium_return=450)["medium"]["step"] == 1
+    assert collect.choose_checkpoints(ck, "medium", medium_step=4)["medium"]["step"] == 4
+    with pytest.raises(ValueError, match="no checkpoint at step"):
+        collect.choose_checkpoints(ck, "medium", medium_step=7)
+
+
+@pytest.mark.skipif(not os.path.exists(EMBEDDED), reason="embedded dataset not built yet")
+def test_embedded_default_loads_and_matches_metadata():
+    arrays, meta = read_dataset(EMBEDDED, env="hopper")
+    n = arrays["observations"].shape[0]
+    assert 100_000 <= n <= 200_000
+    assert os.path.getsize(EMBEDDED) <= 15 * 2**20
+    assert arrays["observations"].dtype == np.float32
+    assert meta["env"] == "hopper" and meta["level"] == "medium"
+    from order_jax.envs import get_spec, normalized_score
+
+    assert meta["physics"] == get_spec("hopper").physics.as_dict()
+    rets, lens = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+                                         arrays["timeouts"], 1000)
+    b = meta["behaviour"]
+    assert len(rets) == b["episodes_complete"] > 50
+    np.testing.assert_allclose(np.mean(rets), b["mean_return"], rtol=1e-5)
+    np.testing.assert_allclose(np.std(rets), b["std_return"], rtol=1e-4)
+    np.testing.assert_allclose(normalized_score("hopper", np.mean(rets)),
+                               b["normalized_score"], rtol=1e-5)
+    # a medium-level behaviour policy (D4RL hopper-medium: normalised ~44)
+    assert 25 <= b["normalized_score"] <= 65
+    # inside an episode, next_observations[i] == observations[i + 1]
+    cont = ~(arrays["terminals"] | arrays["timeouts"])[:-1]
+    np.testing.assert_array_equal(arrays["next_observations"][:-1][cont],
+                                  arrays["observations"][1:][cont])
+    # timeouts are either at the 1000-step limit or the end of one of the recording streams
+    _, lens_all = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+                                          arrays["timeouts"], 1000, complete_only=False)
+    assert lens_all.max() <= 1000
+    ends = np.flatnonzero(arrays["terminals"] | arrays["timeouts"])
+    assert int(np.sum(lens_all < 1000) - np.sum(arrays["terminals"])) <= \
+        meta["collection"]["num_envs"]
+    assert ends[-1] == n - 1
+
+
+@pytest.fixture(scope="module")
+def tiny_random(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "hopper-random.hdf5"
+    meta = collect.collect("hopper", "random", 600, str(out), seed=3, num_envs=4,
+                           log=lambda s: None)
+    return out, meta
+
+
+def test_tiny_random_collection(tiny_random):
+    out, meta = tiny_random
+    arrays, m = read_dataset(str(out), env="hopper")
+    n = 600
+    assert arrays["observations"].shape == (n, 11)
+    assert arrays["next_observations"].shape == (n, 11)
+    assert arrays["actions"].shape == (n, 3)
+    assert arrays["rewards"].shape == arrays["terminals"].shape == arrays["timeouts"].shape \
+        == (n,)
+    assert arrays["terminals"].dtype == np.bool_ and arrays["observations"].dtype == np.float32
+    assert np.all(np.abs(arrays["actions"]) <= 1.0)
+    assert not np.any(arrays["terminals"] & arrays["timeouts"])
+    # random hopper falls within ~20-60 steps: many terminals, each one a broken health rule
+    term = arrays["terminals"]
+    assert term.sum() >= 5
+    nxt = arrays["next_observations"][term]
+    z, angle = nxt[:, 0], nxt[:, 1]
+    unhealthy = (z <= 0.7) | (np.abs(angle) >= 0.2) | np.any(np.abs(nxt[:, 1:]) >= 100, axis=1)
+    assert unhealthy.all()
+    # and no non-terminal step is unhealthy
+    ok = arrays["next_observations"][~term]
+    assert np.all((ok[:, 0] > 0.7) & (np.abs(ok[:, 1]) < 0.2))
+    # timeouts: 150 steps per stream (< 1000): exactly the 4 stream ends that are not terminal
+    stream_ends = np.arange(149, n, 150)
+    tout = np.flatnonzero(arrays["timeouts"])
+    assert set(tout) == set(stream_ends[~term[stream_ends]])
+    # continuity inside episodes; a fresh start (z near 1.25, small qvel) after each end
+    cont = ~(term | arrays["timeouts"])[:-1]
+    np.testing.assert_array_equal(arrays["next_observations"][:-1][cont],
+                                  arrays["observations"][1:][cont])
+    starts = np.flatnonzero(~cont) + 1
+    np.testing.assert_allclose(arrays["observations"][starts, 0], 1.25, atol=0.02)
+    assert np.all(np.abs(arrays["observations"][starts, 5:]) < 0.01)
+    # metadata
+    assert m["level"] == "random" and m["collection"]["transitions"] == n
+    assert m["physics"] == {"iterations": 1, "ls_iterations": 4}
+    rets, _ = collect.episode_returns(arrays["rewards"], term, arrays["timeouts"], 1000)
+    np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
+    assert m["behaviour"]["episodes_complete"] == term.sum()
+
+
+def test_same_seed_same_data(tiny_random, tmp_path):
+    out, _ = tiny_random
+    again = tmp_path / "again.hdf5"
+    collect.collect("hopper", "random", 600, str(again), seed=3, num_envs=4,
+                    log=lambda s: None)
+    a, _ = read_dataset(str(out))
+    b, _ = read_dataset(str(again))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="unknown level"):
+        collect.collect("hopper", "expert-ish", 100, str(tmp_path / "x.hdf5"))
+    with pytest.raises(ValueError, match="known environments"):
+        collect.collect("ant", "random", 100, str(tmp_path / "x.hdf5"))
+    assert not (tmp_path / "x.hdf5").exists()
