@@ -150,6 +150,5 @@ def sample_batch(key, data: Batch, batch_size: int) -> Batch:
 
 def make_train(cfg: IQLConfig, data):
     """train(state, key, n) -> (state, metrics[n]): n updates in one scan; `data` stays on device."""
-    data = as_batch(data)
     return training.scan_updates(lambda s, b, k: update(cfg, s, b, k),
-                                 lambda k: sample_batch(k, data, cfg.batch_size))
+                                 lambda k, d: sample_batch(k, d, cfg.batch_size), as_batch(data))

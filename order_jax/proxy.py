@@ -129,24 +129,39 @@ def optimizer(cfg: ProxyConfig):
     return optax.adam(cfg.lr)
 
 
-def make_update(cfg: ProxyConfig, vq_params, vq_cfg):
-    """update(state, window_batch, key) -> (state, metrics). Masks drawn in the update:
-    the scenario alternates with the step (dynamic, reduction, ...), η ~ U(cfg.eta_range)."""
+def make_update(cfg: ProxyConfig, vq_cfg):
+    """update(state, (windows, vq_params), key) -> (state, metrics).
+
+    The frozen encoder travels with the batch so one jitted update serves every seed under
+    vmap. Masks are drawn in the update: the scenario alternates with the step (dynamic,
+    reduction, ...), η ~ U(cfg.eta_range) per window.
+    """
     opt = optimizer(cfg)
 
     def update(state: training.TrainState, batch, key):
-        obs = _field(batch, "observations")
+        windows, vq_params = batch
+        obs = _field(windows, "observations")
         B, T, M = obs.shape
         mask = masks_lib.training_masks(key, state.step, B, T, M, cfg.eta_range)
-        grads, metrics = jax.grad(loss, has_aux=True)(state.params, cfg, vq_params, vq_cfg, batch, mask)
+        grads, metrics = jax.grad(loss, has_aux=True)(state.params, cfg, vq_params, vq_cfg, windows, mask)
         return training.apply_gradients(state, grads, opt), metrics
 
     return update
 
 
-def make_train(cfg: ProxyConfig, vq_params, vq_cfg, sample_windows):
-    """train(state, key, n) -> (state, metrics[n]); `sample_windows(key) -> window batch`."""
-    return training.scan_updates(make_update(cfg, vq_params, vq_cfg), sample_windows)
+def make_sampler(sample_windows):
+    """sample(key, (source, vq_params)) -> (sample_windows(key, source), vq_params)."""
+
+    def sample(key, data):
+        source, vq_params = data
+        return sample_windows(key, source), vq_params
+
+    return sample
+
+
+def make_train(cfg: ProxyConfig, vq_params, vq_cfg, sample_windows, source=None):
+    """train(state, key, n) -> (state, metrics[n]); `sample_windows(key, source) -> windows`."""
+    return training.scan_updates(make_update(cfg, vq_cfg), make_sampler(sample_windows), (source, vq_params))
 
 
 def init_carry(cfg: ProxyConfig, batch_size: int):

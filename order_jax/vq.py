@@ -172,12 +172,16 @@ def make_update(cfg: VQConfig, opt: optax.GradientTransformation | None = None):
 
 def make_train(cfg: VQConfig, observations):
     """train(state, key, n) -> (state, metrics[n]): n updates on batches drawn on device."""
-    n_data = observations.shape[0]
+    return training.scan_updates(make_update(cfg), make_sampler(cfg), jnp.asarray(observations))
 
-    def sample(key):
-        return observations[jax.random.randint(key, (cfg.batch_size,), 0, n_data)]
 
-    return training.scan_updates(make_update(cfg), sample)
+def make_sampler(cfg: VQConfig):
+    """sample(key, observations [N, M]) -> a uniform batch [batch_size, M]."""
+
+    def sample(key, observations):
+        return observations[jax.random.randint(key, (cfg.batch_size,), 0, observations.shape[0])]
+
+    return sample
 
 
 def kmeans_codebook(key, z, num_codes: int, iters: int):

@@ -67,7 +67,7 @@ def test_proxy_learns_masked_factor_from_observed_and_previous_step():
     cfg = proxy.ProxyConfig(hidden=64, embed=(64,), head=(64,), lr=3e-3, batch_size=32, window=16)
     zeros = jnp.zeros(obs.shape[:2] + (1,))
 
-    def sample(key):
+    def sample(key, _):
         i = jax.random.randint(key, (cfg.batch_size,), 0, obs.shape[0])
         return {"observations": obs[i], "prev_actions": zeros[i],
                 "valid": jnp.ones(obs.shape[:2])[i], "starts": jnp.zeros(obs.shape[:2]).at[:, 0].set(1)[i]}
