@@ -1,0 +1,226 @@
+"""Timing, FLOP-counting and table helpers shared by the benchmark scripts in benchmarks/.
+
+* `compile_aot(fn, *args)` jit-compiles ahead of time and returns the compiled callable, the
+  compile time (trace + lower + compile) and XLA's own FLOP count of the program;
+* `measure(call)` times a zero-argument callable that runs one unit of work and blocks until
+  its result is ready: it warms up, picks how many calls make one repeat last `min_time`,
+  and returns the median time per call over `repeats` repeats plus the spread between them;
+  `measure_group` does the same for several callables with their repeats interleaved, so
+  that we and a peer see the same machine when it is shared;
+* `measure_peak(sizes)` is this CPU's float32 matmul throughput in jax (the roofline peak);
+* `dense_flops` / `mlp_flops` count matmul FLOPs from layer shapes;
+* `markdown_table` renders rows as a markdown table; `machine_info` says where a run happened;
+* `write_json_atomic` writes a results file atomically (temp file in the same dir + os.replace).
+
+No timing here asserts anything: these helpers only measure and print.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import statistics
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclass
+class Timing:
+    per_call_s: float      # median seconds per call over the repeats
+    spread: float          # (slowest - fastest) / median over the repeats; noise indicator
+    repeats: int
+    number: int            # calls per repeat
+
+    @property
+    def calls_per_s(self) -> float:
+        return 1.0 / self.per_call_s
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "calls_per_s": self.calls_per_s}
+
+
+def measure(call: Callable[[], object], *, repeats: int = 5, min_time: float = 0.2,
+            warmup: int = 1) -> Timing:
+    """Median time per call of `call()` (which must block on its own result)."""
+    return measure_group({"call": call}, repeats=repeats, min_time=min_time, warmup=warmup)["call"]
+
+
+def measure_group(calls: dict, *, repeats: int = 5, min_time: float = 0.2,
+                  warmup: int = 1) -> dict:
+    """Times several callables with their repeats interleaved (A B C, A B C, ...).
+
+    `calls` maps a name to `call` or to `(setup, call)`; `call()` must block on its own
+    result, `setup()` (untimed) runs before each of that entry's repeats (e.g. to set a
+    thread count). Each entry first runs `warmup` untimed calls (compilation, caches), then
+    one calibration call that sets how many calls make one of its repeats last about
+    `min_time` seconds. Interleaving the repeats means a slow phase of a shared machine
+    hits every entry alike, so ratios between entries hold better than their absolute rates.
+    Returns {name: Timing}.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    entries = {}
+    for name, c in calls.items():
+        setup, call = c if isinstance(c, tuple) else (None, c)
+        if setup is not None:
+            setup()
+        for _ in range(max(warmup, 1)):
+            call()
+        t0 = time.perf_counter()
+        call()
+        single = max(time.perf_counter() - t0, 1e-9)
+        entries[name] = (setup, call, max(1, int(math.ceil(min_time / single))), [])
+    for _ in range(repeats):
+        for setup, call, number, per_call in entries.values():
+            if setup is not None:
+                setup()
+            t0 = time.perf_counter()
+            for _ in range(number):
+                call()
+            per_call.append((time.perf_counter() - t0) / number)
+    out = {}
+    for name, (_, _, number, per_call) in entries.items():
+        med = statistics.median(per_call)
+        out[name] = Timing(med, (max(per_call) - min(per_call)) / med, repeats, number)
+    return out
+
+
+def xla_flops(compiled) -> float | None:
+    """XLA's FLOP count for a compiled program (None if the backend does not report one).
+
+    XLA's cost analysis counts every elementwise op (integer ones too) and counts the body of
+    a loop (`lax.scan`) once, not once per iteration.
+    """
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # some backends do not implement it
+        return None
+    if isinstance(ca, (list, tuple)):  # older jax returned one dict per program
+        ca = ca[0] if ca else None
+    if not ca or "flops" not in ca:
+        return None
+    return float(ca["flops"])
+
+
+def compile_aot(fn: Callable, *args):
+    """jit + lower + compile `fn` for `args` -> (compiled, compile seconds, XLA FLOPs)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0, xla_flops(compiled)
+
+
+def block(tree):
+    """Blocks until every array in `tree` is computed; returns `tree`."""
+    return jax.block_until_ready(tree)
+
+
+def dense_flops(batch: int, n_in: int, n_out: int) -> int:
+    """Matmul FLOPs of one dense layer's forward pass: a multiply and an add per weight per row."""
+    return 2 * batch * n_in * n_out
+
+
+def mlp_flops(batch: int, sizes: Sequence[int]) -> tuple[int, int]:
+    """(forward, backward) matmul FLOPs of an MLP with layer widths sizes = (in, h1, ..., out).
+
+    Backward = weight gradients (one matmul per layer, same cost as its forward) plus input
+    gradients for every layer but the first (nothing upstream needs the gradient of the
+    input). Bias adds, activations and optimiser arithmetic are not counted (they are
+    O(batch x width), small next to the matmuls).
+    """
+    layers = list(zip(sizes[:-1], sizes[1:]))
+    fwd = sum(dense_flops(batch, i, o) for i, o in layers)
+    bwd = fwd + sum(dense_flops(batch, i, o) for i, o in layers[1:])
+    return fwd, bwd
+
+
+def measure_peak(sizes: Sequence[int] = (1024, 2048, 4096), *, repeats: int = 5,
+                 min_time: float = 0.2) -> dict:
+    """Float32 matmul throughput of jax on this machine: best median GFLOP/s over `sizes`.
+
+    This is the 'peak' the roofline shares are taken against: what a large, perfectly
+    shaped matmul achieves here, not the vendor's theoretical number.
+    """
+    per_size = {}
+    for n in sizes:
+        a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32)
+        b = jax.random.normal(jax.random.key(n + 1), (n, n), jnp.float32)
+        compiled, _, _ = compile_aot(jnp.matmul, a, b)
+        t = measure(lambda: block(compiled(a, b)), repeats=repeats, min_time=min_time, warmup=1)
+        per_size[n] = {"gflops": 2 * n**3 / t.per_call_s / 1e9, "spread": t.spread}
+    best = max(per_size, key=lambda n: per_size[n]["gflops"])
+    return {"gflops": per_size[best]["gflops"], "size": best, "per_size": per_size}
+
+
+def fmt(x, digits: int = 3) -> str:
+    """Short human number: 3 significant digits, k/M/G suffixes for large values."""
+    if x is None:
+        return "—"
+    if isinstance(x, str):
+        return x
+    if not math.isfinite(x):
+        return str(x)
+    ax = abs(x)
+    for div, suf in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if ax >= div:
+            return f"{x / div:.{digits}g}{suf}"
+    return f"{x:.{digits}g}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """Rows (already formatted or numbers) as a markdown table string."""
+    cells = [[fmt(c) if not isinstance(c, str) else c for c in row] for row in rows]
+    for row in cells:
+        if len(row) != len(headers):
+            raise ValueError(f"row has {len(row)} cells, table has {len(headers)} columns: {row}")
+    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h)
+              for i, h in enumerate(headers)]
+    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"
+    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return "\n".join([line(headers), sep, *(line(r) for r in cells)])
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict:
+    """Where and with what a run happened (printed with the tables)."""
+    info = {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+        "loadavg_start": os.getloadavg(),
+    }
+    return info
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """Writes `obj` as JSON to `path` atomically (temp file in the same directory)."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, default=float)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,136 @@
+"""Smoke test of benchmarks/bench_core.py and checks of its FLOP counting and table helpers.
+
+The smoke test runs `bench_core.py --quick` in a subprocess (as CI and a user would) and
+checks that the tables come out with the expected rows and finite, positive numbers. No
+timing is asserted: speed goes in docs/BENCHMARKS.md, not in tests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BENCH = os.path.join(ROOT, "benchmarks")
+sys.path.insert(0, BENCH)
+
+import _common  # noqa: E402
+import bench_core  # noqa: E402
+
+EXPECTED_ROWS = [
+    ("quantize", "vq.quantize_factors"),
+    ("masks", "masks.sample_masks"),
+    ("masks", "masks.training_masks"),
+    ("iql", "iql.update, 1 per call (device batch)"),
+    ("iql", "iql.make_train, 5 per call (scan)"),
+    ("iql", "reference structure: host numpy sample + 1 jit call/update"),
+    ("proxy", "proxy.logits (GRU lax.scan over T)"),
+    ("proxy", "scan -> code indices"),
+    ("proxy", "peer: Python loop of jitted proxy.step"),
+]
+
+
+def _finite_positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def _table_cells(stdout: str, block: str, variant: str):
+    for line in stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and cells[0] == block and cells[1] == variant:
+            return cells
+    return None
+
+
+@pytest.mark.slow
+def test_bench_core_quick_prints_tables(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, os.path.join(BENCH, "bench_core.py"), "--quick", "--json", str(out)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    text = proc.stdout
+    assert "Measured peak (float32 matmul in jax" in text
+    header = _table_cells(text, "block", "variant")
+    assert header is not None and "calls/s" in header and "% peak" in header
+
+    # Every expected row is printed, and its calls/s and items/s cells are numbers.
+    for block, variant in EXPECTED_ROWS:
+        cells = _table_cells(text, block, variant)
+        assert cells is not None, f"row {block} / {variant} missing from:\n{text}"
+        for col in ("calls/s", "items/s"):
+            value = cells[header.index(col)]
+            assert value not in ("—", "nan", "inf"), (block, variant, col, value)
+
+    data = json.loads(out.read_text())
+    rows = {(r["block"], r["variant"]): r for r in data["rows"]}
+    for key in EXPECTED_ROWS:
+        r = rows[key]
+        assert _finite_positive(r["calls_per_s"]) and _finite_positive(r["items_per_s"]), r
+        assert _finite_positive(r["flops_per_call"]) and _finite_positive(r["gflops"]), r
+        assert r["peak_share"] is not None and math.isfinite(r["peak_share"]), r
+    assert _finite_positive(data["info"]["peak"]["gflops"])
+
+    # Peer comparisons: finite ratios, except d3rlpy, which is either measured or skipped
+    # with a message saying how to install it.
+    comparisons = {(p["comparison"], p["peer"]): p for p in data["peers"]}
+    assert any(p["peer"].startswith("reference JAX IQL") for p in data["peers"])
+    assert any(p["comparison"].startswith("proxy encoder") for p in data["peers"])
+    for p in comparisons.values():
+        if p["peer_rate"] is None:
+            assert p["peer"].startswith("d3rlpy"), p
+            assert any("d3rlpy peer skipped" in n and ".[bench]" in n for n in data["notes"])
+        else:
+            assert _finite_positive(p["ratio"]), p
+    # The scanned proxy and the Python loop of steps compute the same network.
+    proxy_cmp = next(p for p in data["peers"] if p["comparison"].startswith("proxy encoder"))
+    agree = float(proxy_cmp["note"].split(":")[1].strip().rstrip("%"))
+    assert agree > 99.0, proxy_cmp
+
+
+def test_mlp_flops_counts_forward_and_backward():
+    fwd, bwd = _common.mlp_flops(4, (3, 5, 2))
+    assert fwd == 2 * 4 * (3 * 5 + 5 * 2)
+    # weight grads of both layers + input grad of the second layer only
+    assert bwd == 2 * 4 * (3 * 5 + 5 * 2) + 2 * 4 * 5 * 2
+
+
+def test_iql_flop_formula_matches_xla_count():
+    """The shape-counted matmul FLOPs of one update agree with XLA's own count of the program
+    (which also counts elementwise ops and Adam, so it may exceed the formula a little)."""
+    import functools
+
+    import jax
+
+    from order_jax import iql
+
+    B, hidden = 64, (64, 64)
+    cfg = iql.IQLConfig(hidden=hidden, batch_size=B)
+    state = iql.init(jax.random.key(0), cfg, bench_core.OBS_DIM, bench_core.ACT_DIM)
+    host = bench_core.synthetic_transitions(B)
+    batch = iql.Batch(*(jax.numpy.asarray(host[k]) for k in iql.Batch._fields))
+    _, _, xla = _common.compile_aot(functools.partial(iql.update, cfg), state, batch, jax.random.key(1))
+    formula = bench_core.iql_update_flops(B, hidden, bench_core.OBS_DIM, bench_core.ACT_DIM)
+    if xla is None:
+        pytest.skip("this jax backend reports no cost analysis")
+    assert 0.95 * formula <= xla <= 1.6 * formula, (formula, xla)
+
+
+def test_markdown_table_and_bad_arguments():
+    table = _common.markdown_table(["a", "b"], [["x", 1234.5], ["y", None]])
+    lines = table.splitlines()
+    assert lines[0].startswith("| a") and set(lines[1]) <= {"|", "-"}
+    assert "1.23k" in lines[2] and "—" in lines[3]
+    with pytest.raises(ValueError, match="row has 1 cells"):
+        _common.markdown_table(["a", "b"], [["x"]])
+    with pytest.raises(ValueError, match="repeats"):
+        _common.measure(lambda: None, repeats=0)
+    with pytest.raises(SystemExit):
+        bench_core.parse_args(["--blocks", "quantize,nope"])
+    with pytest.raises(SystemExit):
+        bench_core.parse_args(["--torch-threads", "0"])
