@@ -10,8 +10,10 @@ Loss (Eq. (3)), averaged over factors:
 with nearest-neighbour quantisation and straight-through gradients.
 
 Params: {'norm': {'mean','std'} [M], 'enc': stacked MLP params (leading axis M),
-'codebook': [M, K, D], 'dec': decoder MLP params}. 'norm' is data statistics, not trained
-(its gradient is stopped, so Adam leaves it unchanged).
+'codebook': [M, K, D], 'dec': decoder MLP params, 'usage': [M, K]}. 'norm' (data
+statistics) and 'usage' (an EMA of how often each code is chosen) are not trained: no loss
+reads them, so their gradient is zero and Adam leaves them unchanged. The update restarts
+codes whose usage has decayed (dead codes) on encoder outputs of the current batch.
 """
 
 from __future__ import annotations
@@ -38,6 +40,11 @@ class VQConfig:
     batch_size: int = 1024
     steps: int = 20_000
     kmeans_iters: int = 10
+    # Dead-code restart: a code whose usage (EMA over batches) falls below
+    # `restart_threshold` / K is moved onto a random encoder output of the batch.
+    restart_dead: bool = True
+    usage_decay: float = 0.99
+    restart_threshold: float = 0.05
 
 
 def quantize(z_e, codebook):
@@ -69,7 +76,9 @@ def init(key, cfg: VQConfig, obs_dim: int, mean=None, std=None):
     dec_params = _decoder(cfg, obs_dim).init(k_dec, jnp.zeros((1, obs_dim * cfg.code_dim)))
     mean = jnp.zeros(obs_dim) if mean is None else jnp.asarray(mean, jnp.float32)
     std = jnp.ones(obs_dim) if std is None else jnp.maximum(jnp.asarray(std, jnp.float32), 1e-6)
-    return {"norm": {"mean": mean, "std": std}, "enc": enc_params, "codebook": codebook, "dec": dec_params}
+    usage = jnp.full((obs_dim, cfg.num_codes), 1.0 / cfg.num_codes)
+    return {"norm": {"mean": mean, "std": std}, "enc": enc_params, "codebook": codebook,
+            "dec": dec_params, "usage": usage}
 
 
 def num_factors(params) -> int:
@@ -133,8 +142,7 @@ def code_usage(idx, num_codes: int):
     return jnp.exp(entropy).mean(), jnp.mean(p == 0)
 
 
-def loss_terms(params, cfg: VQConfig, obs):
-    """The three terms of Eq. (3) separately: (recon, codebook, commitment)."""
+def _terms(params, cfg: VQConfig, obs):
     z_e = encode(params, cfg, obs)
     z_q, idx = quantize_factors(params, z_e)
     code = lookup(params, idx)
@@ -143,15 +151,42 @@ def loss_terms(params, cfg: VQConfig, obs):
     # Mean over batch and factors of the squared norm over the code dimension.
     codebook = jnp.mean(jnp.sum((jax.lax.stop_gradient(z_e) - code) ** 2, axis=-1))
     commit = jnp.mean(jnp.sum((z_e - jax.lax.stop_gradient(code)) ** 2, axis=-1))
-    return recon, codebook, commit, idx
+    return recon, codebook, commit, idx, z_e
+
+
+def loss_terms(params, cfg: VQConfig, obs):
+    """The three terms of Eq. (3) separately: (recon, codebook, commitment, idx)."""
+    return _terms(params, cfg, obs)[:4]
+
+
+def _loss(params, cfg: VQConfig, obs):
+    recon, codebook, commit, idx, z_e = _terms(params, cfg, obs)
+    total = recon + codebook + cfg.beta * commit
+    flat_idx = idx.reshape(-1, idx.shape[-1])
+    perplexity, dead = code_usage(flat_idx, cfg.num_codes)
+    metrics = {"vq/loss": total, "vq/recon": recon, "vq/codebook": codebook,
+               "vq/commit": commit, "vq/perplexity": perplexity, "vq/dead_codes": dead}
+    return total, (metrics, flat_idx, z_e.reshape(-1, *z_e.shape[-2:]))
 
 
 def loss(params, cfg: VQConfig, obs):
-    recon, codebook, commit, idx = loss_terms(params, cfg, obs)
-    total = recon + codebook + cfg.beta * commit
-    perplexity, dead = code_usage(idx.reshape(-1, idx.shape[-1]), cfg.num_codes)
-    return total, {"vq/loss": total, "vq/recon": recon, "vq/codebook": codebook,
-                   "vq/commit": commit, "vq/perplexity": perplexity, "vq/dead_codes": dead}
+    """Eq. (3) averaged over factors -> (loss, metrics incl. perplexity and dead-code share)."""
+    total, (metrics, _, _) = _loss(params, cfg, obs)
+    return total, metrics
+
+
+def restart_dead_codes(key, params, cfg: VQConfig, idx, z_e):
+    """EMA code usage from this batch's indices idx [B, M]; codes below the threshold move
+    onto random encoder outputs z_e [B, M, D] of the batch. Returns (params, restarted share)."""
+    k = cfg.num_codes
+    freq = jax.nn.one_hot(idx, k).mean(axis=0)                               # [M, K]
+    usage = cfg.usage_decay * params["usage"] + (1 - cfg.usage_decay) * freq
+    dead = usage < cfg.restart_threshold / k
+    pick = jax.random.randint(key, dead.shape, 0, z_e.shape[0])              # [M, K]
+    cand = jax.lax.stop_gradient(z_e)[pick, jnp.arange(dead.shape[0])[:, None]]  # [M, K, D]
+    codebook = jnp.where(dead[..., None], cand, params["codebook"])
+    usage = jnp.where(dead, 1.0 / k, usage)
+    return {**params, "codebook": codebook, "usage": usage}, dead.mean()
 
 
 def optimizer(cfg: VQConfig) -> optax.GradientTransformation:
@@ -163,9 +198,13 @@ def make_update(cfg: VQConfig, opt: optax.GradientTransformation | None = None):
     opt = opt or optimizer(cfg)
 
     def update(state: training.TrainState, obs, key):
-        del key
-        grads, metrics = jax.grad(loss, has_aux=True)(state.params, cfg, obs)
-        return training.apply_gradients(state, grads, opt), metrics
+        grads, (metrics, idx, z_e) = jax.grad(_loss, has_aux=True)(state.params, cfg, obs)
+        state = training.apply_gradients(state, grads, opt)
+        if cfg.restart_dead:
+            params, restarted = restart_dead_codes(key, state.params, cfg, idx, z_e)
+            state = state._replace(params=params)
+            metrics = {**metrics, "vq/restarted": restarted}
+        return state, metrics
 
     return update
 

@@ -51,7 +51,7 @@ def test_codebook_term_moves_only_codebook_and_commitment_only_encoder():
     g_recon = jax.grad(lambda p: vq.loss_terms(p, cfg, obs)[0])(params)
     # Reconstruction reaches the encoder only through the straight-through estimator.
     assert _norm(g_recon["enc"]) > 0 and _norm(g_recon["dec"]) > 0 and _norm(g_recon["codebook"]) == 0
-    assert _norm(g_recon["norm"]) == 0
+    assert _norm(g_recon["norm"]) == 0 and _norm(g_recon["usage"]) == 0
 
 
 def test_vqvae_learns_low_dim_data_with_most_codes_used():
@@ -92,3 +92,18 @@ def test_lookup_and_represent_shapes():
     assert z.shape == (64, 4, 2)
     np.testing.assert_allclose(z[:, 2], params["codebook"][2][idx[:, 2]])
     assert vq.represent(params, cfg, obs).shape == (64, 8)
+
+
+def test_dead_code_restart_keeps_codes_alive():
+    obs = jax.random.normal(jax.random.PRNGKey(0), (8000, 5)) * jnp.arange(1.0, 6.0)
+    result = {}
+    for restart in (False, True):
+        cfg = vq.VQConfig(num_codes=24, code_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=256,
+                          restart_dead=restart)
+        state = training.create(vq.init_from_data(jax.random.PRNGKey(1), cfg, obs), vq.optimizer(cfg))
+        state, metrics = vq.make_train(cfg, obs)(state, jax.random.PRNGKey(2), 600)
+        result[restart] = vq.loss(state.params, cfg, obs)[1]
+        assert ("vq/restarted" in metrics) == restart
+    assert float(result[True]["vq/dead_codes"]) < 0.1
+    assert float(result[True]["vq/dead_codes"]) < float(result[False]["vq/dead_codes"])
+    assert float(result[True]["vq/perplexity"]) > float(result[False]["vq/perplexity"])
