@@ -1,0 +1,126 @@
+"""The one Policy interface every method is evaluated through, and its constructors.
+
+A `Policy` is a NamedTuple of two pure, batched functions:
+
+    init_carry(params, batch_size) -> carry
+    act(params, carry, obs [B, M], mask [B, M], prev_action [B, A], key [B]) -> (action [B, A], carry)
+
+`mask` is 1 where a factor is observed. Masked slots of `obs` may hold anything (the
+evaluator puts 0 there, tests put NaN): every constructor here clears them with
+`jnp.where(mask > 0, obs, 0)` before reading, never `obs * mask` (NaN * 0 = NaN). `key` is one
+PRNG key per batch row (deterministic policies ignore it), so an episode's actions never
+depend on which other episodes share its batch.
+
+Constructors:
+  raw_policy(action_fn, fill, obs_dim)   an actor on raw states, `action_fn(params, x) -> a`;
+      fill "none" (oracle: handed the full state), "zero" (IQL_FZ), "last" (IQL_FA: last
+      observed value per factor, 0 before the first observation; the carry holds it).
+  iql_raw_policy(iql_cfg, fill, obs_dim) the same on an IQL actor (`iql.act`).
+  order_policy(vq_cfg, proxy_cfg, iql_cfg) ORDER: proxy encoder Φ̃ (single-step form, GRU state
+      in the carry) -> predicted codes -> codebook rows -> flattened z -> IQL decision head.
+      params = {"vq": ..., "proxy": ..., "actor": ...}.
+
+Constructors are memoised, so the same arguments give the same function objects and the
+evaluator's compiled program is reused (jit caches on function identity).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from order_jax import masks as masks_lib
+
+FILLS = ("none", "zero", "last")
+
+
+class Policy(NamedTuple):
+    init_carry: Callable[[Any, int], Any]
+    act: Callable[..., tuple]
+
+
+def _memo(fn):
+    """lru_cache that falls back to a fresh build for unhashable arguments (e.g. list fields)."""
+    cached = functools.lru_cache(maxsize=None)(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return cached(*args, **kwargs)
+        except TypeError:
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def check_fill(fill: str) -> str:
+    if fill not in FILLS:
+        raise ValueError(f"unknown fill {fill!r}; expected one of {FILLS}")
+    return fill
+
+
+@_memo
+def raw_policy(action_fn: Callable, fill: str, obs_dim: int) -> Policy:
+    """Policy acting on (filled) raw observations with `action_fn(params, x [B, M]) -> [B, A]`.
+
+    "none": the policy expects the full state (the oracle; the evaluator hands it mask = 1
+    everywhere). If it is handed masked slots anyway they are zeroed, so nothing masked is read.
+    "zero": masked factors are 0. "last": masked factors hold their last observed value
+    (0 before any observation); carry = that vector [B, M].
+    """
+    check_fill(fill)
+
+    if fill == "last":
+        def init_carry(params, batch_size):
+            return jnp.zeros((batch_size, obs_dim), jnp.float32)
+
+        def act(params, carry, obs, mask, prev_action, key):
+            clean = masks_lib.fill_zeros(obs, mask)
+            filled = masks_lib.fill_last_step(carry, clean, mask)
+            return action_fn(params, filled), filled
+    else:
+        def init_carry(params, batch_size):
+            return ()
+
+        def act(params, carry, obs, mask, prev_action, key):
+            return action_fn(params, masks_lib.fill_zeros(obs, mask)), carry
+
+    return Policy(init_carry, act)
+
+
+@_memo
+def _iql_action_fn(iql_cfg) -> Callable:
+    from order_jax import iql
+
+    def action_fn(params, x):
+        return iql.act(iql_cfg, params, x)
+
+    return action_fn
+
+
+def iql_raw_policy(iql_cfg, fill: str, obs_dim: int) -> Policy:
+    """raw_policy on an IQL actor; params = the actor's Flax params."""
+    return raw_policy(_iql_action_fn(iql_cfg), fill, obs_dim)
+
+
+@_memo
+def order_policy(vq_cfg, proxy_cfg, iql_cfg) -> Policy:
+    """ORDER's deployed policy: a(t) = h(Φ̃(o_≤t, m_≤t, a_<t)).
+
+    Observed factors keep their own code Φ^i(s^i); masked ones take the proxy head's argmax
+    (proxy.step). The carry is the proxy GRU state [B, hidden].
+    """
+    from order_jax import iql, proxy
+
+    def init_carry(params, batch_size):
+        return proxy.init_carry(proxy_cfg, batch_size)
+
+    def act(params, carry, obs, mask, prev_action, key):
+        clean = masks_lib.fill_zeros(obs, mask)
+        z, carry = proxy.represent(params["proxy"], proxy_cfg, params["vq"], vq_cfg,
+                                   carry, clean, mask, prev_action)
+        return iql.act(iql_cfg, params["actor"], z), carry
+
+    return Policy(init_carry, act)
