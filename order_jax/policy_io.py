@@ -1,0 +1,274 @@
+"""How a run directory stores evaluable policies, and how eval.py loads them back.
+
+Layout (one folder per method):
+
+    RUN_DIR/policies/<method>/params.msgpack   flax.serialization msgpack of the params pytree
+    RUN_DIR/policies/<method>/spec.json        {"format", "version", "method", "kind", "env",
+                                                "obs_dim", "act_dim", "configs", "params_sha256",
+                                                + kind fields, e.g. "fill"; + anything else}
+
+Both files are written atomically (temp file in the same folder, then os.replace); the params
+go first and the spec records their sha256, so a spec always points at complete params and a
+truncated or swapped params file is reported, not silently loaded.
+
+Kinds (a registry; `register_kind` adds more, e.g. recurrent IQL):
+  "raw"    an IQL actor on raw states; spec["fill"] in {"none", "zero", "last"}
+           ("none" = oracle, evaluated on the full state); configs {"iql": IQLConfig fields}.
+  "order"  ORDER's proxy policy; params {"vq", "proxy", "actor"};
+           configs {"vq": VQConfig, "proxy": ProxyConfig, "iql": IQLConfig fields}.
+
+Method names used by the pipeline: "oracle", "order", "iql_fz", "iql_fa" (later "iql_r", ...).
+
+  save_policy(run_dir, method, kind, params, spec) -> folder path
+  load_policies(run_dir, methods=None, env=None) -> {method: (Policy, params, spec)}
+  full_state(spec) -> bool   whether the evaluator must hand this policy the full state
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import serialization
+
+from order_jax import policies
+
+FORMAT, VERSION = "order-jax-policy", 1
+PARAMS_FILE, SPEC_FILE = "params.msgpack", "spec.json"
+_METHOD_RE = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
+
+
+class PolicyFileError(ValueError):
+    """A policy folder is missing, corrupt, or does not fit the requested env/config."""
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _config(cls, fields: Any, where: str):
+    """Rebuilds a frozen config dataclass from JSON; lists become tuples (hashable)."""
+    if not isinstance(fields, dict):
+        raise PolicyFileError(f"{where}: expected an object of {cls.__name__} fields, got {type(fields).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise PolicyFileError(f"{where}: unknown {cls.__name__} field(s) {unknown}; expected some of {sorted(known)}")
+    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+    try:
+        return cls(**clean)
+    except (TypeError, ValueError) as e:
+        raise PolicyFileError(f"{where}: invalid {cls.__name__}: {e}") from None
+
+
+def config_dict(cfg) -> dict:
+    """A config dataclass as JSON-ready fields (for spec["configs"])."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+def _configs(spec: dict, where: str, names: tuple) -> dict:
+    configs = spec.get("configs")
+    if not isinstance(configs, dict):
+        raise PolicyFileError(f"{where}: field 'configs' must be an object with {list(names)}")
+    missing = [n for n in names if n not in configs]
+    if missing:
+        raise PolicyFileError(f"{where}: field 'configs' lacks {missing}")
+    return configs
+
+
+def _build_raw(spec: dict, where: str):
+    from order_jax import iql
+
+    fill = spec.get("fill")
+    if fill not in policies.FILLS:
+        raise PolicyFileError(f"{where}: field 'fill' must be one of {policies.FILLS}, got {fill!r}")
+    cfg = _config(iql.IQLConfig, _configs(spec, where, ("iql",))["iql"], f"{where}: configs.iql")
+    return policies.iql_raw_policy(cfg, fill, int(spec["obs_dim"]))
+
+
+def _build_order(spec: dict, where: str):
+    from order_jax import iql, proxy, vq
+
+    c = _configs(spec, where, ("vq", "proxy", "iql"))
+    return policies.order_policy(_config(vq.VQConfig, c["vq"], f"{where}: configs.vq"),
+                                 _config(proxy.ProxyConfig, c["proxy"], f"{where}: configs.proxy"),
+                                 _config(iql.IQLConfig, c["iql"], f"{where}: configs.iql"))
+
+
+# kind -> builder(spec, where) -> Policy
+KINDS: dict[str, Callable[[dict, str], policies.Policy]] = {"raw": _build_raw, "order": _build_order}
+
+
+def register_kind(kind: str, builder: Callable[[dict, str], policies.Policy]) -> None:
+    """Adds a policy kind: builder(spec, where) -> Policy, raising PolicyFileError on bad specs."""
+    KINDS[kind] = builder
+
+
+def full_state(spec: dict) -> bool:
+    """True for policies that need the whole state (the oracle): raw with fill "none", or an
+    explicit spec["full_state"]."""
+    return bool(spec.get("full_state", spec.get("kind") == "raw" and spec.get("fill") == "none"))
+
+
+def _folder(run_dir, method: str) -> Path:
+    return Path(run_dir) / "policies" / method
+
+
+def save_policy(run_dir, method: str, kind: str, params, spec: dict) -> Path:
+    """Writes params + spec for `method` under RUN_DIR/policies/<method>/ (atomically).
+
+    spec must hold "env", "obs_dim", "act_dim", "configs" (+ "fill" for kind "raw"); the
+    format, version, method, kind and params checksum are added here. The policy is rebuilt
+    and traced once before writing, so a spec that cannot be loaded is never saved.
+    """
+    if not isinstance(method, str) or not _METHOD_RE.match(method):
+        raise ValueError(f"method name {method!r}: expected lowercase letters, digits, '_' or '-'")
+    if kind not in KINDS:
+        raise ValueError(f"unknown policy kind {kind!r}; registered kinds: {sorted(KINDS)}")
+    full = dict(spec)
+    for k in ("env", "obs_dim", "act_dim", "configs"):
+        if k not in full:
+            raise ValueError(f"save_policy({method!r}): spec lacks field {k!r}")
+    full.update(format=FORMAT, version=VERSION, method=method, kind=kind)
+    params = jax.tree.map(jnp.asarray, params)
+    blob = serialization.msgpack_serialize(jax.tree.map(lambda a: jax.device_get(a), params))
+    full["params_sha256"] = hashlib.sha256(blob).hexdigest()
+    where = f"save_policy({method!r})"
+    _check_env_fields(full, where)
+    policy = _build(full, where)
+    _check_traces(policy, params, full, where)
+    text = json.dumps(full, indent=2, sort_keys=True, default=_json_default)
+    folder = _folder(run_dir, method)
+    folder.mkdir(parents=True, exist_ok=True)
+    _atomic_write(folder / PARAMS_FILE, blob)
+    _atomic_write(folder / SPEC_FILE, text.encode())
+    return folder
+
+
+def _json_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if dataclasses.is_dataclass(o):
+        return config_dict(o)
+    raise TypeError(f"spec value of type {type(o).__name__} is not JSON-serialisable")
+
+
+def _build(spec: dict, where: str) -> policies.Policy:
+    kind = spec.get("kind")
+    if kind not in KINDS:
+        raise PolicyFileError(f"{where}: field 'kind' is {kind!r}; registered kinds: {sorted(KINDS)}")
+    for k in ("obs_dim", "act_dim"):
+        if not isinstance(spec.get(k), int) or spec[k] < 1:
+            raise PolicyFileError(f"{where}: field {k!r} must be a positive int, got {spec.get(k)!r}")
+    return KINDS[kind](spec, where)
+
+
+def _check_traces(policy, params, spec: dict, where: str) -> None:
+    """Traces act once on abstract inputs: params of the wrong shape fail here, not mid-sweep."""
+    M, A = spec["obs_dim"], spec["act_dim"]
+    try:
+        def one(p):
+            carry = policy.init_carry(p, 2)
+            keys = jax.random.split(jax.random.PRNGKey(0), 2)
+            return policy.act(p, carry, jnp.zeros((2, M)), jnp.ones((2, M)), jnp.zeros((2, A)), keys)[0]
+        out = jax.eval_shape(one, params)
+    except Exception as e:  # noqa: BLE001 — any failure here means params and spec disagree
+        raise PolicyFileError(f"{where}: params do not fit the spec (obs_dim {M}, act_dim {A}, "
+                              f"kind {spec.get('kind')!r}): {type(e).__name__}: {e}") from None
+    if tuple(out.shape) != (2, A):
+        raise PolicyFileError(f"{where}: policy returns actions of shape {tuple(out.shape)[1:]}, "
+                              f"spec says act_dim {A}")
+
+
+def list_methods(run_dir) -> list[str]:
+    root = Path(run_dir) / "policies"
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if (p / SPEC_FILE).exists())
+
+
+def load_policy(run_dir, method: str, env: str | None = None):
+    """(Policy, params, spec) of one method; PolicyFileError names the file and field."""
+    folder = _folder(run_dir, method)
+    spec_path, params_path = folder / SPEC_FILE, folder / PARAMS_FILE
+    if not spec_path.exists():
+        have = list_methods(run_dir)
+        raise PolicyFileError(f"{spec_path}: no policy for method {method!r} in {run_dir} "
+                              f"(found: {', '.join(have) if have else 'none'})")
+    try:
+        spec = json.loads(spec_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PolicyFileError(f"{spec_path}: not valid JSON ({e})") from None
+    where = str(spec_path)
+    if not isinstance(spec, dict) or spec.get("format") != FORMAT:
+        raise PolicyFileError(f"{where}: field 'format' must be {FORMAT!r}")
+    if spec.get("version") != VERSION:
+        raise PolicyFileError(f"{where}: field 'version' is {spec.get('version')!r}, this code reads {VERSION}")
+    if env is not None and spec.get("env") != env:
+        raise PolicyFileError(f"{where}: field 'env' is {spec.get('env')!r}, but env {env!r} was requested")
+    _check_env_fields(spec, where)
+    policy = _build(spec, where)
+    if not params_path.exists():
+        raise PolicyFileError(f"{params_path}: params file missing (spec present)")
+    blob = params_path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != spec.get("params_sha256"):
+        raise PolicyFileError(f"{params_path}: checksum does not match field 'params_sha256' of "
+                              f"{SPEC_FILE} (corrupt or replaced file)")
+    try:
+        params = serialization.msgpack_restore(blob)
+    except Exception as e:  # noqa: BLE001 — msgpack raises several types
+        raise PolicyFileError(f"{params_path}: cannot decode msgpack ({type(e).__name__}: {e})") from None
+    params = jax.tree.map(jnp.asarray, params)
+    _check_traces(policy, params, spec, f"{params_path}")
+    return policy, params, spec
+
+
+def _check_env_fields(spec: dict, where: str) -> None:
+    from order_jax import envs
+
+    try:
+        es = envs.get_spec(spec.get("env"))
+    except ValueError as e:
+        raise PolicyFileError(f"{where}: field 'env': {e}") from None
+    for k, want in (("obs_dim", es.obs_dim), ("act_dim", es.act_dim)):
+        if spec.get(k) != want:
+            raise PolicyFileError(f"{where}: field {k!r} is {spec.get(k)!r}, env {es.name!r} has {want}")
+    phys = spec.get("physics")
+    if phys is not None and phys != es.physics.as_dict():
+        raise PolicyFileError(f"{where}: field 'physics' is {phys}, but env {es.name!r} is evaluated "
+                              f"with {es.physics.as_dict()} (a policy trained on other physics is "
+                              "another task)")
+
+
+def load_policies(run_dir, methods=None, env: str | None = None) -> dict:
+    """{method: (Policy, params, spec)} for `methods` (default: every saved method).
+
+    All loaded specs must name the same env (and `env`, when given)."""
+    if not Path(run_dir).is_dir():
+        raise PolicyFileError(f"{run_dir}: run directory does not exist")
+    names = list(methods) if methods else list_methods(run_dir)
+    if not names:
+        raise PolicyFileError(f"{Path(run_dir) / 'policies'}: no saved policies")
+    out = {m: load_policy(run_dir, m, env) for m in names}
+    envs_seen = {spec["env"] for _, _, spec in out.values()}
+    if len(envs_seen) > 1:
+        raise PolicyFileError(f"{run_dir}: policies for different envs {sorted(envs_seen)}; pass --env")
+    return out
