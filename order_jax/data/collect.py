@@ -14,7 +14,7 @@ Holds:
                                             D4RL arrays (observations, actions, rewards,
                                             next_observations, terminals, timeouts).
   episode_returns(rewards, terminals, timeouts, complete_only=True)
-  evaluate_policy(env, act, params, episodes, ...)  returns of full episodes (done-masked scan).
+  make_evaluator / evaluate_policy          returns of full episodes (done-masked scan).
   collect(env, level, transitions, out, ...)  the whole thing; used by the CLI.
 
 Design notes:
@@ -76,6 +76,9 @@ def _atomic_write_bytes(path: str, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -164,8 +167,7 @@ def _network_factory(settings: PPOSettings):
 def _param_template(env: str, settings: PPOSettings, with_value: bool = True):
     import jax
     import jax.numpy as jnp
-    from brax.training import specs
-    from brax.training.acme import running_statistics
+    from brax.training.acme import running_statistics, specs
 
     from order_jax.envs import get_spec
 
@@ -193,9 +195,17 @@ def load_params(path: str, env: str, settings: PPOSettings):
         data = f.read()
     raw = serialization.msgpack_restore(data)
     with_value = len(raw) == 3
+    template = _param_template(env, settings, with_value)
     try:
-        return serialization.from_bytes(_param_template(env, settings, with_value), data)
-    except Exception as e:  # wrong env / network sizes: say which file and what was expected
+        params = serialization.from_bytes(template, data)
+        import jax
+
+        shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(
+            lambda a, b: np.shape(a) == np.shape(b), template, params))
+        if not shapes_ok:
+            raise ValueError("array shapes differ from the networks'")
+        return params
+    except (ValueError, KeyError, TypeError) as e:  # wrong env / sizes: name file + expectation
         raise ValueError(f"{path}: not a PPO checkpoint for env {env!r} with hidden "
                          f"{settings.hidden}: {e}") from e
 
@@ -551,13 +561,13 @@ def episode_returns(rewards, terminals, timeouts, episode_length: int = 1000,
     return rets, lens
 
 
-def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
-                    episode_length: int = 1000):
-    """Returns [episodes] and lengths of full episodes (no reset; reward stops at done)."""
+def make_evaluator(env_obj, act: Callable, episodes: int, episode_length: int = 1000):
+    """A jitted evaluate(params, key) -> (returns [episodes], lengths [episodes]) of full
+    episodes: vmap over episodes, lax.scan over steps, no reset, reward stops at done."""
     import jax
     import jax.numpy as jnp
 
-    def one(key):
+    def one(params, key):
         k0, key = jax.random.split(key)
         state = env_obj.reset(k0)
 
@@ -565,7 +575,8 @@ def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
             state, alive, ret, length, key = carry
             key, k = jax.random.split(key)
             nstate = env_obj.step(state, jnp.clip(act(params, state.obs, k), -1.0, 1.0))
-            ret = ret + alive * nstate.reward
+            # where, not alive * reward: a fallen body stepped on may go non-finite
+            ret = ret + jnp.where(alive > 0, nstate.reward, 0.0)
             length = length + alive
             alive = alive * (1.0 - nstate.done)
             return (nstate, alive, ret, length, key), None
@@ -574,7 +585,14 @@ def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
         (_, _, ret, length, _), _ = jax.lax.scan(body, init, None, length=episode_length)
         return ret, length
 
-    return jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+    batched = jax.vmap(one, in_axes=(None, 0))
+    return jax.jit(lambda params, key: batched(params, jax.random.split(key, episodes)))
+
+
+def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
+                    episode_length: int = 1000):
+    """Returns [episodes] and lengths of full episodes (see make_evaluator)."""
+    return make_evaluator(env_obj, act, episodes, episode_length)(params, key)
 
 
 # ---------------------------------------------------------------------------------------------
