@@ -53,7 +53,7 @@ FULL = dict(
     iql_hidden=(256, 256), iql_batch=256, iql_scan=(100, 1000), iql_data=1_000_000,
     ref_chunk=50,
     proxy=[(64, 64), (256, 64)], proxy_codes=50,
-    repeats=5, min_time=0.5,
+    repeats=7, min_time=0.5,
 )
 QUICK = dict(
     peak_sizes=(256,),
@@ -64,6 +64,19 @@ QUICK = dict(
     proxy=[(4, 8)], proxy_codes=8,
     repeats=3, min_time=0.02,
 )
+
+
+# The counting formulas, printed with the tables (the functions below implement them).
+FORMULAS = {
+    "quantize": "3*B*M*K*D (D subtracts, D multiplies, ~D adds per vector-code distance)",
+    "masks": "42*(B*T*M + B*M + 2*B) + 2*B*T*M integer+float ops (threefry2x32 ~38 ops per "
+             "random word + 4 to compare; both scenarios drawn; see mask_ops)",
+    "iql": "matmuls only: 2*Qf + (Vf+Vb) + 2*Vf + (Af+Ab) + 2*(Qf+Qb), X_f = sum 2*B*in*out over "
+           "the net's layers, X_b = weight grads (= X_f) + input grads of all but the first "
+           "layer; Q: (obs+act, *hidden, 1) x2 nets, V: (obs, *hidden, 1), actor: (obs, *hidden, act)",
+    "proxy": "B*T*[M*enc(1, 64, 64, D) + 3*M*K*D + 2*(M*D+A)*E + 2*(E*3H + H*3H) + "
+             "head(H, 256, M*K)], enc/head = forward matmul FLOPs of those MLPs",
+}
 
 
 # ----------------------------------------------------------------------------- results
@@ -114,7 +127,9 @@ class Results:
 
 
 def _pct(x):
-    return "—" if x is None else f"{100 * x:.2g}%"
+    if x is None:
+        return "—"
+    return f"{100 * x:.0f}%" if 100 * x >= 10 else f"{100 * x:.2g}%"
 
 
 def print_tables(res: Results, info: dict):
@@ -173,13 +188,14 @@ def bench_quantize(res: Results, mode: dict):
 def mask_ops(B: int, T: int, M: int) -> int:
     """Operation count of sample_masks from the shapes (integer + float ops, not FLOPs).
 
-    Random words drawn: B*T*M (dynamic) + B*M (reduction; both are drawn, then selected) +
-    2*B (splitting the key per trajectory). Each 32-bit word from threefry2x32 costs ~60 ops
-    (20 rounds of add/rotate/xor on a word pair plus key injections, halved per word) and
-    ~4 ops to become a float in [0, 1) and compare to eta; select and cast ~2 per element.
+    Random 32-bit words drawn: B*T*M (dynamic) + B*M (reduction; both are drawn, then one is
+    selected) + 2*B (splitting the key per trajectory). threefry2x32 makes a pair of words
+    in 20 rounds of (add, rotate, xor) plus 5 key injections of 3 adds: 75 ops per pair
+    (a rotate is one AVX-512 instruction), ~38 per word; ~4 more turn a word into a float in
+    [0, 1) and compare it with eta; the select between scenarios and the cast ~2 per entry.
     """
     words = B * T * M + B * M + 2 * B
-    return 64 * words + 2 * B * T * M
+    return 42 * words + 2 * B * T * M
 
 
 def bench_masks(res: Results, mode: dict):
@@ -207,7 +223,7 @@ def bench_masks(res: Results, mode: dict):
 
         t = measure(call_t, repeats=mode["repeats"], min_time=mode["min_time"])
         res.add("masks", "masks.training_masks", f"B={B} T={T} M={M}", t, B * T * M,
-                "mask entries", mask_ops(B, T, M) + 64 * B, xla, c_s)
+                "mask entries", mask_ops(B, T, M) + 42 * B, xla, c_s)  # + eta draws
 
 
 def iql_update_flops(B: int, hidden, obs_dim: int, act_dim: int) -> int:
@@ -272,21 +288,25 @@ def bench_iql(res: Results, mode: dict, torch_threads: tuple[int, ...]):
     # --- ours, n updates in one lax.scan, batches sampled on device from the device dataset.
     train = iql.make_train(cfg, {k: jnp.asarray(v) for k, v in host.items()})
     keys = jax.random.split(jax.random.key(2), 16)
+    first_call = {}
     for n in mode["iql_scan"]:
-        compiled_n, c_s, _ = compile_aot(lambda s, k, n=n: train(s, k, n), state0, key)
-
-        def make_scanned(compiled_n=compiled_n):
+        # Called as a user calls it (train is jitted inside, n static, the dataset an
+        # argument); its compile time is the first call less one steady call (set below).
+        def make_scanned(n=n):
             st = [state0, 0]
 
             def scanned():
                 st[1] += 1
-                st[0], m = compiled_n(st[0], keys[st[1] % 16])
+                st[0], m = train(st[0], keys[st[1] % 16], n)
                 return block((st[0], m))
             return scanned
 
         calls[f"scan{n}"] = make_scanned()
+        t0 = time.perf_counter()
+        calls[f"scan{n}"]()
+        first_call[f"scan{n}"] = time.perf_counter() - t0
         meta[f"scan{n}"] = dict(variant=f"iql.make_train, {n} per call (scan)", items=n,
-                                flops=n * flops, xla="loop", compile_s=c_s)
+                                flops=n * flops, xla="loop", compile_s=None)
 
     # --- peer: the reference JAX IQL's loop structure: numpy sampling on the host, then one
     # jitted update per step fed host arrays (transferred at the call); no blocking inside the
@@ -317,6 +337,8 @@ def bench_iql(res: Results, mode: dict, torch_threads: tuple[int, ...]):
     rows = {}
     for name, t in timings.items():
         m = meta[name]
+        if name in first_call:
+            m["compile_s"] = max(first_call[name] - t.per_call_s, 0.0)
         rows[name] = res.add("iql", m["variant"], shape, t, m["items"], "updates", m["flops"],
                              m["xla"], m["compile_s"], calls_per_unit=m.get("per_unit", 1))
     best_scan = max((rows[f"scan{n}"] for n in mode["iql_scan"]), key=lambda r: r["items_per_s"])
@@ -447,6 +469,11 @@ def bench_proxy(res: Results, mode: dict):
         t0 = time.perf_counter()
         loop_idx = loop()
         first = time.perf_counter() - t0
+        # XLA's count of one step (a loop-free program) x T steps: checks the formula.
+        step_fn = lambda p, vp, c, o, m, a: proxy.step(p, pcfg, vp, vcfg, c, o, m, a)
+        _, _, xla_step = compile_aot(step_fn, params, vq_params, carry0, obs_steps[0],
+                                     mask_steps[0], a_steps[0])
+        xla_loop = None if xla_step is None else T * xla_step
         timings = measure_group({"logits": lambda: block(compiled_l(*args)),
                                  "idx": lambda: block(compiled_i(*args)),
                                  "loop": loop},
@@ -456,7 +483,7 @@ def bench_proxy(res: Results, mode: dict):
         ours = res.add("proxy", "scan -> code indices", shape, timings["idx"], B * T,
                        "window steps", flops, "loop", c_i)
         peer = res.add("proxy", "peer: Python loop of jitted proxy.step", shape, timings["loop"],
-                       B * T, "window steps", flops, None, first)
+                       B * T, "window steps", flops, xla_loop, first)
         agree = float(np.mean(np.asarray(compiled_i(*args))
                               == np.stack([np.asarray(x) for x in loop_idx], axis=1)))
         res.compare(f"proxy encoder, {B} windows x {T} steps", ours, peer,
@@ -531,8 +558,15 @@ def main(argv=None) -> Results:
         info["peak_end"] = measure_peak(mode["peak_sizes"], repeats=mode["repeats"],
                                         min_time=mode["min_time"])
         res.set_peak(max(info["peak"]["gflops"], info["peak_end"]["gflops"]))
+    for name, formula in FORMULAS.items():
+        if name in blocks:
+            res.notes.append(f"FLOPs/call, {name}: {formula}")
+    res.notes.append("XLA FLOPs/call = XLA's cost analysis of the compiled program (counts every "
+                     "elementwise op; 'loop' where the program holds a lax.scan, whose body XLA "
+                     "counts once); for the step loop it is T x one step's count")
     res.notes.append("spread = (slowest - fastest repeat) / median; compile s = trace + lower + "
-                     "compile (for the peers without AOT: the first call, compile included)")
+                     "compile (AOT), or for iql.make_train the first call less one steady call, "
+                     "or for the proxy step loop the first window (compile included)")
     info["loadavg_end"] = os.getloadavg()
     print_tables(res, info)
     if args.json:
