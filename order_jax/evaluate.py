@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from typing import Any, Callable, Sequence
 
@@ -139,9 +140,10 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
         length = length + (alive & finite).astype(jnp.int32)
         bad = bad | (alive & ~finite)
         ndone = done | (nstate.done > 0) | ~finite
-        # Freeze finished rows: keeps their (already uncounted) state finite and the solver's
-        # work on them bounded.
-        state = _where_rows(ndone, state, nstate)
+        # Rows done before this step stay at their terminal state, and a non-finite step is
+        # discarded: a finished row's (uncounted) state stays finite and the solver's work on
+        # it bounded.
+        state = _where_rows(done | ~finite, state, nstate)
         if progress is not None and progress_every > 0:
             jax.lax.cond((t + 1) % progress_every == 0, lambda: progress(t + 1), lambda: None)
         return (state, pcarry, action, ndone, ret, length, bad), None
@@ -166,13 +168,16 @@ class _Progress:
 
     def __init__(self, log: Callable):
         self.log, self.seen, self.t0, self.total, self.blocks = log, set(), 0.0, 0, 0
+        self.lock = threading.Lock()   # devices call back from their own threads
 
     def reset(self, total: int, blocks: int):
         self.seen, self.t0, self.total, self.blocks = set(), time.perf_counter(), total, blocks
 
     def __call__(self, b, t):
         b, t = int(b), int(t)
-        if (b, t) not in self.seen:
+        with self.lock:
+            if (b, t) in self.seen:
+                return
             self.seen.add((b, t))
             self.log(f"  block {b + 1}/{self.blocks} (per device)  step {t}/{self.total}  "
                      f"({time.perf_counter() - self.t0:.1f} s)")
@@ -297,5 +302,9 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     timings = {"compile_s": t_compile, "run_s": t_run, "env_steps": int(env_steps),
                "env_steps_per_s": env_steps / t_run, "devices": len(devices),
                "batch": int(n + pad), "block_rows": int(block), "full_state": bool(full_state)}
+    try:
+        physics = envs_lib.physics_of(env).as_dict()
+    except AttributeError:   # not an MJX env (e.g. a test double)
+        physics = {}
     return SweepResult(env_name, cfg, T, returns, lengths, nonfinite, scores, mean, se, timings,
-                       envs_lib.physics_of(env).as_dict())
+                       physics)

@@ -1,0 +1,219 @@
+#!/usr/bin/env python
+"""Evaluate a run directory's policies over a sweep of partial-observability settings.
+
+    python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction]
+                   [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
+                   [--methods oracle,order,iql_fz,iql_fa] [--out FILE] [--max-steps N]
+
+Loads RUN_DIR/policies/<method>/ (order_jax.policy_io), runs every method's whole sweep —
+scenarios × η × seeds × episodes — as one jitted program over all host devices
+(order_jax.evaluate), prints a table of normalised score ± standard error (methods × η per
+scenario), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv
+(one row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
+Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def _floats(text: str) -> list[float]:
+    return [float(t) for t in text.split(",") if t.strip()]
+
+
+def _ints(text: str) -> list[int]:
+    return [int(t) for t in text.split(",") if t.strip()]
+
+
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="eval.py", description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run directory holding policies/<method>/")
+    p.add_argument("--env", default=None, help="environment (default: the one the policies name)")
+    p.add_argument("--scenarios", type=_names, default=["dynamic", "reduction"],
+                   help="comma list of dynamic (each factor missing each step w.p. η) and/or "
+                        "reduction (each factor missing for the whole episode w.p. η)")
+    p.add_argument("--ratios", type=_floats, default=[round(0.1 * i, 1) for i in range(10)],
+                   help="comma list of missing ratios η in [0, 1] (default 0,0.1,...,0.9)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
+    p.add_argument("--seeds", type=_ints, default=[0, 1, 2, 3, 4],
+                   help="comma list of evaluation seeds (default 0,1,2,3,4)")
+    p.add_argument("--methods", type=_names, default=None,
+                   help="comma list of methods to evaluate (default: all in RUN_DIR)")
+    p.add_argument("--out", default=None, help="JSON output path; .csv and .png written beside it")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="episode length (default: the env's, 1000); short for smoke tests")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="CPU devices to shard episodes over (default: number of CPU cores; "
+                        "sets XLA_FLAGS --xla_force_host_platform_device_count)")
+    p.add_argument("--block-rows", type=int, default=256,
+                   help="episodes stepped together per block (results do not depend on the "
+                        "device count, only on this; default 256)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
+    return p
+
+
+def check_args(p: argparse.ArgumentParser, a) -> None:
+    """Input checks that need no JAX; each error names its flag."""
+    from order_jax import envs
+
+    if a.env is not None and a.env not in envs.ENV_SPECS:
+        p.error(f"--env: unknown environment {a.env!r}; known: {', '.join(sorted(envs.ENV_SPECS))}")
+    for s in a.scenarios:
+        if s not in ("dynamic", "reduction"):
+            p.error(f"--scenarios: unknown scenario {s!r}; expected dynamic and/or reduction")
+    if not a.scenarios or len(set(a.scenarios)) != len(a.scenarios):
+        p.error("--scenarios: give each scenario once, at least one")
+    if not a.ratios:
+        p.error("--ratios: at least one missing ratio")
+    for r in a.ratios:
+        if not (0.0 <= r <= 1.0):
+            p.error(f"--ratios: missing ratio {r} outside [0, 1]")
+    if a.episodes < 1:
+        p.error(f"--episodes: must be >= 1, got {a.episodes}")
+    if not a.seeds:
+        p.error("--seeds: at least one seed")
+    if a.max_steps is not None and a.max_steps < 1:
+        p.error(f"--max-steps: must be >= 1, got {a.max_steps}")
+    if a.host_devices is not None and a.host_devices < 1:
+        p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
+    if a.block_rows < 1:
+        p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
+    if not Path(a.run_dir).is_dir():
+        p.error(f"RUN_DIR: {a.run_dir} is not a directory")
+
+
+def set_xla_flags(host_devices: int | None) -> None:
+    """Before JAX starts: N host devices, and single-threaded Eigen per device so results are
+    bitwise the same whatever N (multi-threaded Eigen kernels change summation order)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = host_devices or os.cpu_count() or 1
+        flags += f" --xla_force_host_platform_device_count={n}"
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        flags += " --xla_cpu_multi_thread_eigen=false"
+    os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def format_table(env: str, results: dict, scenarios, ratios) -> str:
+    """Methods × η per scenario, cells 'mean ± se' of the normalised score."""
+    out = io.StringIO()
+    width = max([len(m) for m in results] + [6])
+    for i, scen in enumerate(scenarios):
+        out.write(f"\n{env} — {scen} (normalised score ± s.e.)\n")
+        out.write(f"{'method':<{width}} " + " ".join(f"{'η=' + format(r, 'g'):>13}" for r in ratios) + "\n")
+        for m, r in results.items():
+            cells = " ".join(f"{r.score_mean[i, j]:>6.1f} ± {r.score_se[i, j]:<4.1f}" for j in range(len(ratios)))
+            out.write(f"{m:<{width}} {cells}\n")
+    return out.getvalue()
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def csv_text(results: dict) -> str:
+    import numpy as np
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "scenario", "eta", "score_mean", "score_se", "episodes",
+                "return_mean", "length_mean", "nonfinite"])
+    for m, r in results.items():
+        c = r.config
+        for i, scen in enumerate(c.scenarios):
+            for j, eta in enumerate(c.ratios):
+                w.writerow([m, scen, eta, f"{r.score_mean[i, j]:.4f}", f"{r.score_se[i, j]:.4f}",
+                            r.returns[i, j].size, f"{np.mean(r.returns[i, j]):.4f}",
+                            f"{np.mean(r.lengths[i, j]):.2f}", int(np.sum(r.nonfinite[i, j]))])
+    return buf.getvalue()
+
+
+def main(argv=None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+    check_args(p, a)
+    set_xla_flags(a.host_devices)
+    t_start = time.perf_counter()
+
+    import jax  # noqa: E402 — XLA_FLAGS must be set first
+    from order_jax import envs, evaluate, plots, policy_io
+
+    log = (lambda *_: None) if a.quiet else (lambda msg: print(msg, flush=True))
+    available = policy_io.list_methods(a.run_dir)
+    if not available:
+        p.error(f"RUN_DIR: no saved policies under {Path(a.run_dir) / 'policies'}")
+    methods = a.methods or available
+    unknown = [m for m in methods if m not in available]
+    if unknown:
+        p.error(f"--methods: unknown method(s) {unknown} in {a.run_dir}; available: {', '.join(available)}")
+    try:
+        loaded = policy_io.load_policies(a.run_dir, methods, env=a.env)
+    except policy_io.PolicyFileError as e:
+        print(f"eval.py: error: {e}", file=sys.stderr)
+        return 2
+    env_name = a.env or next(iter(loaded.values()))[2]["env"]
+    spec = envs.get_spec(env_name)
+    cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
+                               seeds=tuple(a.seeds), episodes=a.episodes,
+                               episode_length=a.max_steps, block_rows=a.block_rows,
+                               progress_every=0 if a.quiet else max((a.max_steps or spec.episode_length) // 10, 1))
+    log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
+        f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "
+        f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes")
+    t0 = time.perf_counter()
+    env = envs.make_env(env_name)
+    log(f"[eval.py] env built in {time.perf_counter() - t0:.1f} s")
+
+    results = {}
+    for m in methods:
+        policy, params, pspec = loaded[m]
+        log(f"[eval.py] method {m} (kind {pspec['kind']}{', fill ' + pspec['fill'] if 'fill' in pspec else ''})")
+        results[m] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
+                                       full_state=policy_io.full_state(pspec), log=log)
+    total = time.perf_counter() - t_start
+
+    print(format_table(env_name, results, cfg.scenarios, cfg.ratios))
+    out = Path(a.out) if a.out else Path(a.run_dir) / "eval" / f"{env_name}.json"
+    doc = {
+        "env": env_name, "command": " ".join([Path(sys.argv[0]).name] + list(argv if argv is not None else sys.argv[1:])),
+        "physics": spec.physics.as_dict(), "devices": len(jax.devices()),
+        "scenarios": list(cfg.scenarios), "ratios": list(cfg.ratios), "seeds": list(cfg.seeds),
+        "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
+        "total_wall_s": total,
+        "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})
+                    for m, r in results.items()},
+    }
+    _atomic_text(out, json.dumps(doc, indent=1))
+    _atomic_text(out.with_suffix(".csv"), csv_text(results))
+    plots.sweep_figure({m: r.to_dict() for m, r in results.items()}, out.with_suffix(".png"), env_name)
+    print(f"wrote {out}, {out.with_suffix('.csv')}, {out.with_suffix('.png')}  (total {total:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""eval.py end to end on a tiny run directory (random IQL actors saved with save_policy), its
+argument errors, and sharded = unsharded on the real MJX physics: the same sweep run with 2
+host devices and with 1 must give bitwise-identical returns (each run is a fresh process,
+because the XLA device count is fixed when JAX starts)."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from order_jax import iql, policy_io
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = iql.IQLConfig(hidden=(16, 16))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    actor = iql.init(jax.random.PRNGKey(0), CFG, 11, 3).actor.params
+    for method, fill in (("oracle", "none"), ("iql_fz", "zero")):
+        policy_io.save_policy(run, method, "raw", actor, {
+            "env": "hopper", "obs_dim": 11, "act_dim": 3, "fill": fill,
+            "configs": {"iql": policy_io.config_dict(CFG)}})
+    return run
+
+
+def _eval(*args, devices=None, timeout=300):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)        # eval.py sets the device count itself
+    cmd = [sys.executable, str(ROOT / "eval.py"), *map(str, args)]
+    if devices is not None:
+        cmd += ["--host-devices", str(devices)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def _main(monkeypatch, *args):
+    """eval.main in-process (argument errors need no compile); XLA_FLAGS restored after."""
+    import importlib.util
+
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    try:
+        return mod.main([str(a) for a in args])
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--ratios", "0,1.5"], "--ratios"),
+    (["--ratios", "0,x"], "--ratios"),
+    (["--env", "pogo"], "--env"),
+    (["--scenarios", "dynamic,sideways"], "--scenarios"),
+    (["--episodes", "0"], "--episodes"),
+    (["--methods", "iql_fz,bogus"], "--methods"),
+])
+def test_bad_arguments_fail_naming_the_flag(run_dir, args, flag, monkeypatch, capsys):
+    assert _main(monkeypatch, run_dir, *args) == 2
+    err = capsys.readouterr().err
+    assert f"error: argument {flag}" in err or f"error: {flag}" in err, err
+
+
+def test_missing_run_dir_and_env_mismatch(tmp_path, run_dir, monkeypatch, capsys):
+    assert _main(monkeypatch, tmp_path / "nope") == 2
+    assert "RUN_DIR" in capsys.readouterr().err
+    assert _main(monkeypatch, run_dir, "--env", "walker2d", "--methods", "iql_fz") == 2
+    assert "field 'env' is 'hopper'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
+    common = ["--methods", "iql_fz", "--max-steps", "25", "--episodes", "2", "--seeds", "0,1",
+              "--ratios", "0,0.5", "--block-rows", "4"]
+    r2 = _eval(run_dir, *common, "--out", tmp_path / "two" / "hopper.json", devices=2)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    r1 = _eval(run_dir, *common, "--out", tmp_path / "one" / "hopper.json", devices=1)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+
+    assert "compiling sweep program" in r2.stdout and "step 25/25" in r2.stdout   # progress
+    assert "hopper — dynamic" in r2.stdout and "hopper — reduction" in r2.stdout  # the table
+    two = json.loads((tmp_path / "two" / "hopper.json").read_text())
+    one = json.loads((tmp_path / "one" / "hopper.json").read_text())
+    assert two["devices"] == 2 and one["devices"] == 1
+    m2, m1 = two["methods"]["iql_fz"], one["methods"]["iql_fz"]
+    ret2, ret1 = np.array(m2["returns"]), np.array(m1["returns"])
+    assert ret2.shape == (2, 2, 2, 2)
+    np.testing.assert_array_equal(ret2, ret1)            # bitwise: sharding changes nothing
+    np.testing.assert_array_equal(np.array(m2["lengths"]), np.array(m1["lengths"]))
+    assert len(np.unique(ret2)) > 2                       # the episodes really differ
+    assert m2["physics"] == {"iterations": 1, "ls_iterations": 4}
+
+    rows = list(csv.DictReader((tmp_path / "two" / "hopper.csv").open()))
+    assert len(rows) == 4 and {r["scenario"] for r in rows} == {"dynamic", "reduction"}
+    row = next(r for r in rows if r["scenario"] == "reduction" and float(r["eta"]) == 0.5)
+    np.testing.assert_allclose(float(row["score_mean"]), m2["score_mean"][1][1], atol=1e-3)
+    png = (tmp_path / "two" / "hopper.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000

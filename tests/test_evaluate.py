@@ -1,0 +1,207 @@
+"""The batched evaluator (order_jax.evaluate).
+
+Logic (termination, masking, η = 0, flattening order, NaN handling) is checked on a tiny
+pure-JAX test env that compiles in well under a second; agreement with stepping the real MJX
+hopper one step at a time is checked once on a short horizon (two compiles, marked slow).
+Sharded = unsharded on the real physics is in test_eval_cli.py (it needs a fresh process).
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from order_jax import envs, evaluate, iql, masks, policies
+
+M, A = 11, 3          # the toy env has hopper's sizes so evaluate("hopper", ...) specs fit
+
+
+class ToyState(NamedTuple):
+    obs: jax.Array       # [M]
+    reward: jax.Array
+    done: jax.Array
+    t: jax.Array
+    horizon: jax.Array   # the step at which this episode terminates
+
+
+class ToyEnv:
+    """obs = 1 + t + factor index (never 0, so leaks are visible); reward = action[0] + 10·t
+    after `horizon` steps it reports done, and from then on the reward is NaN (must not count)."""
+
+    action_size = A
+
+    def __init__(self, nan_at=None):
+        self.nan_at = nan_at
+
+    def reset(self, key):
+        horizon = jax.random.randint(key, (), 3, 12)
+        return ToyState(self._obs(0), jnp.float32(0), jnp.float32(0), jnp.int32(0), horizon)
+
+    def _obs(self, t):
+        return 1.0 + t + jnp.arange(M, dtype=jnp.float32)
+
+    def step(self, s, action):
+        t = s.t + 1
+        after = s.t >= s.horizon          # stepping a terminated episode: poison the reward
+        reward = jnp.where(after, jnp.nan, action[0] + 10.0 * t)
+        obs = self._obs(t)
+        if self.nan_at is not None:
+            obs = jnp.where(t == self.nan_at, jnp.nan, obs)
+        return ToyState(obs, reward, (t >= s.horizon).astype(jnp.float32), t, s.horizon)
+
+
+def _constant_policy(value):
+    def act(params, carry, obs, mask, prev_action, key):
+        return jnp.full((obs.shape[0], A), value, jnp.float32), carry
+    return policies.Policy(lambda p, b: (), act)
+
+
+def _spy_policy(read):
+    """action[0] = read(obs, mask): what the policy can see ends up in the return."""
+    def act(params, carry, obs, mask, prev_action, key):
+        a0 = read(obs, mask)
+        return jnp.stack([a0, jnp.zeros_like(a0), jnp.zeros_like(a0)], -1), carry
+    return policies.Policy(lambda p, b: (), act)
+
+
+def _toy_rollout(env, policy, B=16, T=15, eta=0.5, scenario=0, masked_value=0.0, seed=0):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    reset_keys = jax.random.split(k1, B)
+    m = masks.sample_masks(k2, scenario, eta, B, T, M)
+    fn = jax.jit(lambda rk, mk: evaluate.rollout(env, policy, None, rk, rk, mk, masked_value=masked_value))
+    ret, length, bad = fn(reset_keys, m)
+    horizon = np.asarray(jax.vmap(env.reset)(reset_keys).horizon)
+    return np.asarray(ret), np.asarray(length), np.asarray(bad), horizon, np.asarray(m)
+
+
+def test_early_termination_counts_up_to_done_only():
+    env = ToyEnv()
+    ret, length, bad, horizon, _ = _toy_rollout(env, _constant_policy(0.5), T=15)
+    want_len = np.minimum(horizon, 15)
+    np.testing.assert_array_equal(length, want_len)
+    # reward of step t (1-based) is 0.5 + 1000 t; the terminal step's reward counts
+    want = np.array([sum(0.5 + 10.0 * t for t in range(1, n + 1)) for n in want_len])
+    np.testing.assert_allclose(ret, want, rtol=1e-6)
+    assert np.isfinite(ret).all() and not bad.any()      # NaN rewards after done never counted
+    assert (horizon < 15).any() and (horizon >= 3).all()  # the test really has early ends
+
+
+def test_masked_values_never_reach_the_policy():
+    env = ToyEnv()
+    leak = _spy_policy(lambda o, m: jnp.sum(jnp.where(m > 0, 0.0, jnp.abs(o)), -1))
+    ret, length, *_ , m = _toy_rollout(env, leak, eta=0.5)
+    base = np.array([sum(10.0 * t for t in range(1, n + 1)) for n in length])
+    np.testing.assert_array_equal(ret, base)              # the spy saw only 0 in masked slots
+    assert (m[:, :3] == 0).any()                          # and there were masked slots
+    # positive control: the same spy on the observed slots sees the (non-zero) values
+    seen = _spy_policy(lambda o, m: jnp.sum(jnp.where(m > 0, jnp.abs(o), 0.0), -1))
+    ret2, *_ = _toy_rollout(env, seen, eta=0.5)
+    assert (ret2 > base).all()
+
+
+def test_nonfinite_state_ends_the_episode_and_is_flagged():
+    env = ToyEnv(nan_at=2)
+    ret, length, bad, horizon, _ = _toy_rollout(env, _constant_policy(0.0), T=15)
+    assert bad.all()                     # every horizon >= 3, so step 2 is always reached alive
+    np.testing.assert_array_equal(length, 1)
+    np.testing.assert_allclose(ret, 10.0)
+
+
+@pytest.fixture(scope="module")
+def toy_sweep():
+    """One evaluate() over the toy env with a spy reporting the observed fraction."""
+    env = ToyEnv()
+    frac = _spy_policy(lambda o, m: jnp.mean(m, -1))
+    cfg = evaluate.SweepConfig(ratios=(0.0, 0.3, 0.8), seeds=(0, 1), episodes=20, episode_length=12,
+                               block_rows=32)
+    return evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None), env, frac, cfg
+
+
+def test_sweep_applies_each_rows_scenario_and_ratio(toy_sweep):
+    res, env, _, cfg = toy_sweep
+    S, E, N, P = cfg.shape
+    assert res.returns.shape == res.lengths.shape == res.scores.shape == (S, E, N, P)
+    assert res.score_mean.shape == res.score_se.shape == (S, E)
+    # return = sum over alive steps of (observed fraction + 1000 t): recover the fraction
+    base = np.vectorize(lambda n: sum(10.0 * t for t in range(1, n + 1)))(res.lengths)
+    frac = (res.returns - base) / res.lengths
+    for j, eta in enumerate(cfg.ratios):
+        for i in range(S):
+            assert abs(frac[i, j].mean() - (1 - eta)) < 0.08, (i, eta, frac[i, j].mean())
+    # factor reduction holds one mask for the episode: fraction is k/11 exactly per row
+    red = frac[1].ravel() * M
+    np.testing.assert_allclose(red, np.round(red), atol=1e-3)
+    dyn = frac[0, 1].ravel() * M          # dynamic at η=0.3 varies within an episode
+    assert np.abs(dyn - np.round(dyn)).max() > 1e-3
+    # η = 0: everything observed, in both scenarios
+    np.testing.assert_allclose(frac[:, 0], 1.0)
+    # same (seed, episode) -> same start state in every cell: lengths agree across (s, η)
+    assert (res.lengths == res.lengths[:1, :1]).all()
+    # normalised scores are D4RL's formula on the returns
+    np.testing.assert_allclose(res.scores, envs.normalized_score("hopper", res.returns))
+    se = res.scores.reshape(S, E, -1).std(-1, ddof=1) / np.sqrt(N * P)
+    np.testing.assert_allclose(res.score_se, se)
+
+
+def test_eta_zero_equals_the_unmasked_evaluation(toy_sweep):
+    res, env, frac, cfg = toy_sweep
+    full = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None, full_state=True)
+    assert full.timings["batch"] < res.timings["batch"]     # oracle runs one cell only
+    np.testing.assert_array_equal(res.returns[:, 0], full.returns[:, 0])
+    np.testing.assert_array_equal(full.returns, np.broadcast_to(full.returns[:1, :1], full.returns.shape))
+
+
+def test_rerun_is_deterministic_and_reuses_the_program(toy_sweep):
+    res, env, frac, cfg = toy_sweep
+    again = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None)
+    np.testing.assert_array_equal(res.returns, again.returns)
+    assert again.timings["compile_s"] < 0.5   # cache hit: nothing compiled
+
+
+def test_sweep_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="outside"):
+        evaluate.SweepConfig(ratios=(0.1, 1.5))
+    with pytest.raises(ValueError, match="unknown scenario"):
+        evaluate.SweepConfig(scenarios=("dynamic", "sideways"))
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate.SweepConfig(episodes=0)
+
+
+# ------------------------------------------------------------ the real MJX hopper
+
+
+@pytest.mark.slow
+def test_scanned_rollout_equals_stepping_hopper_one_step_at_a_time():
+    env = envs.make_env("hopper")
+    cfg = iql.IQLConfig(hidden=(16, 16))
+    actor = iql.init(jax.random.PRNGKey(3), cfg, M, A).actor.params
+    policy = policies.iql_raw_policy(cfg, "last", M)
+    B, T = 6, 40
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    reset_keys, pol_keys = jax.random.split(k1, B), jax.random.split(k2, B)
+    m = masks.sample_masks(k3, "dynamic", 0.3, B, T, M)
+    ret, length, bad = jax.jit(lambda rk, pk, mk: evaluate.rollout(env, policy, actor, rk, pk, mk))(
+        reset_keys, pol_keys, m)
+
+    # reference: Python loop over steps, the env stepped by a jitted batched step
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    act = jax.jit(policy.act)
+    state = reset(reset_keys)
+    carry, prev = policy.init_carry(actor, B), jnp.zeros((B, A))
+    rewards, dones = [], []
+    for t in range(T):
+        obs = jnp.where(m[:, t] > 0, state.obs, 0.0)
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pol_keys, t)
+        prev, carry = act(actor, carry, obs, m[:, t], prev, keys)
+        state = step(state, prev)
+        rewards.append(np.asarray(state.reward))
+        dones.append(np.asarray(state.done))
+    rewards, dones = np.stack(rewards, 1), np.stack(dones, 1) > 0
+    first = np.where(dones.any(1), dones.argmax(1) + 1, T)      # steps until the first done
+    want_ret = np.array([rewards[b, :first[b]].sum() for b in range(B)])
+    np.testing.assert_array_equal(np.asarray(length), first)
+    np.testing.assert_allclose(np.asarray(ret), want_ret, rtol=1e-4, atol=1e-4)
+    assert not np.asarray(bad).any()
+    assert (first < T).any(), "horizon too short to see a termination"
