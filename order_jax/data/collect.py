@@ -434,7 +434,10 @@ _RECORDERS: dict = {}
 
 
 def make_recorder(env_obj, act: Callable, num_envs: int, num_steps: int, episode_length: int):
-    """A jitted recorder(params, keys [B, 2]) -> dict of [B, T, ...] arrays.
+    """A jitted recorder(params [B, ...], keys [B, 2]) -> dict of [B, T, ...] arrays.
+
+    params carry a leading env axis (each env its own policy), so one program records many
+    checkpoints at once (medium-replay, medium-expert) with long streams for each.
 
     Every env runs T steps; after a terminal or the `episode_length`-th step of an episode it
     is reset (fresh random start from its own key) inside the scan. Transitions are those of
@@ -470,12 +473,12 @@ def make_recorder(env_obj, act: Callable, num_envs: int, num_steps: int, episode
         _, out = jax.lax.scan(body, (state, jnp.int32(0), key), None, length=num_steps)
         return out  # [T, ...]
 
-    batched = jax.vmap(one_env, in_axes=(None, 0))
+    batched = jax.vmap(one_env, in_axes=(0, 0))
     mesh = _device_mesh()
     ndev = mesh.devices.size
     if num_envs % ndev:
         raise ValueError(f"num_envs={num_envs} must be divisible by the {ndev} jax devices")
-    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P(), P("b")), out_specs=P("b"),
+    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P("b"), P("b")), out_specs=P("b"),
                             check_vma=False)
     return jax.jit(sharded)
 
@@ -498,30 +501,44 @@ def _flatten_streams(out: dict, n: int) -> dict[str, np.ndarray]:
 def record(env: str, act: Callable, params_list: Sequence[Any], n_per_policy: int,
            key, num_envs: int = 64, env_obj=None, log: Callable[[str], None] = print,
            cache_key: Any = None):
-    """Records n_per_policy transitions from each params in params_list (same shapes: one
-    compile). Returns (arrays dict of float32 / bool numpy, per-policy stats list).
-    cache_key (hashable, naming the policy kind): keep the compiled recorder for reuse."""
+    """Records n_per_policy transitions from each params in params_list, all in one batched
+    program: the ~num_envs envs are split evenly over the policies (at least 1 env each, the
+    total a multiple of the device count), so every policy gets equally long streams.
+    Returns (arrays dict of float32 / bool numpy, concatenated policy by policy; per-policy
+    stats list). cache_key (hashable, naming the policy kind): keep the compiled recorder."""
     import jax
 
     from order_jax.envs import get_spec, make_env
 
     spec = get_spec(env)
-    num_steps = -(-n_per_policy // num_envs)
-    ckey = None if cache_key is None else (env, spec.physics, cache_key, num_envs, num_steps)
+    n_pol = len(params_list)
+    ndev = jax.device_count()
+    envs_per = max(1, num_envs // n_pol)
+    while (envs_per * n_pol) % ndev:
+        envs_per += 1
+    batch = envs_per * n_pol
+    num_steps = -(-n_per_policy // envs_per)
+    ckey = None if cache_key is None else (env, spec.physics, cache_key, batch, num_steps)
     if ckey is not None and ckey in _RECORDERS:
         rec = _RECORDERS[ckey]  # same env + policy kind + shapes: reuse the compiled program
     else:
         env_obj = env_obj if env_obj is not None else make_env(env)
-        rec = make_recorder(env_obj, act, num_envs, num_steps, spec.episode_length)
+        rec = make_recorder(env_obj, act, batch, num_steps, spec.episode_length)
         if ckey is not None:
             _RECORDERS[ckey] = rec
+    per_env = [p for p in params_list for _ in range(envs_per)]
+    params_b = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
+                                      *per_env)
+    t0 = time.time()
+    out = jax.device_get(rec(params_b, jax.random.split(key, batch)))
+    dt = time.time() - t0
+    log(f"[collect] recorded {n_pol} x {n_per_policy} transitions ({n_pol} policies x "
+        f"{envs_per} envs x {num_steps} steps) in {dt:.1f} s "
+        f"({batch * num_steps / dt:.0f} env-steps/s, compile included)")
     parts, stats = [], []
-    for i, params in enumerate(params_list):
-        key, k = jax.random.split(key)
-        t0 = time.time()
-        out = jax.device_get(rec(params, jax.random.split(k, num_envs)))
-        dt = time.time() - t0
-        flat = _flatten_streams(out, n_per_policy)
+    for i in range(n_pol):
+        flat = _flatten_streams({k: v[i * envs_per:(i + 1) * envs_per] for k, v in out.items()},
+                                n_per_policy)
         for name in ("observations", "next_observations", "rewards", "actions"):
             if not np.all(np.isfinite(flat[name])):
                 raise FloatingPointError(
@@ -529,12 +546,12 @@ def record(env: str, act: Callable, params_list: Sequence[Any], n_per_policy: in
                     f"{spec.physics.as_dict()}): the simulation diverged")
         rets, lens = episode_returns(flat["rewards"], flat["terminals"], flat["timeouts"],
                                      spec.episode_length)
-        stats.append({"n": int(n_per_policy), "episodes": int(len(rets)),
-                      "mean_return": float(np.mean(rets)) if len(rets) else float("nan"),
-                      "wall_s": round(dt, 2), "steps_per_s": round(num_envs * num_steps / dt)})
-        log(f"[collect] recorded {n_per_policy} transitions ({i + 1}/{len(params_list)}) in "
-            f"{dt:.1f} s, {len(rets)} complete episodes, mean return "
-            f"{stats[-1]['mean_return']:.1f}")
+        stats.append({"n": int(n_per_policy), "envs": envs_per, "steps_per_env": num_steps,
+                      "episodes": int(len(rets)),
+                      "mean_return": float(np.mean(rets)) if len(rets) else float("nan")})
+        if n_pol <= 4 or i == n_pol - 1:
+            log(f"[collect]   policy {i + 1}/{n_pol}: {len(rets)} complete episodes, mean "
+                f"return {stats[-1]['mean_return']:.1f}")
         parts.append(flat)
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     for k in ("observations", "next_observations", "actions", "rewards"):
@@ -673,7 +690,7 @@ def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | 
             k = len(use)
             ns = [transitions // k + (1 if i < transitions % k else 0) for i in range(k)]
         act = make_policy(env, settings)
-        params = [load_params(c["path"], env, settings) for c in use]
+        params = [load_params(c["path"], env, settings)[:2] for c in use]  # no value net
         parts_arrays, stats = [], []
         # equal n per policy keeps one compiled recorder; record max(ns) and trim
         arr_all, st_all = record(env, act, params, max(ns), key, num_envs, env_obj, log,
