@@ -37,6 +37,7 @@ class Timing:
     spread: float          # (slowest - fastest) / median over the repeats; noise indicator
     repeats: int
     number: int            # calls per repeat
+    best_s: float = float("nan")  # fastest repeat's seconds per call (kept in the JSON)
 
     @property
     def calls_per_s(self) -> float:
@@ -88,7 +89,8 @@ def measure_group(calls: dict, *, repeats: int = 5, min_time: float = 0.2,
     out = {}
     for name, (_, _, number, per_call) in entries.items():
         med = statistics.median(per_call)
-        out[name] = Timing(med, (max(per_call) - min(per_call)) / med, repeats, number)
+        out[name] = Timing(med, (max(per_call) - min(per_call)) / med, repeats, number,
+                           min(per_call))
     return out
 
 

@@ -100,8 +100,8 @@ class Results:
         row = dict(block=block_name, variant=variant, shape=shape, compile_s=compile_s,
                    calls_per_s=1.0 / per_call, items_per_s=items_per_call / per_call,
                    item_unit=item_unit, spread=timing.spread, repeats=timing.repeats,
-                   number=timing.number, flops_per_call=flops, xla_flops_per_call=xla,
-                   gflops=gflops,
+                   number=timing.number, best_calls_per_s=calls_per_unit / timing.best_s,
+                   flops_per_call=flops, xla_flops_per_call=xla, gflops=gflops,
                    peak_share=None if gflops is None or not self.peak else gflops / self.peak)
         self.rows.append(row)
         return row
