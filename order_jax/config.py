@@ -1,0 +1,113 @@
+"""Run configuration: one frozen dataclass per phase, gathered in `TrainConfig`, and presets.
+
+Presets:
+  quick  the default; finishes on the embedded hopper-medium data in a few minutes on a
+         2-core CPU, compile included (small step counts, the reference network sizes).
+  paper  the paper's scale: 200k encoder steps at batch 1024, K = 50 codes, 1M IQL steps,
+         200k proxy steps on 64 windows × 64 steps.
+  tiny   a few steps of tiny networks, for tests and smoke runs.
+Configs round-trip through JSON (`to_dict` / `from_dict`), which is how a run directory
+records what trained it and how `--resume` refuses a checkpoint from another config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from order_jax.iql import IQLConfig
+from order_jax.proxy import ProxyConfig
+from order_jax.vq import VQConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    env: str = "hopper"
+    dataset: str = "default"       # a file path, or "default" for the embedded hopper-medium
+    seeds: tuple = (0,)
+    vq: VQConfig = field(default_factory=VQConfig)
+    head: IQLConfig = field(default_factory=IQLConfig)        # h(a|z) on z = Φ(s)
+    raw: IQLConfig = field(default_factory=IQLConfig)         # IQL on raw states (FZ / FA)
+    proxy: ProxyConfig = field(default_factory=ProxyConfig)
+    chunk: int = 1000              # updates per jitted call; metrics are logged per chunk
+    checkpoint_every: int = 5      # chunks between checkpoints (and one at each phase's end)
+    scale_rewards: bool = True     # IQL locomotion reference: r · 1000 / (max − min return)
+    preset: str = "custom"
+
+    def __post_init__(self):
+        if not self.seeds:
+            raise ValueError("TrainConfig.seeds must name at least one seed")
+        if self.chunk < 1 or self.checkpoint_every < 1:
+            raise ValueError("TrainConfig.chunk and checkpoint_every must be >= 1")
+        for name, steps in self.phase_steps().items():
+            if steps % self.chunk_of(name):
+                raise ValueError(f"{name} steps ({steps}) must be a multiple of the chunk "
+                                 f"({self.chunk_of(name)})")
+
+    def phase_steps(self) -> dict[str, int]:
+        return {"vq": self.vq.steps, "head": self.head.steps, "raw": self.raw.steps,
+                "proxy": self.proxy.steps}
+
+    def chunk_of(self, phase: str) -> int:
+        return min(self.chunk, self.phase_steps()[phase])
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        sub = {"vq": VQConfig, "head": IQLConfig, "raw": IQLConfig, "proxy": ProxyConfig}
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
+        kw = {}
+        for k, v in d.items():
+            if k in sub:
+                kw[k] = _sub_from_dict(sub[k], v)
+            elif k == "seeds":
+                kw[k] = tuple(v)
+            else:
+                kw[k] = v
+        return cls(**kw)
+
+
+def _sub_from_dict(cls, d):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def preset(name: str, **overrides) -> TrainConfig:
+    """The named preset with field overrides (e.g. env=, dataset=, seeds=)."""
+    if name == "quick":
+        cfg = TrainConfig(
+            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=4000),
+            head=IQLConfig(steps=30_000),
+            raw=IQLConfig(steps=30_000),
+            proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
+            chunk=1000, checkpoint_every=5, preset="quick")
+    elif name == "paper":
+        cfg = TrainConfig(
+            vq=VQConfig(num_codes=50, code_dim=2, batch_size=1024, steps=200_000),
+            head=IQLConfig(steps=1_000_000),
+            raw=IQLConfig(steps=1_000_000),
+            proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
+            chunk=5000, checkpoint_every=4, preset="paper")
+    elif name == "tiny":
+        cfg = TrainConfig(
+            vq=VQConfig(num_codes=8, code_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=64, steps=40),
+            head=IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
+            raw=IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
+            proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
+            chunk=20, checkpoint_every=1, preset="tiny")
+    else:
+        raise ValueError(f"unknown preset {name!r}; expected one of: quick, paper, tiny")
+    return dataclasses.replace(cfg, **overrides)
+
+
+PRESETS = ("quick", "paper", "tiny")

@@ -1,0 +1,340 @@
+"""The three phases of ORDER chained into one training program, with checkpoints and resume.
+
+Phases (each a pure, jitted chunk of `lax.scan`ned updates, vmapped over seeds):
+  vq     the per-factor VQ-VAE state encoder Φ on full states;
+  head   the IQL decision head h(a|z) on (Φ(s), a, r, Φ(s'));
+  raw    IQL on raw states, for the zero-fill (FZ) and last-value-fill (FA) baselines;
+  proxy  the proxy encoder Φ̃ on masked trajectory windows (both scenarios in turn), aligned
+         to the frozen codes of Φ.
+A thin host loop runs one chunk per call, logs the chunk's mean metrics (JSONL), writes an
+orbax checkpoint every `checkpoint_every` chunks and at each phase's end. All randomness of
+chunk c of a phase comes from fold_in(phase key, c), so a run resumed from any checkpoint
+repeats the uninterrupted run's numbers exactly.
+
+Run directory:
+  config.json            the TrainConfig (a resume with another config is refused)
+  metrics.jsonl          one line per (phase, chunk): step, seconds, steps/s, mean metrics per seed
+  checkpoints/<phase>/   orbax checkpoints of the vmapped phase state
+  policies/<method>/     what eval.py loads (order_jax.policy_io)
+  summary.json           wall times and final metrics
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from order_jax import iql, proxy, training, vq
+from order_jax.config import TrainConfig
+from order_jax.data import dataset as ds
+from order_jax.data import formats
+
+PHASES = ("vq", "head", "raw", "proxy")
+DEFAULT_DATASET = "hopper-medium.hdf5"
+
+
+class CheckpointError(RuntimeError):
+    """A run directory's checkpoint is missing, corrupt or from another config."""
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def default_dataset_path() -> Path:
+    return Path(str(resources.files("order_jax") / "assets" / DEFAULT_DATASET))
+
+
+def resolve_dataset(name: str) -> Path:
+    path = default_dataset_path() if name == "default" else Path(name)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset {str(path)!r} does not exist")
+    return path
+
+
+def load_data(cfg: TrainConfig):
+    """(Transitions on device with scaled rewards, metadata, reward scale factor)."""
+    path = resolve_dataset(cfg.dataset)
+    arrays, meta = formats.read_dataset(str(path), env=cfg.env)
+    data = ds.from_arrays(arrays, action_clip=1 - 1e-5)
+    scale = 1.0
+    if cfg.scale_rewards:
+        data, scale = ds.scale_rewards(data)
+    return data, meta, float(scale), str(path)
+
+
+def to_batch(data: ds.Transitions) -> iql.Batch:
+    return iql.Batch(data.observations, data.actions, data.rewards, data.next_observations, data.dones)
+
+
+# ------------------------------------------------------------------- phase builders
+
+
+def _vmapped_chunk(update: Callable, sample: Callable, n: int, data_axes):
+    run = training.scan_fn(update, sample)
+    return jax.jit(jax.vmap(lambda s, d, k: run(s, d, k, n), in_axes=(0, data_axes, 0)))
+
+
+# Only the representation differs between seeds in the head's data; the rest is shared.
+HEAD_AXES = iql.Batch(0, None, None, 0, None)
+DATA_AXES = {"vq": None, "head": HEAD_AXES, "raw": None, "proxy": (None, 0)}
+
+
+def chunk_fns(cfg: TrainConfig) -> dict[str, Callable]:
+    """phase -> jitted `chunk(state[S], data, keys[S]) -> (state, metrics[S, chunk])`.
+
+    Built from the phase configs alone (data are arguments), and cached, so a second run
+    with the same phase configs in one process (a test, a resume) reuses the compiled programs.
+    """
+    return _chunk_fns(cfg.vq, cfg.head, cfg.raw, cfg.proxy, tuple(cfg.chunk_of(p) for p in PHASES))
+
+
+@functools.lru_cache(maxsize=8)
+def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
+    n = dict(zip(PHASES, chunks))
+
+    def iql_update(icfg):
+        return lambda s, b, k: iql.update(icfg, s, b, k)
+
+    def iql_sample(icfg):
+        return lambda k, d: iql.sample_batch(k, d, icfg.batch_size)
+
+    window_sampler = proxy.make_sampler(lambda k, e: ds.sample_windows(k, e, pc.batch_size, pc.window))
+    return {
+        "vq": _vmapped_chunk(vq.make_update(vq_cfg), vq.make_sampler(vq_cfg), n["vq"], DATA_AXES["vq"]),
+        "head": _vmapped_chunk(iql_update(head_cfg), iql_sample(head_cfg), n["head"], DATA_AXES["head"]),
+        "raw": _vmapped_chunk(iql_update(raw_cfg), iql_sample(raw_cfg), n["raw"], DATA_AXES["raw"]),
+        "proxy": _vmapped_chunk(proxy.make_update(pc, vq_cfg), window_sampler, n["proxy"], DATA_AXES["proxy"]),
+    }
+
+
+def phase_inits(cfg: TrainConfig, data: ds.Transitions):
+    """phase -> (init(keys[S], deps) -> state[S], phase_data(deps)); deps = earlier phases' states."""
+    obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
+    batch = to_batch(data)
+
+    def vq_init(keys, deps):
+        params = jax.vmap(lambda k: vq.init_from_data(k, cfg.vq, data.observations))(keys)
+        return jax.vmap(lambda p: training.create(p, vq.optimizer(cfg.vq)))(params)
+
+    def head_data(deps):
+        rep = jax.jit(jax.vmap(lambda p, x: vq.represent(p, cfg.vq, x), in_axes=(0, None)))
+        vq_params = deps["vq"].params
+        return batch._replace(observations=rep(vq_params, data.observations),
+                              next_observations=rep(vq_params, data.next_observations))
+
+    def iql_init(icfg, dim):
+        return lambda keys, deps: jax.vmap(lambda k: iql.init(k, icfg, dim, act_dim))(keys)
+
+    def proxy_init(keys, deps):
+        m, k, d = deps["vq"].params["codebook"].shape[-3:]
+        params = jax.vmap(lambda key: proxy.init(key, cfg.proxy, m, k, d, act_dim))(keys)
+        return jax.vmap(lambda p: training.create(p, proxy.optimizer(cfg.proxy)))(params)
+
+    episodes = ds.make_episodes(data, min_len=1)
+    return {
+        "vq": (vq_init, lambda deps: data.observations),
+        "head": (iql_init(cfg.head, obs_dim * cfg.vq.code_dim), head_data),
+        "raw": (iql_init(cfg.raw, obs_dim), lambda deps: batch),
+        "proxy": (proxy_init, lambda deps: (episodes, deps["vq"].params)),
+    }
+
+
+# ------------------------------------------------------------------- checkpoints & log
+
+
+def _manager(run_dir: Path, phase: str):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(
+        (run_dir / "checkpoints" / phase).absolute(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True))
+
+
+def _save(mngr, step: int, state) -> None:
+    import orbax.checkpoint as ocp
+
+    mngr.save(step, args=ocp.args.StandardSave(state), force=True)
+    mngr.wait_until_finished()
+
+
+def _restore(mngr, step: int, like, run_dir: Path, phase: str):
+    import orbax.checkpoint as ocp
+
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    try:
+        return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    except Exception as e:  # orbax raises many kinds; all mean "this checkpoint cannot be used"
+        raise CheckpointError(
+            f"{run_dir}/checkpoints/{phase}/{step}: cannot restore the {phase} checkpoint "
+            f"(corrupt, or written by another config): {type(e).__name__}: {e}") from e
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
+    path = run_dir / "config.json"
+    if path.exists():
+        if not resume:
+            raise CheckpointError(f"{run_dir} already holds a run (config.json); pass --resume "
+                                  "to continue it, or choose another --out")
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise CheckpointError(f"{path}: not valid JSON ({e})") from e
+        if saved != cfg.to_dict():
+            diff = sorted(k for k in set(saved) | set(cfg.to_dict()) if saved.get(k) != cfg.to_dict().get(k))
+            raise CheckpointError(f"{path}: the run was written by another config (fields differ: "
+                                  f"{', '.join(diff)}); resume with the same options or use another --out")
+    elif resume:
+        raise CheckpointError(f"{run_dir}: nothing to resume (no config.json)")
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, cfg.to_dict())
+
+
+def _read_log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _rewrite_log(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------- the run
+
+
+def _chunk_means(metrics) -> dict[str, list[float]]:
+    """Mean over the chunk's updates, one value per seed."""
+    return {k: [float(x) for x in np.asarray(v).mean(axis=1)] for k, v in metrics.items()}
+
+
+def _fmt(means: dict[str, list[float]]) -> str:
+    keep = [k for k in means if not k.endswith(("/v", "/q", "/commit", "/observed", "/adv_weight"))]
+    return "  ".join(f"{k.split('/')[-1]}={np.mean(means[k]):.4g}" for k in keep)
+
+
+def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
+          log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None) -> dict:
+    """Runs (or resumes) every phase; returns the summary. `stop_after=(phase, chunk)` stops
+    the program right after that chunk's checkpoint decision (used to test resume)."""
+    run_dir = Path(run_dir)
+    t_start = time.time()
+    # Data are validated before anything is written, so a bad dataset leaves no run behind.
+    data, meta, scale, path = load_data(cfg)
+    _check_config(run_dir, cfg, resume)
+    log(f"[data] {path}: {data.rewards.shape[0]} transitions, obs {data.observations.shape[1]}, "
+        f"act {data.actions.shape[1]}, reward scale {scale:.4g}")
+    chunks, inits = chunk_fns(cfg), phase_inits(cfg, data)
+    seeds = jnp.asarray(cfg.seeds, jnp.uint32)
+    log_path = run_dir / "metrics.jsonl"
+    rows = _read_log(log_path)
+    deps: dict[str, Any] = {}
+    wall: dict[str, float] = {}
+    for p_idx, name in enumerate(PHASES):
+        (init_fn, data_fn), chunk_fn = inits[name], chunks[name]
+        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), p_idx))(seeds)
+        total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
+        n_chunks = total // chunk
+        state = init_fn(jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(keys), deps)
+        mngr = _manager(run_dir, name)
+        done_chunks = 0
+        latest = mngr.latest_step() if resume else None
+        if latest is not None:
+            state = _restore(mngr, latest, state, run_dir, name)
+            done_chunks = latest // chunk
+            log(f"[{name}] resumed at step {latest}")
+        rows = [r for r in rows if r["phase"] != name or r["chunk"] < done_chunks]
+        _rewrite_log(log_path, rows)
+        phase_data = data_fn(deps)
+        t0 = time.time()
+        for c in range(done_chunks, n_chunks):
+            t_c = time.time()
+            state, metrics = chunk_fn(state, phase_data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
+            means = _chunk_means(metrics)
+            dt = time.time() - t_c
+            bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
+            if bad:
+                raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}; "
+                                         "no checkpoint written for it")
+            step = (c + 1) * chunk
+            row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
+                   "steps_per_s": round(chunk * len(cfg.seeds) / dt, 1), "metrics": means}
+            rows.append(row)
+            with open(log_path, "a") as f:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+            log(f"[{name}] step {step}/{total}  {_fmt(means)}  ({row['steps_per_s']:.0f} steps/s"
+                f"{', compile included' if c == done_chunks else ''})")
+            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
+                _save(mngr, step, state)
+            if stop_after == (name, c):
+                return {"stopped": stop_after}
+        mngr.close()
+        wall[name] = time.time() - t0
+        deps[name] = state
+    summary = {
+        "run_dir": str(run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),
+        "reward_scale": scale, "wall_seconds": {**wall, "total": time.time() - t_start},
+        "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
+        "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
+    }
+    save_policies(cfg, run_dir, deps)
+    write_json_atomic(run_dir / "summary.json", summary)
+    return summary
+
+
+def seed_run_dirs(run_dir: Path, seeds) -> dict[int, Path]:
+    """Where each training seed's policies live: RUN_DIR itself for a one-seed run; for
+    several seeds RUN_DIR/seed-<s> each (RUN_DIR/policies then holds the first seed's)."""
+    if len(seeds) == 1:
+        return {int(seeds[0]): Path(run_dir)}
+    return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
+
+
+def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict) -> None:
+    """Writes oracle / order / iql_fz / iql_fa for eval.py, per training seed."""
+    from order_jax import policy_io
+
+    d = cfg.to_dict()
+    obs_dim = int(deps["raw"].actor.params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[-2])
+    act_dim = int(deps["raw"].actor.params["params"]["Dense_0"]["bias"].shape[-1])
+    common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
+    order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
+    targets = seed_run_dirs(run_dir, cfg.seeds)
+    if len(cfg.seeds) > 1:
+        targets = {**targets, -1: Path(run_dir)}
+    for i, (seed, out) in enumerate(targets.items()):
+        j = 0 if seed == -1 else i          # RUN_DIR/policies of a multi-seed run: first seed
+        take = lambda tree: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
+        seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
+        order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
+                        "actor": take(deps["head"].actor.params)}
+        raw_params = take(deps["raw"].actor.params)
+        policy_io.save_policy(out, "oracle", "order", order_params,
+                              {**seed_meta, "configs": order_cfgs, "full_state": True})
+        policy_io.save_policy(out, "order", "order", order_params, {**seed_meta, "configs": order_cfgs})
+        policy_io.save_policy(out, "iql_fz", "raw", raw_params,
+                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "zero"})
+        policy_io.save_policy(out, "iql_fa", "raw", raw_params,
+                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "last"})
+        policy_io.save_policy(out, "iql_oracle", "raw", raw_params,
+                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "none"})

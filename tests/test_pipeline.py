@@ -1,0 +1,154 @@
+"""The three-phase pipeline on a tiny synthetic dataset: losses fall, seeds reproduce,
+resume repeats the uninterrupted run, bad runs and checkpoints give clear errors."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from order_jax import config, pipeline
+from order_jax.data import formats
+
+
+def _write_synthetic(path, n=2400, obs_dim=11, act_dim=3, seed=0):
+    """Hopper-sized random-walk episodes; the reward depends on state and action."""
+    rng = np.random.default_rng(seed)
+    ep_len = 120
+    obs = np.zeros((n + 1, obs_dim), np.float32)
+    act = np.tanh(rng.normal(size=(n, act_dim))).astype(np.float32)
+    for t in range(n):
+        start = t % ep_len == 0
+        base = rng.normal(size=obs_dim) if start else obs[t]
+        obs[t] = base if start else obs[t]
+        obs[t + 1] = 0.9 * obs[t] + 0.1 * np.pad(act[t], (0, obs_dim - act_dim)) + 0.05 * rng.normal(size=obs_dim)
+    nxt = obs[1:].copy()
+    obs = obs[:-1]
+    ends = (np.arange(n) % ep_len) == ep_len - 1
+    term = ends & ((np.arange(n) // ep_len) % 2 == 0)
+    rew = (obs[:, 0] - 0.1 * np.sum(act**2, axis=1)).astype(np.float32)
+    formats.write_dataset(str(path), dict(observations=obs, actions=act, rewards=rew, next_observations=nxt,
+                                          terminals=term, timeouts=ends & ~term), {"env": "hopper", "level": "synthetic"})
+
+
+def _cfg(path, **kw):
+    """The tiny preset, 3 chunks per phase, 2 seeds; IQL at a higher learning rate so its
+    losses move visibly within 60 updates."""
+    base = config.preset("tiny", dataset=str(path), seeds=(0, 1))
+    fast = dict(actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3, steps=60)
+    return dataclasses.replace(
+        base, vq=dataclasses.replace(base.vq, steps=60), head=dataclasses.replace(base.head, **fast),
+        raw=dataclasses.replace(base.raw, **fast), proxy=dataclasses.replace(base.proxy, steps=60),
+        **kw)
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "synthetic.hdf5"
+    _write_synthetic(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_a(data_path, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "a"
+    summary = pipeline.train(_cfg(data_path), run_dir, log=lambda s: None)
+    return run_dir, summary
+
+
+def _rows(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_every_phase_loss_goes_down(run_a):
+    run_dir, _ = run_a
+    rows = _rows(run_dir)
+    keys = {"vq": "vq/loss", "head": "iql/critic_loss", "raw": "iql/critic_loss", "proxy": "proxy/loss"}
+    for phase, key in keys.items():
+        chunks = [r for r in rows if r["phase"] == phase]
+        assert [r["step"] for r in chunks] == [20, 40, 60]
+        first, last = np.asarray(chunks[0]["metrics"][key]), np.asarray(chunks[-1]["metrics"][key])
+        assert first.shape == (2,)                      # one value per seed
+        assert np.all(last < first), (phase, first, last)
+        if phase in ("head", "raw"):
+            value = [np.asarray(r["metrics"]["iql/value_loss"]) for r in (chunks[0], chunks[-1])]
+            assert np.all(value[1] < value[0]), (phase, value)
+    # Seeds are different runs, not copies.
+    vq_rows = [r for r in rows if r["phase"] == "vq"]
+    assert vq_rows[0]["metrics"]["vq/loss"][0] != vq_rows[0]["metrics"]["vq/loss"][1]
+
+
+def test_run_directory_holds_config_summary_and_policies(run_a):
+    run_dir, summary = run_a
+    assert json.loads((run_dir / "config.json").read_text()) == _cfg(summary["dataset"]).to_dict()
+    assert set(summary["wall_seconds"]) == {"vq", "head", "raw", "proxy", "total"}
+    from order_jax import policy_io
+
+    loaded = policy_io.load_policies(run_dir)
+    assert {"oracle", "order", "iql_fz", "iql_fa"} <= set(loaded)
+
+
+def test_same_seed_gives_identical_metrics(run_a, data_path, tmp_path):
+    run_dir, summary = run_a
+    again = pipeline.train(_cfg(data_path), tmp_path / "b", log=lambda s: None)
+    assert again["final_metrics"] == summary["final_metrics"]
+    assert [r["metrics"] for r in _rows(tmp_path / "b")] == [r["metrics"] for r in _rows(run_dir)]
+
+
+@pytest.mark.parametrize("stop,every", [(("vq", 1), 1), (("head", 0), 1), (("proxy", 1), 1), (("raw", 0), 2)])
+def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_path, stop, every):
+    """every=2 stops before the phase's first checkpoint: the resumed run redoes that chunk
+    and the log keeps one row per chunk."""
+    run_dir, summary = run_a
+    cfg = _cfg(data_path, checkpoint_every=every)
+    out = tmp_path / "c"
+    assert pipeline.train(cfg, out, log=lambda s: None, stop_after=stop) == {"stopped": stop}
+    resumed = pipeline.train(cfg, out, resume=True, log=lambda s: None)
+    assert resumed["final_metrics"] == summary["final_metrics"]
+    assert [r["metrics"] for r in _rows(out)] == [r["metrics"] for r in _rows(run_dir)]
+
+
+def test_resume_with_another_config_is_refused(run_a, data_path, tmp_path):
+    run_dir, _ = run_a
+    out = tmp_path / "d"
+    shutil.copytree(run_dir, out)
+    other = _cfg(data_path)
+    other = dataclasses.replace(other, head=dataclasses.replace(other.head, expectile=0.9))
+    with pytest.raises(pipeline.CheckpointError, match="another config.*head"):
+        pipeline.train(other, out, resume=True, log=lambda s: None)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(run_a, data_path, tmp_path):
+    run_dir, _ = run_a
+    out = tmp_path / "e"
+    shutil.copytree(run_dir, out)
+    ckpt = out / "checkpoints" / "raw" / "60"
+    for f in ckpt.rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    with pytest.raises(pipeline.CheckpointError, match="raw"):
+        pipeline.train(_cfg(data_path), out, resume=True, log=lambda s: None)
+
+
+def test_nothing_to_resume_and_existing_run_errors(run_a, data_path, tmp_path):
+    run_dir, _ = run_a
+    with pytest.raises(pipeline.CheckpointError, match="nothing to resume"):
+        pipeline.train(_cfg(data_path), tmp_path / "empty", resume=True, log=lambda s: None)
+    with pytest.raises(pipeline.CheckpointError, match="already holds a run"):
+        pipeline.train(_cfg(data_path), run_dir, log=lambda s: None)
+
+
+def test_dataset_that_does_not_match_the_env_is_refused(data_path, tmp_path):
+    with pytest.raises(formats.DatasetError, match="observations"):
+        pipeline.train(_cfg(data_path, env="walker2d"), tmp_path / "f", log=lambda s: None)
+    assert not (tmp_path / "f").exists()
+
+
+def test_config_roundtrip_and_chunk_validation(data_path):
+    cfg = _cfg(data_path)
+    assert config.TrainConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="multiple of the chunk"):
+        dataclasses.replace(cfg, chunk=7)
+    with pytest.raises(ValueError, match="unknown preset"):
+        config.preset("huge")

@@ -1,0 +1,89 @@
+"""Train ORDER end to end: state encoder Φ, decision head h(a|z), proxy encoder Φ̃, and the
+raw-state IQL behind the zero-fill / last-value-fill baselines.
+
+    python train.py                                  # quick preset, embedded hopper-medium data
+    python train.py --preset paper --seeds 0,1,2 --out runs/hopper-paper
+    python train.py --out runs/x --resume            # continue an interrupted run
+
+Then evaluate the run directory it prints with `python eval.py RUN_DIR`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        description="Train ORDER (VQ state encoder -> IQL decision head -> proxy encoder) and the "
+                    "IQL raw-state baselines on an offline dataset; writes a run directory for eval.py.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--env", default="hopper",
+                   help="environment the dataset comes from (hopper, walker2d, halfcheetah); "
+                        "observation and action sizes are checked against it")
+    p.add_argument("--dataset", default="default",
+                   help="dataset file (D4RL HDF5, Minari folder, or order-jax HDF5), or 'default' for "
+                        "the embedded hopper-medium data")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"],
+                   help="quick: minutes on a 2-core CPU; paper: the paper's scale (1M IQL steps, 200k "
+                        "encoder and proxy steps, K=50); tiny: a smoke test of a few steps")
+    p.add_argument("--seeds", type=_seeds, default=(0,),
+                   help="training seeds, e.g. 0,1,2; all seeds train in one program (vmapped)")
+    p.add_argument("--out", default=None,
+                   help="run directory (default: runs/<env>-<preset>-<timestamp>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint (same options required)")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="expose N CPU devices to XLA (sets --xla_force_host_platform_device_count "
+                        "before JAX starts); training itself runs on one")
+    args = p.parse_args(argv)
+    if args.resume and args.out is None:
+        p.error("--resume needs --out RUN_DIR (the run to continue)")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.host_devices:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={args.host_devices}")
+    from order_jax import config, pipeline  # after XLA_FLAGS: JAX reads them at start
+    from order_jax.data.formats import DatasetError
+    from order_jax.envs import get_spec
+
+    try:
+        get_spec(args.env)
+    except ValueError as e:
+        print(f"train.py: error: --env: {e}", file=sys.stderr)
+        return 2
+    out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+    cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
+    print(f"[train] preset {args.preset}, env {args.env}, seeds {list(args.seeds)}, run dir {out}", flush=True)
+    try:
+        summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True))
+    except (DatasetError, FileNotFoundError, pipeline.CheckpointError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    wall = summary["wall_seconds"]
+    print(f"[train] done in {wall['total']:.0f} s ("
+          + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ")")
+    print(f"[train] run directory: {out}")
+    print(f"[train] next: python eval.py {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
