@@ -86,9 +86,9 @@ def preset(name: str, **overrides) -> TrainConfig:
     """The named preset with field overrides (e.g. env=, dataset=, seeds=)."""
     if name == "quick":
         cfg = TrainConfig(
-            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=4000),
-            head=IQLConfig(steps=30_000),
-            raw=IQLConfig(steps=30_000),
+            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000),
+            head=IQLConfig(steps=20_000),
+            raw=IQLConfig(steps=20_000),
             proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
             chunk=1000, checkpoint_every=5, preset="quick")
     elif name == "paper":
