@@ -3,6 +3,7 @@ loss, the recurrent carry resets at episode starts, the Gaussian proxy losses ma
 closed form on masked entries only, NaN in masked slots never reaches an action, and every
 Policy runs jitted and through the evaluator's rollout on a toy environment."""
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -22,7 +23,7 @@ def _levels(key, shape):
     return jnp.array([-1.5, -0.5, 0.5, 1.5])[jax.random.randint(key, shape, 0, 4)]
 
 
-def _episodes(key, n_eps=24, length=L, timeout_last=True):
+def _episodes(key, n_eps=24, length=L):
     """Factor 0: a random level each step; factor 1: factor 0 one step earlier; factor 2: −factor 0.
     Reward −‖a − 0.5·(s0, s2)‖²; episodes end by timeout (no true terminals)."""
     k_x, k_a = jax.random.split(key)
@@ -44,21 +45,64 @@ def _windows(data, T=8, B=6, key=1):
 # ------------------------------------------------------------------------------------------
 # IQL_R
 
-RCFG = R.RecurrentIQLConfig(gru_hidden=16, embed=(16,), hidden=(32, 32), batch_size=16, window=8,
-                            steps=300, discount=0.9, actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3)
+# One config per method for the whole file, so jitted inits and steps compile once.
+T_R = 16
+RCFG = R.RecurrentIQLConfig(gru_hidden=32, embed=(32,), hidden=(64, 64), batch_size=32, window=T_R,
+                            steps=1000, beta=10.0, discount=0.9, actor_lr=1e-3, critic_lr=1e-3,
+                            value_lr=1e-3, eta_range=(0.3, 0.9))
+VCFG = continuous.VAEConfig(latent_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=128, lr=3e-3)
+PCFG = proxy.ProxyConfig(hidden=32, embed=(32,), head=(32,), lr=3e-3, batch_size=16, window=8)
+ICFG = iql.IQLConfig(hidden=(8,))
 
 
-def test_recurrent_iql_trains_and_losses_go_down():
-    data = _episodes(jax.random.PRNGKey(0))
-    state = R.init(jax.random.PRNGKey(1), RCFG, M, A, data.observations.mean(0), data.observations.std(0))
-    state, m = R.make_train(RCFG, dataset.make_episodes(data, RCFG.window))(state, jax.random.PRNGKey(2), 300)
-    assert m["iql_r/critic_loss"].shape == (300,) and int(state.step) == 300
+def _context_episodes(key, n_eps, length):
+    """A context c = ±1 fixed per episode in factor 0 (factors 1, 2 noise); the best action is
+    0.8·c·(1, −1), the behaviour acts uniformly at random; reward −‖a − best‖²."""
+    k_c, k_n, k_a = jax.random.split(key, 3)
+    c = jnp.sign(jax.random.normal(k_c, (n_eps, 1, 1))) * jnp.ones((n_eps, length + 1, 1))
+    obs_all = jnp.concatenate([c, jax.random.normal(k_n, (n_eps, length + 1, 2))], -1)
+    act = jax.random.uniform(k_a, (n_eps, length, A), minval=-1, maxval=1)
+    best = 0.8 * c[:, :length] * jnp.array([1.0, -1.0])
+    rew = -jnp.sum((act - best) ** 2, -1)
+    ends = jnp.zeros((n_eps, length)).at[:, -1].set(1.0)
+    flat = lambda a: a.reshape(n_eps * length, *a.shape[2:])
+    data = dataset.Transitions(flat(obs_all[:, :length]), flat(act), flat(rew), flat(obs_all[:, 1:]),
+                               jnp.zeros(n_eps * length), flat(ends))
+    return data, obs_all[:, :length], best
+
+
+def test_recurrent_iql_learns_and_remembers_a_factor_masked_after_the_first_step():
+    cfg, T, n = RCFG, T_R, RCFG.steps
+    data, _, _ = _context_episodes(jax.random.PRNGKey(0), 300, T)
+    state = R.init(jax.random.PRNGKey(1), cfg, M, A)
+    state, m = R.make_train(cfg, dataset.make_episodes(data, T))(state, jax.random.PRNGKey(2), n)
+    assert m["iql_r/critic_loss"].shape == (n,) and int(state.step) == n
     for name, v in m.items():
         assert bool(jnp.all(jnp.isfinite(v))), name
-    first, last = (float(m["iql_r/critic_loss"][s].mean()) for s in (slice(0, 30), slice(-30, None)))
-    assert last < 0.5 * first, (first, last)
-    # Training masks follow the mixed scenarios: on average about half the factors observed.
-    assert 0.3 < float(m["iql_r/observed"].mean()) < 0.7
+    first, last = (float(m["iql_r/critic_loss"][s].mean()) for s in (slice(0, 100), slice(-100, None)))
+    assert last < 0.6 * first, (first, last)
+    assert 0.25 < float(m["iql_r/observed"].mean()) < 0.55      # η ~ U(0.3, 0.9), both scenarios
+
+    _, obs, best = _context_episodes(jax.random.PRNGKey(9), 128, T)
+    pol, params = R.policy(cfg, A), R.policy_params(state)
+
+    @jax.jit
+    def rewards(mask):
+        def body(carry, xs):
+            h, prev_a = carry
+            a, h = pol.act(params, h, xs[0], xs[1], prev_a, None)
+            return (h, a), a
+        init = (pol.init_carry(params, 128), jnp.zeros((128, A)))
+        _, acts = jax.lax.scan(body, init, (jnp.swapaxes(obs, 0, 1), jnp.swapaxes(mask, 0, 1)))
+        return -jnp.sum((jnp.swapaxes(acts, 0, 1) - best) ** 2, -1)          # [B, T]
+
+    full = jnp.ones(obs.shape)
+    seen = float(rewards(full)[:, 4:].mean())
+    remembered = float(rewards(full.at[:, 1:, 0].set(0.0))[:, 4:].mean())   # c seen at t = 0 only
+    never = float(rewards(full.at[:, :, 0].set(0.0))[:, 4:].mean())
+    behaviour = float(data.rewards.mean())                                  # ≈ −1.95; best blind −1.28
+    assert seen > behaviour + 1.0, (seen, behaviour)
+    assert remembered > never + 0.4, (remembered, never)                      # the GRU carries c
 
 
 def test_recurrent_fixed_mask_is_the_training_mask_and_is_validated():
@@ -139,21 +183,20 @@ def test_gaussian_nll_equals_closed_form_on_masked_entries_only():
     log_std = jax.random.uniform(ks[2], shape, minval=-1, maxval=1)
     mask = (jax.random.uniform(ks[3], shape[:3]) > 0.5).astype(jnp.float32)
     valid = jnp.ones(shape[:2]).at[:, -2:].set(0.0)
-    loss, _ = continuous.gaussian_nll(mean, log_std, target, mask, valid)
+    nll = jax.jit(lambda mu, ls: continuous.gaussian_nll(mu, ls, target, mask, valid)[0])
+    loss = nll(mean, log_std)
     np.testing.assert_allclose(loss, _np_nll(mean, log_std, target, mask, valid), rtol=1e-5)
     noise = 5 * jax.random.normal(ks[4], shape)
     observed = mask[..., None] > 0
-    moved = continuous.gaussian_nll(jnp.where(observed, mean + noise, mean),
-                                    jnp.where(observed, log_std + 1.0, log_std), target, mask, valid)[0]
+    moved = nll(jnp.where(observed, mean + noise, mean), jnp.where(observed, log_std + 1.0, log_std))
     np.testing.assert_allclose(moved, loss, rtol=1e-6)     # observed predictions change nothing
-    assert abs(float(continuous.gaussian_nll(jnp.where(observed, mean, mean + noise), log_std,
-                                             target, mask, valid)[0]) - float(loss)) > 1e-2
+    assert abs(float(nll(jnp.where(observed, mean, mean + noise), log_std)) - float(loss)) > 1e-2
 
 
 def test_raw_proxy_loss_is_the_nll_of_standardised_masked_factors():
     data = _episodes(jax.random.PRNGKey(0), n_eps=8)
     enc = raw_proxy.encoder_from_data(data.observations)
-    cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
+    cfg = PCFG
     params = raw_proxy.proxy_init(jax.random.PRNGKey(1), cfg, M, A)
     w = _windows(data, T=8, B=4)
     mask = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 4, 8, M)
@@ -178,12 +221,9 @@ def test_vae_kl_closed_form():
 # Continuous / raw: training
 
 
-PCFG = proxy.ProxyConfig(hidden=32, embed=(32,), head=(32,), lr=3e-3, batch_size=16, window=8)
-
-
 def test_vae_and_continuous_proxy_train():
     data = _episodes(jax.random.PRNGKey(0))
-    vcfg = continuous.VAEConfig(latent_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=128, lr=3e-3)
+    vcfg = VCFG
     vstate = training.create(continuous.init_from_data(jax.random.PRNGKey(1), vcfg, data.observations),
                              continuous.optimizer(vcfg))
     vstate, vm = continuous.make_train(vcfg, data.observations)(vstate, jax.random.PRNGKey(2), 300)
@@ -225,22 +265,25 @@ def test_raw_proxy_trains_and_keeps_observed_values():
 # Policies: NaN, shapes, the evaluator's rollout
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _iql_actor(key, cfg, obs_dim):
+    return iql.init(key, cfg, obs_dim, A).actor.params
+
+
+@functools.lru_cache(maxsize=None)
 def _policies():
     """(name, policy, params) with random tiny networks for every baseline."""
-    icfg = iql.IQLConfig(hidden=(8,))
-    vcfg = continuous.VAEConfig(latent_dim=2, enc_hidden=(8,), dec_hidden=(8,))
-    pcfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
-    rcfg = R.RecurrentIQLConfig(gru_hidden=8, embed=(8,), hidden=(8,))
+    icfg, vcfg, pcfg, rcfg = ICFG, VCFG, PCFG, RCFG
     vae = continuous.init(jax.random.PRNGKey(0), vcfg, M)
     enc = raw_proxy.encoder_params(jnp.ones(M), 2 * jnp.ones(M))
     return [
         ("iql_r", R.policy(rcfg, A), R.policy_params(R.init(jax.random.PRNGKey(1), rcfg, M, A))),
         ("continuous", continuous.policy(vcfg, pcfg, icfg),
          {"vae": vae, "proxy": continuous.proxy_init(jax.random.PRNGKey(2), pcfg, vae, vcfg, A),
-          "actor": iql.init(jax.random.PRNGKey(3), icfg, M * 2, A).actor.params}),
+          "actor": _iql_actor(jax.random.PRNGKey(3), icfg, M * 2)}),
         ("raw", raw_proxy.policy(pcfg, icfg),
          {"enc": enc, "proxy": raw_proxy.proxy_init(jax.random.PRNGKey(4), pcfg, M, A),
-          "actor": iql.init(jax.random.PRNGKey(5), icfg, M, A).actor.params}),
+          "actor": _iql_actor(jax.random.PRNGKey(5), icfg, M)}),
     ]
 
 
@@ -263,7 +306,7 @@ def test_policy_jitted_step_shapes_and_nan_never_reaches_the_action(which):
     # ... but observed values are.
     a_obs, _ = step(params, carry, obs + 1.0, mask, prev_a, jax.random.PRNGKey(0))
     assert not np.allclose(a_obs[0], a_nan[0])
-    assert R.policy(R.RecurrentIQLConfig(gru_hidden=8, embed=(8,), hidden=(8,)), A) is _policies()[0][1]
+    assert R.policy(R.RecurrentIQLConfig(**vars(RCFG)), A) is _policies()[0][1]   # memoised
 
 
 class _ToyState(NamedTuple):

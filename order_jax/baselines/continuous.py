@@ -28,6 +28,7 @@ predicted mean.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable, Sequence
 
 import jax
@@ -74,12 +75,19 @@ def _decoder(cfg: VAEConfig, obs_dim: int) -> MLP:
     return MLP((*cfg.dec_hidden, obs_dim))
 
 
-def init(key, cfg: VAEConfig, obs_dim: int, mean=None, std=None):
-    """Random params for M = obs_dim factors; `mean`/`std` [M] standardise the state."""
+@partial(jax.jit, static_argnums=(1, 2))
+def _init_nets(key, cfg: VAEConfig, obs_dim: int):
+    # Jitted: Flax init op by op is slow on a loaded CPU.
     k_enc, k_dec = jax.random.split(key)
     enc = _encoder(cfg)
     enc_params = jax.vmap(lambda k: enc.init(k, jnp.zeros((1, 1))))(jax.random.split(k_enc, obs_dim))
     dec_params = _decoder(cfg, obs_dim).init(k_dec, jnp.zeros((1, obs_dim * cfg.latent_dim)))
+    return enc_params, dec_params
+
+
+def init(key, cfg: VAEConfig, obs_dim: int, mean=None, std=None):
+    """Random params for M = obs_dim factors; `mean`/`std` [M] standardise the state."""
+    enc_params, dec_params = _init_nets(key, cfg, obs_dim)
     mean = jnp.zeros(obs_dim) if mean is None else jnp.asarray(mean, jnp.float32)
     std = jnp.ones(obs_dim) if std is None else jnp.maximum(jnp.asarray(std, jnp.float32), 1e-6)
     return {"norm": {"mean": mean, "std": std}, "enc": enc_params, "dec": dec_params}
@@ -170,7 +178,15 @@ def make_train(cfg: VAEConfig, observations):
 def gaussian_proxy_init(key, cfg: proxy.ProxyConfig, num_factors: int, rep_dim: int, act_dim: int):
     """proxy.init's params with a head of 2·rep_dim outputs per factor (mean, log-std) and a
     mask token of rep_dim: {'mask_token' [D], 'embed', 'gru', 'head'}."""
-    return proxy.init(key, cfg, num_factors, 2 * rep_dim, rep_dim, act_dim)
+    try:
+        hash(cfg)
+    except TypeError:  # a config with list fields cannot be a static jit argument
+        return proxy.init(key, cfg, num_factors, 2 * rep_dim, rep_dim, act_dim)
+    return _jit_proxy_init(key, cfg, num_factors, 2 * rep_dim, rep_dim, act_dim)
+
+
+# Jitted: Flax init op by op is slow on a loaded CPU.
+_jit_proxy_init = jax.jit(proxy.init, static_argnums=(1, 2, 3, 4, 5))
 
 
 def _nets(cfg: proxy.ProxyConfig, params, num_factors: int):

@@ -31,6 +31,7 @@ Public: `RecurrentIQLConfig`, `init`, `update`, `make_update`, `window_sampler`,
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -115,12 +116,10 @@ def _check_obs_dim(cfg: RecurrentIQLConfig, obs_dim: int) -> None:
                          f"factor), got {len(cfg.fixed_mask)}")
 
 
-def init(key, cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int, obs_mean=None, obs_std=None,
-         reward_scale: float = 1.0) -> RecurrentIQLState:
-    """Random networks; `obs_mean`/`obs_std` [M] standardise observations (defaults 0 / 1);
-    `reward_scale` is what the dataset's rewards were multiplied by (used only when acting with
-    `prev_reward=True`, to put environment rewards on the training scale)."""
-    _check_obs_dim(cfg, obs_dim)
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _init_params(key, cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int):
+    """(actor, critic, value) params, each {"embed", "gru", "head"}; jitted because Flax init
+    op by op is slow (seconds per network on a loaded 2-core machine)."""
     nets = _Nets(cfg, act_dim)
     keys = jax.random.split(key, 6)
     x = jnp.zeros((1, input_dim(cfg, obs_dim, act_dim)))
@@ -134,6 +133,16 @@ def init(key, cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int, obs_mean=None
     actor = {**encoder(keys[0]), "head": nets.actor.init(keys[1], h)}
     critic = {**encoder(keys[2]), "head": nets.critic.init(keys[3], h, jnp.zeros((1, act_dim)))}
     value = {**encoder(keys[4]), "head": nets.value.init(keys[5], h)}
+    return actor, critic, value
+
+
+def init(key, cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int, obs_mean=None, obs_std=None,
+         reward_scale: float = 1.0) -> RecurrentIQLState:
+    """Random networks; `obs_mean`/`obs_std` [M] standardise observations (defaults 0 / 1);
+    `reward_scale` is what the dataset's rewards were multiplied by (used only when acting with
+    `prev_reward=True`, to put environment rewards on the training scale)."""
+    _check_obs_dim(cfg, obs_dim)
+    actor, critic, value = _init_params(key, cfg, obs_dim, act_dim)
     actor_opt, critic_opt, value_opt = _optimizers(cfg)
     mean = jnp.zeros(obs_dim) if obs_mean is None else jnp.asarray(obs_mean, jnp.float32)
     std = jnp.ones(obs_dim) if obs_std is None else jnp.maximum(jnp.asarray(obs_std, jnp.float32), 1e-6)
