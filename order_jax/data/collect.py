@@ -226,7 +226,10 @@ def list_checkpoints(run_dir: str) -> list[dict]:
             for line in f:
                 line = line.strip()
                 if line:
-                    rec = json.loads(line)
+                    try:
+                        rec = json.loads(line)
+                    except json.JSONDecodeError:
+                        continue  # a line cut by an interruption: its checkpoint is redone
                     prog[int(rec["step"])] = rec
     out = []
     for p in sorted(glob.glob(os.path.join(run_dir, "ckpt", "step_*.msgpack"))):
@@ -638,8 +641,10 @@ def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | 
             seed: int = 0, num_envs: int = 64, settings: PPOSettings | None = None,
             medium_fraction: float = 1 / 3, medium_return: float | None = None,
             medium_step: int | None = None, export_policies: str | None = None,
-            command: str | None = None, log: Callable[[str], None] = print) -> dict:
+            no_train: bool = False, command: str | None = None,
+            log: Callable[[str], None] = print) -> dict:
     """Trains/resumes the behaviour run if the level needs it, records, writes `out`.
+    no_train: use the checkpoints already in run_dir, even of an unfinished run.
     Returns the metadata written."""
     import jax
 
@@ -676,7 +681,12 @@ def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | 
     else:
         run_dir = run_dir or default_run_dir(env, seed)
         t0 = time.time()
-        ckpts = train_behaviour(env, run_dir, settings, seed, log)
+        if no_train:
+            ckpts = list_checkpoints(run_dir)
+            if not ckpts:
+                raise ValueError(f"{run_dir}: no checkpoints to use (--no-train)")
+        else:
+            ckpts = train_behaviour(env, run_dir, settings, seed, log)
         train_wall = ckpts[-1]["wall_s"] if ckpts else None
         chosen = choose_checkpoints(ckpts, level, medium_fraction, medium_return, medium_step)
         if level == "medium":
@@ -721,6 +731,8 @@ def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | 
                             is not None else f"eval return closest to {medium_fraction:.4g} x "
                                              "best eval return"),
             "ppo_train_wall_s": train_wall,
+            "ppo_run_finished": os.path.exists(os.path.join(run_dir, "DONE")),
+            "ppo_last_step": ckpts[-1]["step"],
         })
         if level == "medium-replay":
             collection["replay_note"] = (
@@ -786,6 +798,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--medium-step", type=int, default=None, help="medium = this checkpoint")
     p.add_argument("--export-policies", default=None,
                    help="folder to write ENV-medium.msgpack / ENV-expert.msgpack policies to")
+    p.add_argument("--no-train", action="store_true",
+                   help="use the checkpoints already in --run-dir (even of an unfinished run) "
+                        "instead of training/resuming first")
     p.add_argument("--devices", type=int, default=2,
                    help="host CPU devices for PPO pmap and recording (XLA_FLAGS)")
     a = p.parse_args(argv)
@@ -801,7 +816,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, seed=a.seed,
             num_envs=a.num_envs, settings=settings, medium_fraction=a.medium_fraction,
             medium_return=a.medium_return, medium_step=a.medium_step,
-            export_policies=a.export_policies,
+            export_policies=a.export_policies, no_train=a.no_train,
             command=" ".join(["python -m order_jax.data.collect"] + list(argv or sys.argv[1:])),
             log=lambda s: print(s, flush=True))
     return 0
