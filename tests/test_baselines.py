@@ -265,13 +265,12 @@ def test_raw_proxy_trains_and_keeps_observed_values():
 # Policies: NaN, shapes, the evaluator's rollout
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _iql_actor(key, cfg, obs_dim):
-    return iql.init(key, cfg, obs_dim, A).actor.params
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _iql_actor(key, cfg, obs_dim, act_dim):
+    return iql.init(key, cfg, obs_dim, act_dim).actor.params
 
 
-@functools.lru_cache(maxsize=None)
-def _policies():
+def _build_policies(M=M, A=A):
     """(name, policy, params) with random tiny networks for every baseline."""
     icfg, vcfg, pcfg, rcfg = ICFG, VCFG, PCFG, RCFG
     vae = continuous.init(jax.random.PRNGKey(0), vcfg, M)
@@ -280,11 +279,14 @@ def _policies():
         ("iql_r", R.policy(rcfg, A), R.policy_params(R.init(jax.random.PRNGKey(1), rcfg, M, A))),
         ("continuous", continuous.policy(vcfg, pcfg, icfg),
          {"vae": vae, "proxy": continuous.proxy_init(jax.random.PRNGKey(2), pcfg, vae, vcfg, A),
-          "actor": _iql_actor(jax.random.PRNGKey(3), icfg, M * 2)}),
+          "actor": _iql_actor(jax.random.PRNGKey(3), icfg, M * 2, A)}),
         ("raw", raw_proxy.policy(pcfg, icfg),
          {"enc": enc, "proxy": raw_proxy.proxy_init(jax.random.PRNGKey(4), pcfg, M, A),
-          "actor": _iql_actor(jax.random.PRNGKey(5), icfg, M)}),
+          "actor": _iql_actor(jax.random.PRNGKey(5), icfg, M, A)}),
     ]
+
+
+_policies = functools.lru_cache(maxsize=None)(_build_policies)
 
 
 @pytest.mark.parametrize("which", [0, 1, 2], ids=["iql_r", "continuous", "raw"])
@@ -340,3 +342,34 @@ def test_policies_run_through_the_evaluators_rollout_with_nan_in_masked_slots():
         assert ret.shape == (B,) and bool(jnp.all(jnp.isfinite(ret))) and not bool(jnp.any(bad)), name
         np.testing.assert_array_equal(ret, ret0)
         assert int(length.min()) >= 1
+
+
+def test_policies_save_and_load_through_policy_io(tmp_path):
+    policy_io = pytest.importorskip("order_jax.policy_io")
+    from order_jax import baselines
+
+    for kind, builder in baselines.policy_kinds().items():
+        policy_io.register_kind(kind, builder)
+    cfg_dict = policy_io.config_dict
+    configs = {"iql_r": {"iql_r": cfg_dict(RCFG)},
+               "continuous": {"vae": cfg_dict(VCFG), "proxy": cfg_dict(PCFG), "iql": cfg_dict(ICFG)},
+               "raw": {"proxy": cfg_dict(PCFG), "iql": cfg_dict(ICFG)}}
+    kinds = {"iql_r": "iql_r", "continuous": "continuous", "raw": "raw_proxy"}
+    M_h, A_h = 11, 3                                   # save_policy checks the env's sizes (hopper)
+    meta = {"env": "hopper", "obs_dim": M_h, "act_dim": A_h}
+    # Random values of the right shapes, without compiling the inits for these sizes.
+    shapes = jax.eval_shape(lambda: [p for _, _, p in _build_policies(M_h, A_h)])
+    rng = np.random.default_rng(0)
+    all_params = jax.tree.map(lambda s: jnp.asarray(rng.standard_normal(s.shape), s.dtype), shapes)
+    expected = {"iql_r": R.policy(RCFG, A_h), "continuous": continuous.policy(VCFG, PCFG, ICFG),
+                "raw": raw_proxy.policy(PCFG, ICFG)}
+    for (name, _, _), params in zip(_policies(), all_params):
+        pol = expected[name]
+        policy_io.save_policy(tmp_path, name, kinds[name], params, {**meta, "configs": configs[name]})
+        loaded, loaded_params, spec = policy_io.load_policies(tmp_path, [name])[name]
+        assert loaded is pol and spec["kind"] == kinds[name]       # same configs, same functions
+        for x, y in zip(jax.tree.leaves(loaded_params), jax.tree.leaves(params)):
+            np.testing.assert_array_equal(x, y)
+    bad = {"iql_r": cfg_dict(R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True}))}
+    with pytest.raises(policy_io.PolicyFileError, match="prev_reward"):
+        policy_io.save_policy(tmp_path, "bad", "iql_r", all_params[0], {**meta, "configs": bad})
