@@ -145,7 +145,8 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
         # it bounded.
         state = _where_rows(done | ~finite, state, nstate)
         if progress is not None and progress_every > 0:
-            jax.lax.cond((t + 1) % progress_every == 0, lambda: progress(t + 1), lambda: None)
+            jax.lax.cond(((t + 1) % progress_every == 0) | (t + 1 == T),
+                         lambda: progress(t + 1), lambda: None)
         return (state, pcarry, action, ndone, ret, length, bad), None
 
     xs = (jnp.swapaxes(masks, 0, 1), jnp.arange(T, dtype=jnp.int32))

@@ -43,11 +43,22 @@ def _run(policy, params, obs, mask, prev):
     """Acts over T steps; returns actions [T, B, A]."""
     carry = policy.init_carry(params, B)
     keys = jax.random.split(jax.random.PRNGKey(9), B)
+    act = _jitted(policy)
     out = []
     for t in range(obs.shape[0]):
-        a, carry = policy.act(params, carry, obs[t], mask[t], prev[t], keys)
+        a, carry = act(params, carry, obs[t], mask[t], prev[t], keys)
         out.append(a)
     return jnp.stack(out)
+
+
+_JITTED = {}
+
+
+def _jitted(policy):
+    # one compile per policy instead of op-by-op dispatch of every step (keeps the file fast)
+    if policy not in _JITTED:
+        _JITTED[policy] = jax.jit(policy.act)
+    return _JITTED[policy]
 
 
 def _nan_masked(obs, mask):
