@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--block-rows", type=int, default=256,
                    help="episodes stepped together per block (results do not depend on the "
                         "device count, only on this; default 256)")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache: a later run with the same configs and "
+                        "sweep shape skips compiling. Turns off the per-step progress lines "
+                        "(programs with host callbacks cannot be cached)")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
     return p
 
@@ -163,6 +167,10 @@ def main(argv=None) -> int:
     import jax  # noqa: E402 — XLA_FLAGS must be set first
     from order_jax import envs, evaluate, plots, policy_io
 
+    if a.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", str(a.compile_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
     log = (lambda *_: None) if a.quiet else (lambda msg: print(msg, flush=True))
     available = policy_io.list_methods(a.run_dir)
     if not available:
@@ -181,7 +189,7 @@ def main(argv=None) -> int:
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps, block_rows=a.block_rows,
-                               progress_every=0 if a.quiet else max((a.max_steps or spec.episode_length) // 10, 1))
+                               progress_every=0 if (a.quiet or a.compile_cache) else max((a.max_steps or spec.episode_length) // 10, 1))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "
         f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes")
