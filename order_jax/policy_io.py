@@ -11,7 +11,8 @@ Both files are written atomically (temp file in the same folder, then os.replace
 go first and the spec records their sha256, so a spec always points at complete params and a
 truncated or swapped params file is reported, not silently loaded.
 
-Kinds (a registry; `register_kind` adds more, e.g. recurrent IQL):
+Kinds (a registry; `register_kind` adds more; the baselines' "iql_r", "continuous" and
+"raw_proxy" from order_jax.baselines.policy_kinds are registered on first need):
   "raw"    an IQL actor on raw states; spec["fill"] in {"none", "zero", "last"}
            ("none" = oracle, evaluated on the full state); configs {"iql": IQLConfig fields}.
   "order"  ORDER's proxy policy; params {"vq", "proxy", "actor"};
@@ -122,6 +123,19 @@ def register_kind(kind: str, builder: Callable[[dict, str], policies.Policy]) ->
     KINDS[kind] = builder
 
 
+def _known_kind(kind) -> bool:
+    """True if `kind` is registered; the baselines' kinds (order_jax.baselines.policy_kinds:
+    iql_r, continuous, raw_proxy) are registered on first need, so eval.py loads them too."""
+    if kind not in KINDS:
+        try:
+            from order_jax.baselines import policy_kinds
+        except ImportError:
+            return False
+        for k, builder in policy_kinds().items():
+            KINDS.setdefault(k, builder)
+    return kind in KINDS
+
+
 def full_state(spec: dict) -> bool:
     """True for policies that need the whole state (the oracle): raw with fill "none", or an
     explicit spec["full_state"]."""
@@ -141,7 +155,7 @@ def save_policy(run_dir, method: str, kind: str, params, spec: dict) -> Path:
     """
     if not isinstance(method, str) or not _METHOD_RE.match(method):
         raise ValueError(f"method name {method!r}: expected lowercase letters, digits, '_' or '-'")
-    if kind not in KINDS:
+    if not _known_kind(kind):
         raise ValueError(f"unknown policy kind {kind!r}; registered kinds: {sorted(KINDS)}")
     full = dict(spec)
     for k in ("env", "obs_dim", "act_dim", "configs"):
@@ -173,7 +187,7 @@ def _json_default(o):
 
 def _build(spec: dict, where: str) -> policies.Policy:
     kind = spec.get("kind")
-    if kind not in KINDS:
+    if not isinstance(kind, str) or not _known_kind(kind):
         raise PolicyFileError(f"{where}: field 'kind' is {kind!r}; registered kinds: {sorted(KINDS)}")
     for k in ("obs_dim", "act_dim"):
         if not isinstance(spec.get(k), int) or spec[k] < 1:
