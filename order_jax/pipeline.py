@@ -85,7 +85,7 @@ def _vmapped_chunk(update: Callable, sample: Callable, n: int, data_axes):
 
 # Only the representation differs between seeds in the head's data; the rest is shared.
 HEAD_AXES = iql.Batch(0, None, None, 0, None)
-DATA_AXES = {"vq": None, "head": HEAD_AXES, "raw": None, "proxy": (None, 0)}
+DATA_AXES = {"vq": None, "head": HEAD_AXES, "raw": None, "proxy": (None, 0, 0)}
 
 
 def chunk_fns(cfg: TrainConfig) -> dict[str, Callable]:
@@ -139,12 +139,17 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
         params = jax.vmap(lambda key: proxy.init(key, cfg.proxy, m, k, d, act_dim))(keys)
         return jax.vmap(lambda p: training.create(p, proxy.optimizer(cfg.proxy)))(params)
 
+    def proxy_data(deps):
+        codes = jax.jit(jax.vmap(lambda p, x: vq.encode_indices(p, cfg.vq, x), in_axes=(0, None)))
+        vq_params = deps["vq"].params
+        return episodes, vq_params, codes(vq_params, data.observations)
+
     episodes = ds.make_episodes(data, min_len=1)
     return {
         "vq": (vq_init, lambda deps: data.observations),
         "head": (iql_init(cfg.head, obs_dim * cfg.vq.code_dim), head_data),
         "raw": (iql_init(cfg.raw, obs_dim), lambda deps: batch),
-        "proxy": (proxy_init, lambda deps: (episodes, deps["vq"].params)),
+        "proxy": (proxy_init, proxy_data),
     }
 
 

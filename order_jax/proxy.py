@@ -74,11 +74,17 @@ def true_indices(vq_params, vq_cfg: vq.VQConfig, obs, mask):
     return jax.lax.stop_gradient(vq.encode_indices(vq_params, vq_cfg, clean))
 
 
-def step_inputs(params, vq_params, vq_cfg, obs, mask, prev_action):
-    """x_t: codes of observed factors, the mask token for masked ones, then a_{t−1}."""
-    codes = jax.lax.stop_gradient(vq.lookup(vq_params, true_indices(vq_params, vq_cfg, obs, mask)))
+def inputs_from_indices(params, vq_params, idx, mask, prev_action):
+    """x_t from code indices idx [..., M]: observed factors' codes, the mask token for
+    masked ones, then a_{t−1}. Only observed entries of idx are read."""
+    codes = jax.lax.stop_gradient(vq.lookup(vq_params, idx))
     tokens = jnp.where(mask[..., None] > 0, codes, params["mask_token"])
     return jnp.concatenate([vq.flatten(tokens), prev_action], axis=-1)
+
+
+def step_inputs(params, vq_params, vq_cfg, obs, mask, prev_action):
+    """x_t from (masked) observations: codes of observed factors, mask token, a_{t−1}."""
+    return inputs_from_indices(params, vq_params, true_indices(vq_params, vq_cfg, obs, mask), mask, prev_action)
 
 
 def _head_logits(nets: _Nets, params, h):
@@ -86,13 +92,19 @@ def _head_logits(nets: _Nets, params, h):
     return out.reshape(*out.shape[:-1], nets.num_factors, nets.num_codes)
 
 
-def logits(params, cfg: ProxyConfig, vq_params, vq_cfg, obs, mask, prev_actions, resets=None):
-    """Per-factor code logits [B, T, M, K] over windows obs/mask [B, T, M], prev_actions [B, T, A]."""
+def logits_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None):
+    """Per-factor code logits [B, T, M, K] from code indices idx [B, T, M] (observed read only)."""
     nets = _Nets(cfg, *_sizes(vq_params))
-    x = nets.embed.apply(params["embed"], step_inputs(params, vq_params, vq_cfg, obs, mask, prev_actions))
-    h0 = jnp.zeros((obs.shape[0], cfg.hidden))
+    x = nets.embed.apply(params["embed"], inputs_from_indices(params, vq_params, idx, mask, prev_actions))
+    h0 = jnp.zeros((idx.shape[0], cfg.hidden))
     _, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
     return _head_logits(nets, params, hs)
+
+
+def logits(params, cfg: ProxyConfig, vq_params, vq_cfg, obs, mask, prev_actions, resets=None):
+    """Per-factor code logits [B, T, M, K] over windows obs/mask [B, T, M], prev_actions [B, T, A]."""
+    idx = true_indices(vq_params, vq_cfg, obs, mask)
+    return logits_from_indices(params, cfg, vq_params, idx, mask, prev_actions, resets)
 
 
 def masked_cross_entropy(logits_, target_idx, mask, valid=None):
@@ -115,13 +127,19 @@ def _field(batch, name):
     return batch[name] if isinstance(batch, dict) else getattr(batch, name)
 
 
-def loss(params, cfg: ProxyConfig, vq_params, vq_cfg, batch, mask):
-    """Masked CE on a window batch (observations, prev_actions, valid, starts) with masks [B,T,M]."""
-    obs = _field(batch, "observations")
-    target = jax.lax.stop_gradient(vq.encode_indices(vq_params, vq_cfg, obs))
-    lg = logits(params, cfg, vq_params, vq_cfg, obs, mask, _field(batch, "prev_actions"),
-                _field(batch, "starts"))
-    ce, acc = masked_cross_entropy(lg, target, mask, _field(batch, "valid"))
+def loss(params, cfg: ProxyConfig, vq_params, vq_cfg, batch, mask, codes=None):
+    """Masked CE on a window batch (observations, prev_actions, valid, starts) with masks [B,T,M].
+
+    codes [B, T, M]: the frozen Φ codes of the windows' full states, when precomputed; the
+    codes of observed factors are the same whether computed from full or masked states,
+    since every factor has its own encoder.
+    """
+    if codes is None:
+        codes = vq.encode_indices(vq_params, vq_cfg, _field(batch, "observations"))
+    codes = jax.lax.stop_gradient(codes)
+    lg = logits_from_indices(params, cfg, vq_params, codes, mask, _field(batch, "prev_actions"),
+                             _field(batch, "starts"))
+    ce, acc = masked_cross_entropy(lg, codes, mask, _field(batch, "valid"))
     return ce, {"proxy/loss": ce, "proxy/masked_acc": acc, "proxy/observed": mask.mean()}
 
 
@@ -130,7 +148,7 @@ def optimizer(cfg: ProxyConfig):
 
 
 def make_update(cfg: ProxyConfig, vq_cfg):
-    """update(state, (windows, vq_params), key) -> (state, metrics).
+    """update(state, (windows, vq_params[, codes [B, T, M]]), key) -> (state, metrics).
 
     The frozen encoder travels with the batch so one jitted update serves every seed under
     vmap. Masks are drawn in the update: the scenario alternates with the step (dynamic,
@@ -139,22 +157,30 @@ def make_update(cfg: ProxyConfig, vq_cfg):
     opt = optimizer(cfg)
 
     def update(state: training.TrainState, batch, key):
-        windows, vq_params = batch
+        windows, vq_params, *codes = batch
         obs = _field(windows, "observations")
         B, T, M = obs.shape
         mask = masks_lib.training_masks(key, state.step, B, T, M, cfg.eta_range)
-        grads, metrics = jax.grad(loss, has_aux=True)(state.params, cfg, vq_params, vq_cfg, windows, mask)
+        codes = codes[0] if codes else None
+        grads, metrics = jax.grad(loss, has_aux=True)(state.params, cfg, vq_params, vq_cfg, windows, mask, codes)
         return training.apply_gradients(state, grads, opt), metrics
 
     return update
 
 
 def make_sampler(sample_windows):
-    """sample(key, (source, vq_params)) -> (sample_windows(key, source), vq_params)."""
+    """sample(key, (source, vq_params[, codes [N, M]])) -> (windows, vq_params[, codes [B, T, M]]).
+
+    With precomputed dataset codes, the windows' codes are gathered by their `rows`, so the
+    frozen encoder does not run in the update at all.
+    """
 
     def sample(key, data):
-        source, vq_params = data
-        return sample_windows(key, source), vq_params
+        source, vq_params, *codes = data
+        windows = sample_windows(key, source)
+        if not codes:
+            return windows, vq_params
+        return windows, vq_params, codes[0][_field(windows, "rows")]
 
     return sample
 

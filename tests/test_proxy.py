@@ -115,3 +115,18 @@ def test_eta_zero_prediction_equals_true_codes():
     params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
     idx, _ = proxy.step(params, cfg, vq_params, vq_cfg, proxy.init_carry(cfg, 5), obs[:5, 0], jnp.ones((5, 3)), jnp.zeros((5, 1)))
     np.testing.assert_array_equal(idx, vq.encode_indices(vq_params, vq_cfg, obs[:5, 0]))
+
+
+def test_precomputed_codes_give_the_same_loss_and_gradient():
+    vq_cfg, vq_params, obs = _setup()
+    cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
+    params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
+    windows = {"observations": obs[:4], "prev_actions": jnp.zeros((4, 16, 1)),
+               "valid": jnp.ones((4, 16)), "starts": jnp.zeros((4, 16)).at[:, 0].set(1)}
+    mask = masks.sample_masks(jax.random.PRNGKey(1), 0, 0.5, 4, 16, 3)
+    codes = vq.encode_indices(vq_params, vq_cfg, obs[:4])
+    f = jax.jit(jax.value_and_grad(lambda p, c: proxy.loss(p, cfg, vq_params, vq_cfg, windows, mask, c)[0]))
+    (l1, g1), (l2, g2) = f(params, None), f(params, codes)
+    np.testing.assert_allclose(l1, l2, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
