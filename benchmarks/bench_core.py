@@ -101,6 +101,7 @@ class Results:
                    calls_per_s=1.0 / per_call, items_per_s=items_per_call / per_call,
                    item_unit=item_unit, spread=timing.spread, repeats=timing.repeats,
                    number=timing.number, best_calls_per_s=calls_per_unit / timing.best_s,
+                   best_items_per_s=items_per_call * calls_per_unit / timing.best_s,
                    flops_per_call=flops, xla_flops_per_call=xla, gflops=gflops,
                    peak_share=None if gflops is None or not self.peak else gflops / self.peak)
         self.rows.append(row)
@@ -119,6 +120,7 @@ class Results:
             peer=peer_name, peer_rate=None if peer is None else peer["items_per_s"],
             unit=ours["item_unit"],
             ratio=None if peer is None else ours["items_per_s"] / peer["items_per_s"],
+            best_ratio=None if peer is None else ours["best_items_per_s"] / peer["best_items_per_s"],
             note=note))
 
     def note(self, text: str):
@@ -144,19 +146,23 @@ def print_tables(res: Results, info: dict):
               + (f", end {ends[1]['gflops']:.1f} at n={ends[1]['size']})" if len(ends) > 1 else ")"))
     print()
     headers = ["block", "variant", "shape", "compile s", "calls/s", "items/s", "item",
-               "spread", "FLOPs/call", "XLA FLOPs/call", "GFLOP/s", "% peak"]
+               "spread", "best items/s", "FLOPs/call", "XLA FLOPs/call", "GFLOP/s", "% peak"]
     rows = [[r["block"], r["variant"], r["shape"],
              "—" if r["compile_s"] is None else f"{r['compile_s']:.2f}",
              r["calls_per_s"], r["items_per_s"], r["item_unit"], _pct(r["spread"]),
+             r["best_items_per_s"],
              r["flops_per_call"], r["xla_flops_per_call"], r["gflops"], _pct(r["peak_share"])]
             for r in res.rows]
     print(markdown_table(headers, rows))
     if res.peers:
         print()
-        headers = ["comparison", "ours", "ours rate", "peer", "peer rate", "unit", "ours / peer"]
+        headers = ["comparison", "ours", "ours rate", "peer", "peer rate", "unit",
+                   "ours / peer (medians)", "(best repeats)", "note"]
         rows = [[p["comparison"], p["ours"], p["ours_rate"], p["peer"],
                  "skipped" if p["peer_rate"] is None else p["peer_rate"], p["unit"],
-                 "—" if p["ratio"] is None else f"{p['ratio']:.2f}x"] for p in res.peers]
+                 "—" if p["ratio"] is None else f"{p['ratio']:.2f}x",
+                 "—" if p["best_ratio"] is None else f"{p['best_ratio']:.2f}x",
+                 p["note"] or ""] for p in res.peers]
         print(markdown_table(headers, rows))
     if res.notes:
         print()
@@ -564,6 +570,8 @@ def main(argv=None) -> Results:
     res.notes.append("XLA FLOPs/call = XLA's cost analysis of the compiled program (counts every "
                      "elementwise op; 'loop' where the program holds a lax.scan, whose body XLA "
                      "counts once); for the step loop it is T x one step's count")
+    res.notes.append("rates are medians over the repeats; 'best items/s' is the fastest repeat, "
+                     "the better estimate of the unloaded speed when the machine is shared")
     res.notes.append("spread = (slowest - fastest repeat) / median; compile s = trace + lower + "
                      "compile (AOT), or for iql.make_train the first call less one steady call, "
                      "or for the proxy step loop the first window (compile included)")
