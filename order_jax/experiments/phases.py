@@ -1,0 +1,284 @@
+"""Training drivers for the methods the paper compares ORDER with (issue #6), in the
+pipeline's style: every phase is `pipeline._vmapped_chunk` — `chunk` scanned updates in one
+jitted call, vmapped over training seeds — driven by a short host loop over chunks that
+logs per-chunk mean metrics to RUN_DIR/experiments.jsonl and refuses non-finite metrics.
+
+Methods (saved with `policy_io.save_policy` under RUN_DIR/policies/<method>/, per training
+seed in `pipeline.seed_run_dirs(RUN_DIR, seeds)` exactly as the pipeline saves ORDER):
+
+  iql_r        recurrent IQL (baselines.recurrent_iql) on masked windows (training masks)
+  iql_r_fixed  the same, trained on one fixed observation function (`fixed_mask`, drawn once
+               from ExperimentConfig.fixed_seed at ratio fixed_ratio, recorded in the spec)
+  continuous   VAE phase 1 -> IQL head on the VAE posterior means -> Gaussian proxy
+  raw_proxy    Gaussian proxy over the raw factors + the pipeline's "raw" IQL actor (read
+               back from the seed's saved iql_fz policy, so the pipeline must have run first)
+
+Keys: phase p of seed s uses k = fold_in(PRNGKey(s), 100 + p) (the pipeline uses 0..3);
+its init key is fold_in(k, 1 << 20) and chunk c runs with fold_in(k, c). Same seed, same
+numbers.
+
+  ExperimentConfig, preset(name) -> ExperimentConfig, PRESETS
+  fixed_mask(M, ratio, seed) -> tuple of M 0/1 values (at least one observed)
+  train_extras(train_cfg, exp_cfg, run_dir, methods=METHODS, log=print) -> summary dict
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from order_jax import iql, pipeline, policy_io, proxy, training, vq
+from order_jax.baselines import continuous as C
+from order_jax.baselines import raw_proxy as RP
+from order_jax.baselines import recurrent_iql as R
+from order_jax.config import TrainConfig
+from order_jax.data import dataset as ds
+from order_jax.proxy import ProxyConfig
+
+METHODS = ("iql_r", "iql_r_fixed", "continuous", "raw_proxy")
+# Phase names, in key order (their index + 100 is folded into the seed key).
+PHASES = ("iql_r", "iql_r_fixed", "vae", "cont_head", "cont_proxy", "raw_proxy")
+_NEEDS = {"iql_r": ("iql_r",), "iql_r_fixed": ("iql_r_fixed",),
+          "continuous": ("vae", "cont_head", "cont_proxy"), "raw_proxy": ("raw_proxy",)}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Sizes of the extra methods' phases. `iql_r.fixed_mask` is ignored: the fixed variant's
+    mask comes from fixed_ratio / fixed_seed (so one config serves every environment)."""
+    iql_r: R.RecurrentIQLConfig = field(default_factory=R.RecurrentIQLConfig)
+    vae: C.VAEConfig = field(default_factory=C.VAEConfig)
+    cont_head: iql.IQLConfig = field(default_factory=iql.IQLConfig)
+    cont_proxy: ProxyConfig = field(default_factory=ProxyConfig)
+    raw_proxy: ProxyConfig = field(default_factory=ProxyConfig)
+    fixed_ratio: float = 0.5        # share of factors hidden by the fixed observation function
+    fixed_seed: int = 0
+    chunk: int = 1000               # updates per jitted call (per phase: min(chunk, steps))
+    preset: str = "custom"
+
+    def __post_init__(self):
+        if self.chunk < 1:
+            raise ValueError(f"ExperimentConfig.chunk must be >= 1, got {self.chunk}")
+        if not 0.0 <= self.fixed_ratio < 1.0:
+            raise ValueError(f"ExperimentConfig.fixed_ratio must be in [0, 1), got {self.fixed_ratio}")
+        for name, steps in self.phase_steps().items():
+            if steps < 1 or steps % self.chunk_of(name):
+                raise ValueError(f"ExperimentConfig: {name} steps ({steps}) must be a positive "
+                                 f"multiple of the chunk ({self.chunk_of(name)})")
+
+    def phase_steps(self) -> dict[str, int]:
+        return {"iql_r": self.iql_r.steps, "iql_r_fixed": self.iql_r.steps, "vae": self.vae.steps,
+                "cont_head": self.cont_head.steps, "cont_proxy": self.cont_proxy.steps,
+                "raw_proxy": self.raw_proxy.steps}
+
+    def chunk_of(self, phase: str) -> int:
+        return min(self.chunk, self.phase_steps()[phase])
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def preset(name: str, **overrides) -> ExperimentConfig:
+    """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; IQL_R measured at
+    2–16 updates/s here, so it gets 2k updates of a narrower GRU), paper (the baselines'
+    reference sizes and the paper's step counts)."""
+    if name == "tiny":
+        cfg = ExperimentConfig(
+            iql_r=R.RecurrentIQLConfig(gru_hidden=16, embed=(16,), hidden=(32, 32), batch_size=4,
+                                       window=8, steps=20, actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3),
+            vae=C.VAEConfig(enc_hidden=(16,), dec_hidden=(32,), batch_size=64, steps=40),
+            cont_head=iql.IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
+            cont_proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
+            raw_proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
+            chunk=20, preset="tiny")
+    elif name == "quick":
+        cfg = ExperimentConfig(
+            iql_r=R.RecurrentIQLConfig(gru_hidden=64, embed=(64,), batch_size=32, window=32, steps=2000),
+            vae=C.VAEConfig(batch_size=512, steps=3000),
+            cont_head=iql.IQLConfig(steps=20_000),
+            cont_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
+            raw_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
+            chunk=500, preset="quick")
+    elif name == "paper":
+        cfg = ExperimentConfig(
+            iql_r=R.RecurrentIQLConfig(steps=1_000_000),
+            vae=C.VAEConfig(batch_size=1024, steps=200_000),
+            cont_head=iql.IQLConfig(steps=1_000_000),
+            cont_proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
+            raw_proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
+            chunk=5000, preset="paper")
+    else:
+        raise ValueError(f"unknown experiment preset {name!r}; expected one of: {', '.join(PRESETS)}")
+    return dataclasses.replace(cfg, **overrides)
+
+
+PRESETS = ("tiny", "quick", "paper")
+
+
+def fixed_mask(num_factors: int, ratio: float, seed: int) -> tuple:
+    """One observation function: round(ratio·M) factors hidden, chosen by a permutation drawn
+    from PRNGKey(seed); at least one factor stays observed. 1 = observed."""
+    hidden = min(int(round(ratio * num_factors)), num_factors - 1)
+    order = np.asarray(jax.random.permutation(jax.random.PRNGKey(seed), num_factors))
+    mask = np.ones(num_factors)
+    mask[order[:hidden]] = 0.0
+    return tuple(float(v) for v in mask)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chunk: int,
+               log_path: Path, log: Callable, n_seeds: int):
+    for c in range(total // chunk):
+        t0 = time.time()
+        state, metrics = chunk_fn(state, data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
+        means = pipeline._chunk_means(metrics)
+        dt = time.time() - t0
+        bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}")
+        step = (c + 1) * chunk
+        row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
+               "steps_per_s": round(chunk * n_seeds / dt, 1), "metrics": means}
+        with open(log_path, "a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        log(f"[{name}] step {step}/{total}  {pipeline._fmt(means)}  ({row['steps_per_s']:.0f} "
+            f"steps/s{', compile included' if c == 0 else ''})")
+    return state
+
+
+def _keys(seeds, phase: str):
+    idx = 100 + PHASES.index(phase)
+    return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), idx))(seeds)
+
+
+def _init_keys(keys):
+    return jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(keys)
+
+
+def _raw_actors(train_cfg: TrainConfig, run_dir: Path):
+    """The pipeline's raw IQL actor (saved as iql_fz) of every training seed, stacked [S, ...]."""
+    actors, iql_cfg = [], None
+    for seed, d in pipeline.seed_run_dirs(run_dir, train_cfg.seeds).items():
+        try:
+            _, params, spec = policy_io.load_policy(d, "iql_fz", env=train_cfg.env)
+        except policy_io.PolicyFileError as e:
+            raise policy_io.PolicyFileError(
+                f"raw_proxy needs the pipeline's raw IQL actor of seed {seed}: {e} "
+                "(run pipeline.train into this run directory first)") from None
+        actors.append(params)
+        iql_cfg = policy_io._config(iql.IQLConfig, spec["configs"]["iql"], f"{d}: configs.iql")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *actors), iql_cfg
+
+
+def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, methods=METHODS,
+                 log: Callable[[str], None] = print) -> dict:
+    """Trains `methods` on train_cfg's dataset and seeds; saves their policies beside the
+    pipeline's in run_dir; returns {"wall_seconds": {phase: s}, "final_metrics": {...}}."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ValueError(f"train_extras: unknown method(s) {unknown}; expected some of {list(METHODS)}")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    data, _meta, scale, path = pipeline.load_data(train_cfg)
+    obs, M, A = data.observations, data.observations.shape[1], data.actions.shape[1]
+    seeds = jnp.asarray(train_cfg.seeds, jnp.uint32)
+    S = len(train_cfg.seeds)
+    log_path = run_dir / "experiments.jsonl"
+    pipeline.write_json_atomic(run_dir / "experiments_config.json", exp_cfg.to_dict())
+    wall, states, final = {}, {}, {}
+
+    def run(phase, update, sample, data_axes, init_state, phase_data):
+        t0 = time.time()
+        n = exp_cfg.chunk_of(phase)
+        chunk_fn = pipeline._vmapped_chunk(update, sample, n, data_axes)
+        state = _run_phase(phase, chunk_fn, init_state, phase_data, _keys(seeds, phase),
+                           exp_cfg.phase_steps()[phase], n, log_path, log, S)
+        wall[phase] = time.time() - t0
+        rows = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
+        final[phase] = [r for r in rows if r["phase"] == phase][-1]["metrics"]
+        states[phase] = state
+        return state
+
+    # IQL_R: random training masks, and one fixed observation function.
+    rcfgs = {"iql_r": dataclasses.replace(exp_cfg.iql_r, fixed_mask=None),
+             "iql_r_fixed": dataclasses.replace(
+                 exp_cfg.iql_r, fixed_mask=fixed_mask(M, exp_cfg.fixed_ratio, exp_cfg.fixed_seed))}
+    mean, std = obs.mean(0), obs.std(0)
+    for name in ("iql_r", "iql_r_fixed"):
+        if name not in methods:
+            continue
+        rc = rcfgs[name]
+        episodes = ds.make_episodes(data, min_len=rc.window)
+        init = jax.vmap(lambda k: R.init(k, rc, M, A, mean, std, scale))(_init_keys(_keys(seeds, name)))
+        run(name, R.make_update(rc), R.window_sampler(rc), None, init, episodes)
+
+    if "continuous" in methods:
+        vc, hc, pc = exp_cfg.vae, exp_cfg.cont_head, exp_cfg.cont_proxy
+        init = jax.vmap(lambda k: training.create(C.init_from_data(k, vc, obs), C.optimizer(vc)))(
+            _init_keys(_keys(seeds, "vae")))
+        # vq.make_sampler reads only batch_size: uniform rows of the observations.
+        vae = run("vae", C.make_update(vc), vq.make_sampler(vc), None, init, obs).params
+        rep = jax.jit(jax.vmap(lambda p, x: C.represent(p, vc, x), in_axes=(0, None)))
+        batch = pipeline.to_batch(data)
+        head_data = batch._replace(observations=rep(vae, obs), next_observations=rep(vae, data.next_observations))
+        init = jax.vmap(lambda k: iql.init(k, hc, M * vc.latent_dim, A))(_init_keys(_keys(seeds, "cont_head")))
+        run("cont_head", lambda s, b, k: iql.update(hc, s, b, k),
+            lambda k, d: iql.sample_batch(k, d, hc.batch_size), pipeline.HEAD_AXES, init, head_data)
+        episodes = ds.make_episodes(data, min_len=1)
+        init = jax.vmap(lambda k, v: training.create(C.proxy_init(k, pc, v, vc, A), proxy.optimizer(pc)))(
+            _init_keys(_keys(seeds, "cont_proxy")), vae)
+        run("cont_proxy", C.make_proxy_update(pc, vc), proxy.make_sampler(C.window_sampler(pc)),
+            (None, 0), init, (episodes, vae))
+
+    raw_actor = raw_iql_cfg = None
+    if "raw_proxy" in methods:
+        raw_actor, raw_iql_cfg = _raw_actors(train_cfg, run_dir)
+        pc = exp_cfg.raw_proxy
+        enc = RP.encoder_from_data(obs)
+        episodes = ds.make_episodes(data, min_len=1)
+        init = jax.vmap(lambda k: training.create(RP.proxy_init(k, pc, M, A), proxy.optimizer(pc)))(
+            _init_keys(_keys(seeds, "raw_proxy")))
+        run("raw_proxy", RP.make_proxy_update(pc), proxy.make_sampler(C.window_sampler(pc)),
+            (None, None), init, (episodes, enc))
+
+    # ---- save, per training seed (and RUN_DIR/policies = first seed for a multi-seed run)
+    common = {"env": train_cfg.env, "obs_dim": int(M), "act_dim": int(A), "dataset": train_cfg.dataset}
+    targets = dict(pipeline.seed_run_dirs(run_dir, train_cfg.seeds))
+    if S > 1:
+        targets[-1] = run_dir
+    cd = policy_io.config_dict
+    for i, (seed, out) in enumerate(targets.items()):
+        j = 0 if seed == -1 else i
+        take = lambda tree: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
+        meta = {**common, "train_seed": int(train_cfg.seeds[j]), "experiment_preset": exp_cfg.preset}
+        for name in ("iql_r", "iql_r_fixed"):
+            if name in states:
+                extra = {"fixed_mask": list(rcfgs[name].fixed_mask)} if rcfgs[name].fixed_mask else {}
+                policy_io.save_policy(out, name, "iql_r", R.policy_params(take(states[name])),
+                                      {**meta, **extra, "configs": {"iql_r": cd(rcfgs[name])}})
+        if "cont_proxy" in states:
+            params = {"vae": take(states["vae"].params), "proxy": take(states["cont_proxy"].params),
+                      "actor": take(states["cont_head"].actor.params)}
+            policy_io.save_policy(out, "continuous", "continuous", params, {
+                **meta, "configs": {"vae": cd(exp_cfg.vae), "proxy": cd(exp_cfg.cont_proxy),
+                                    "iql": cd(exp_cfg.cont_head)}})
+        if "raw_proxy" in states:
+            params = {"enc": RP.encoder_from_data(obs), "proxy": take(states["raw_proxy"].params),
+                      "actor": take(raw_actor)}
+            policy_io.save_policy(out, "raw_proxy", "raw_proxy", params, {
+                **meta, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}})
+    summary = {"run_dir": str(run_dir), "dataset": path, "seeds": list(train_cfg.seeds),
+               "methods": list(methods), "wall_seconds": wall, "final_metrics": final}
+    pipeline.write_json_atomic(run_dir / "experiments_summary.json", summary)
+    return summary
+
