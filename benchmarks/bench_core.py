@@ -75,7 +75,8 @@ FORMULAS = {
            "the net's layers, X_b = weight grads (= X_f) + input grads of all but the first "
            "layer; Q: (obs+act, *hidden, 1) x2 nets, V: (obs, *hidden, 1), actor: (obs, *hidden, act)",
     "proxy": "B*T*[M*enc(1, 64, 64, D) + 3*M*K*D + 2*(M*D+A)*E + 2*(E*3H + H*3H) + "
-             "head(H, 256, M*K)], enc/head = forward matmul FLOPs of those MLPs",
+             "head(H, 256, M*K)], enc/head = forward matmul FLOPs of those MLPs; "
+             "logits_from_indices: without the first two terms",
 }
 
 
@@ -436,6 +437,8 @@ def bench_proxy(res: Results, mode: dict):
     vq_params = jax.jit(lambda k: vq.init(k, vcfg, M))(jax.random.key(10))
     params = jax.jit(lambda k: proxy.init(k, pcfg, M, K, D, A))(jax.random.key(11))
     per_step = proxy_step_flops(M, K, D, A, pcfg, vcfg)
+    # without the frozen encoder and the nearest-code search (first two terms of the formula)
+    per_step_from_idx = per_step - M * mlp_flops(1, (1, *vcfg.enc_hidden, D))[0] - 3 * M * K * D
     step = jax.jit(lambda p, vp, c, o, m, a: proxy.step(p, pcfg, vp, vcfg, c, o, m, a))
     for B, T in mode["proxy"]:
         # Inputs made with numpy (no compile per input): standard-normal observations, the
@@ -459,6 +462,13 @@ def bench_proxy(res: Results, mode: dict):
 
         compiled_i, c_i, _ = compile_aot(scanned_idx, *args)
 
+        # The training form: codes of the full states precomputed once per dataset, so the
+        # frozen encoder and the nearest-code search leave the per-window work.
+        idx_np = np.asarray(jax.jit(lambda vp, o: vq.encode_indices(vp, vcfg, o))(vq_params, obs))
+        idx_args = (params, vq_params, jnp.asarray(idx_np), mask, prev_a)
+        lgi = lambda p, vp, i, m, a: proxy.logits_from_indices(p, pcfg, vp, i, m, a)
+        compiled_fi, c_fi, _ = compile_aot(lgi, *idx_args)
+
         # Per-step inputs sliced once, outside the timed loop, and already on the device.
         obs_steps = [jnp.asarray(obs_np[:, i]) for i in range(T)]
         mask_steps = [jnp.asarray(mask_np[:, i]) for i in range(T)]
@@ -481,11 +491,14 @@ def bench_proxy(res: Results, mode: dict):
                                      mask_steps[0], a_steps[0])
         xla_loop = None if xla_step is None else T * xla_step
         timings = measure_group({"logits": lambda: block(compiled_l(*args)),
+                                 "from_idx": lambda: block(compiled_fi(*idx_args)),
                                  "idx": lambda: block(compiled_i(*args)),
                                  "loop": loop},
                                 repeats=mode["repeats"], min_time=mode["min_time"])
         res.add("proxy", "proxy.logits (GRU lax.scan over T)", shape, timings["logits"], B * T,
                 "window steps", flops, "loop", c_l)
+        res.add("proxy", "proxy.logits_from_indices (codes precomputed)", shape,
+                timings["from_idx"], B * T, "window steps", B * T * per_step_from_idx, "loop", c_fi)
         ours = res.add("proxy", "scan -> code indices", shape, timings["idx"], B * T,
                        "window steps", flops, "loop", c_i)
         peer = res.add("proxy", "peer: Python loop of jitted proxy.step", shape, timings["loop"],

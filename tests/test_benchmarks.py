@@ -30,6 +30,7 @@ EXPECTED_ROWS = [
     ("iql", "iql.make_train, 5 per call (scan)"),
     ("iql", "reference structure: host numpy sample + 1 jit call/update"),
     ("proxy", "proxy.logits (GRU lax.scan over T)"),
+    ("proxy", "proxy.logits_from_indices (codes precomputed)"),
     ("proxy", "scan -> code indices"),
     ("proxy", "peer: Python loop of jitted proxy.step"),
 ]
