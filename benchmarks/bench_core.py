@@ -9,11 +9,12 @@ every timed call ends in `block_until_ready`):
             against the host-sampled, one-jit-call-per-update loop of the reference JAX IQL
             (written here as that structure around our own iql.update) and d3rlpy's IQL
             (PyTorch, CPU; same nets, batch and data; skipped if d3rlpy is not importable)
-  proxy     proxy.logits (GRU as a lax.scan over the window) against the same network run
-            by a Python loop of jitted proxy.step calls
+  proxy     proxy.logits (GRU as a lax.scan over the window), proxy.logits_from_indices (the
+            training form, codes precomputed), and scan vs the same network run by a
+            Python loop of jitted proxy.step calls (both giving code indices)
 
 Usage:
-  python benchmarks/bench_core.py            # full tables (several minutes on 2 cores)
+  python benchmarks/bench_core.py            # full tables (~10 minutes on 2 busy cores)
   python benchmarks/bench_core.py --quick    # tiny shapes, for CI smoke tests
   python benchmarks/bench_core.py --json out.json --blocks iql,proxy
 The peers live in the optional extra `bench` (pip install -e '.[bench]').
