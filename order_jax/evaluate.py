@@ -14,7 +14,9 @@ start states and masks are nested across η (common random numbers: differences 
 not sampling noise of the start states).
 
 Public:
-  SweepConfig          scenarios, ratios, seeds, episodes, episode_length, masked_value.
+  SweepConfig          scenarios, ratios, seeds, episodes, episode_length, masked_value,
+                       progress_every, block_rows (rows per block; results depend on it, not
+                       on the device count).
   SweepResult          returns / lengths / nonfinite / scores [S, E, N, P], score_mean / score_se
                        [S, E], timings; `.to_dict()` for JSON.
   rollout(env, policy, params, reset_keys [B], policy_keys [B], masks [B, T, M])
@@ -28,7 +30,7 @@ import dataclasses
 import math
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
