@@ -188,6 +188,9 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     if unknown or not methods:
         raise ValueError(f"train_extras: unknown method(s) {unknown}; expected some of {list(METHODS)}")
     run_dir = Path(run_dir)
+    raw_actor = raw_iql_cfg = None
+    if "raw_proxy" in methods:   # before any work: fail fast without the pipeline's actor
+        raw_actor, raw_iql_cfg = _raw_actors(train_cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     data, _meta, scale, path = pipeline.load_data(train_cfg)
     obs, M, A = data.observations, data.observations.shape[1], data.actions.shape[1]
@@ -240,9 +243,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         run("cont_proxy", C.make_proxy_update(pc, vc), proxy.make_sampler(C.window_sampler(pc)),
             (None, 0), init, (episodes, vae))
 
-    raw_actor = raw_iql_cfg = None
     if "raw_proxy" in methods:
-        raw_actor, raw_iql_cfg = _raw_actors(train_cfg, run_dir)
         pc = exp_cfg.raw_proxy
         enc = RP.encoder_from_data(obs)
         episodes = ds.make_episodes(data, min_len=1)

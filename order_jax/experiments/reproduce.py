@@ -1,0 +1,367 @@
+"""Trains and evaluates every method of the paper's comparison and writes Figures 4, 5, 6b–d.
+
+    python -m order_jax.experiments.reproduce --env hopper --seeds 0,1,2
+        [--preset quick|paper|tiny] [--out DIR] [--dataset FILE]
+        [--codebook-sizes 5,10,20,40,80] [--episodes N] [--ratios 0,0.1,...,0.9]
+        [--max-steps N] [--methods iql_r,iql_r_fixed,continuous,raw_proxy]
+        [--block-rows N] [--host-devices N]
+
+What it runs (all training seeds of a run vmapped in one program, see pipeline.py):
+  OUT/main     pipeline.train at the preset's codebook size K (ORDER, oracle, IQL_FZ, IQL_FA)
+               + experiments.phases.train_extras (IQL_R, IQL_R fixed, Continuous, Raw States)
+  OUT/k<K>     pipeline.train with VQConfig.num_codes = K, for each other K of --codebook-sizes
+Then every method of every training seed goes through evaluate.evaluate on both scenarios
+across the η of --ratios; per training seed the score is the mean over its episodes, and a
+curve is the mean over training seeds ± the standard error over training seeds (over the
+episodes when only one seed is given; the JSON says which).
+
+Writes OUT/results.json (everything, per-seed means included), OUT/results.csv,
+OUT/fig4_5.png (Figure 4 = dynamic panel, Figure 5 = reduction panel: order, iql_fa, iql_fz,
+iql_r, iql_r_fixed), OUT/fig6bc.png (discrete vs continuous vs raw, both scenarios) and
+OUT/fig6d.png (score averaged over η vs K, per scenario). A run directory that already holds a
+finished phase set is resumed (pipeline) or reused (extras with the same config), so a second
+call re-evaluates without retraining.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_fixed")
+FIG6BC_METHODS = ("order", "continuous", "raw_proxy")
+EXTRA_METHODS = ("iql_r", "iql_r_fixed", "continuous", "raw_proxy")
+PIPELINE_METHODS = ("oracle", "order", "iql_fz", "iql_fa")
+DEFAULT_K = (5, 10, 20, 40, 80)
+
+
+def _list(conv, flag):
+    def parse(text: str):
+        try:
+            return [conv(t) for t in text.split(",") if t.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag}: expected a comma list of {conv.__name__}, got {text!r}")
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m order_jax.experiments.reproduce",
+                                description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="See docs/REPRODUCE.md.")
+    p.add_argument("--env", default="hopper", help="hopper, walker2d or halfcheetah (default hopper)")
+    p.add_argument("--dataset", default="default",
+                   help="dataset file (default: the embedded hopper-medium; required for other envs)")
+    p.add_argument("--seeds", type=_list(int, "--seeds"), default=[0, 1, 2],
+                   help="comma list of training seeds (default 0,1,2)")
+    p.add_argument("--preset", default="quick", help="quick (default), paper or tiny")
+    p.add_argument("--out", default=None, help="output folder (default runs/reproduce-<env>-<preset>)")
+    p.add_argument("--codebook-sizes", type=_list(int, "--codebook-sizes"), default=list(DEFAULT_K),
+                   help="comma list of K for Figure 6d (default 5,10,20,40,80; '' to skip)")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per training seed (default 10)")
+    p.add_argument("--ratios", type=_list(float, "--ratios"), default=[round(0.1 * i, 1) for i in range(10)],
+                   help="comma list of missing ratios η in [0, 1] (default 0,0.1,...,0.9)")
+    p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
+    p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
+                   help="extra methods to train (default iql_r,iql_r_fixed,continuous,raw_proxy)")
+    p.add_argument("--block-rows", type=int, default=256, help="evaluation rows per block (default 256)")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="CPU devices to shard evaluation over (default: number of cores)")
+    return p
+
+
+def check_args(p: argparse.ArgumentParser, a) -> None:
+    """Checks that need no JAX; each error names its flag."""
+    from order_jax import envs
+    from order_jax.config import PRESETS
+
+    if a.env not in envs.ENV_SPECS:
+        p.error(f"--env: unknown environment {a.env!r}; known: {', '.join(sorted(envs.ENV_SPECS))}")
+    if a.preset not in PRESETS:
+        p.error(f"--preset: unknown preset {a.preset!r}; expected one of {', '.join(PRESETS)}")
+    if a.dataset == "default" and a.env != "hopper":
+        p.error(f"--dataset: the embedded dataset is hopper-medium; give a {a.env} dataset file")
+    if a.dataset != "default" and not Path(a.dataset).is_file():
+        p.error(f"--dataset: {a.dataset} is not a file")
+    if not a.seeds or len(set(a.seeds)) != len(a.seeds) or min(a.seeds) < 0:
+        p.error(f"--seeds: expected distinct non-negative seeds, at least one, got {a.seeds}")
+    if any(k < 2 for k in a.codebook_sizes) or len(set(a.codebook_sizes)) != len(a.codebook_sizes):
+        p.error(f"--codebook-sizes: expected distinct sizes >= 2, got {a.codebook_sizes}")
+    if a.episodes < 1:
+        p.error(f"--episodes: must be >= 1, got {a.episodes}")
+    if not a.ratios or any(not 0.0 <= r <= 1.0 for r in a.ratios):
+        p.error(f"--ratios: expected missing ratios in [0, 1], at least one, got {a.ratios}")
+    if a.max_steps is not None and a.max_steps < 1:
+        p.error(f"--max-steps: must be >= 1, got {a.max_steps}")
+    bad = [m for m in a.methods if m not in EXTRA_METHODS]
+    if bad:
+        p.error(f"--methods: unknown method(s) {bad}; expected some of {', '.join(EXTRA_METHODS)}")
+    if a.block_rows < 1:
+        p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
+    if a.host_devices is not None and a.host_devices < 1:
+        p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def aggregate(per_seed: dict) -> dict:
+    """{train_seed: SweepResult} -> curve {"ratios", "scenarios", "score_mean", "score_se",
+    "per_seed_mean", "se_over"}: mean over seeds of each seed's episode mean; s.e. over seeds
+    (over episodes when there is one seed)."""
+    import numpy as np
+
+    results = list(per_seed.values())
+    first = results[0]
+    means = np.stack([r.score_mean for r in results])                       # [n, S, E]
+    if len(results) > 1:
+        se, over = means.std(0, ddof=1) / math.sqrt(len(results)), "training seeds"
+    else:
+        se, over = first.score_se, "episodes"
+    return {"ratios": list(first.config.ratios), "scenarios": list(first.config.scenarios),
+            "score_mean": means.mean(0).tolist(), "score_se": np.asarray(se).tolist(),
+            "per_seed_mean": {str(s): r.score_mean.tolist() for s, r in per_seed.items()},
+            "se_over": over, "episodes_per_seed": int(first.config.episodes),
+            "episode_length": int(first.episode_length),
+            "eval_wall_s": float(sum(r.timings["compile_s"] + r.timings["run_s"] for r in results))}
+
+
+def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=None, log=print) -> dict:
+    """{method: curve} for `methods` saved in every training seed's folder of run_dir.
+    Each training seed s is evaluated with SweepConfig(seeds=(s,), **sweep_kw), so every method
+    of one seed sees the same start states and masks."""
+    from order_jax import envs, evaluate, pipeline, policy_io
+
+    env = env if env is not None else envs.make_env(env_name)
+    log = log or (lambda *_: None)
+    out = {}
+    for m in methods:
+        per_seed = {}
+        for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
+            policy, params, spec = policy_io.load_policy(d, m, env=env_name)
+            cfg = evaluate.SweepConfig(seeds=(seed,), **sweep_kw)
+            log(f"[reproduce] eval {m} seed {seed} ({d})")
+            per_seed[seed] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
+                                               full_state=policy_io.full_state(spec), log=log)
+        out[m] = aggregate(per_seed)
+    return out
+
+
+# ------------------------------------------------------------------------------ outputs
+
+
+def csv_text(results: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "codebook_size", "scenario", "eta", "score_mean", "score_se", "se_over",
+                "train_seeds"])
+    for key, c in results["methods"].items():
+        k = results["codebook_size_of"].get(key, "")
+        for i, scen in enumerate(c["scenarios"]):
+            for j, eta in enumerate(c["ratios"]):
+                w.writerow([key, k, scen, eta, f"{c['score_mean'][i][j]:.4f}",
+                            f"{c['score_se'][i][j]:.4f}", c["se_over"], len(c["per_seed_mean"])])
+    return buf.getvalue()
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def k_curve(results: dict) -> dict:
+    """Figure 6d's data: {scenario: (K [n], mean over η [n], s.e. [n])}, s.e. over training
+    seeds of each seed's η-averaged score (over η-cells' s.e. in quadrature for one seed)."""
+    import numpy as np
+
+    rows = sorted((k, key) for key, k in results["codebook_size_of"].items())
+    out = {}
+    if not rows:
+        return out
+    for i, scen in enumerate(results["methods"][rows[0][1]]["scenarios"]):
+        ks, ms, ses = [], [], []
+        for k, key in rows:
+            c = results["methods"][key]
+            per = np.array([np.mean(v[i]) for v in c["per_seed_mean"].values()])
+            ks.append(k)
+            ms.append(float(per.mean()))
+            if len(per) > 1:
+                ses.append(float(per.std(ddof=1) / math.sqrt(len(per))))
+            else:
+                se = np.asarray(c["score_se"][i])
+                ses.append(float(np.sqrt(np.sum(se ** 2)) / len(se)))
+        out[scen] = (ks, ms, ses)
+    return out
+
+
+def k_figure(results: dict, path: Path, env: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    data = k_curve(results)
+    if not data:
+        raise ValueError("k_figure: no codebook-size runs in the results")
+    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    for scen, (ks, ms, ses) in data.items():
+        ms, ses = np.asarray(ms), np.asarray(ses)
+        line, = ax.plot(ks, ms, marker="o", label=scen)
+        ax.fill_between(ks, ms - ses, ms + ses, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xscale("log")
+    ax.set_xticks(data[next(iter(data))][0], [str(k) for k in data[next(iter(data))][0]])
+    ax.set_xlabel("codebook size K")
+    ax.set_ylabel("normalised score (mean over η)")
+    ax.set_title(f"{env}: ORDER vs codebook size")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
+    try:
+        fig.savefig(tmp, dpi=120)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
+    from order_jax import plots
+
+    written = []
+    json_path = out / "results.json"
+    _atomic_text(json_path, json.dumps(results, indent=1))
+    _atomic_text(out / "results.csv", csv_text(results))
+    written += [json_path, out / "results.csv"]
+    m = results["methods"]
+    for name, keys, title in (("fig4_5.png", FIG45_METHODS, "Figures 4 (dynamic) and 5 (reduction)"),
+                              ("fig6bc.png", FIG6BC_METHODS, "Figure 6b/c: discrete vs continuous vs raw")):
+        curves = {k: m[k] for k in keys if k in m}
+        if curves:
+            written.append(plots.sweep_figure(curves, out / name, env, title=title))
+    if len(results["codebook_size_of"]) > 1:
+        written.append(k_figure(results, out / "fig6d.png", env))
+    return written
+
+
+# ---------------------------------------------------------------------------------- main
+
+
+def _train_order(cfg, run_dir: Path, log) -> None:
+    from order_jax import pipeline
+
+    done = (run_dir / "summary.json").exists()
+    if done:
+        log(f"[reproduce] {run_dir}: pipeline run already finished, reusing it")
+        return
+    pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log)
+
+
+def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> None:
+    from order_jax.experiments import phases
+
+    summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
+    if summ.exists() and conf.exists():
+        old = json.loads(summ.read_text())
+        if json.loads(conf.read_text()) == exp_cfg.to_dict() and set(methods) <= set(old["methods"]):
+            log(f"[reproduce] {run_dir}: extra methods {methods} already trained, reusing them")
+            return
+    phases.train_extras(cfg, exp_cfg, run_dir, methods=methods, log=log)
+
+
+def run(a, env=None, log=print) -> dict:
+    """Trains (or reuses) and evaluates everything `a` (parsed args) asks for; writes outputs."""
+    import jax
+
+    from order_jax import config
+    from order_jax.experiments import phases
+
+    t0 = time.time()
+    out = Path(a.out or f"runs/reproduce-{a.env}-{a.preset}")
+    seeds = tuple(a.seeds)
+    base = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds)
+    exp_cfg = phases.preset(a.preset)
+    default_k = base.vq.num_codes
+    wall = {}
+
+    t = time.time()
+    _train_order(base, out / "main", log)
+    wall["train_order_main"] = time.time() - t
+    t = time.time()
+    if a.methods:
+        _train_extras(base, exp_cfg, out / "main", tuple(a.methods), log)
+    wall["train_extras"] = time.time() - t
+    k_dirs = {default_k: out / "main"}
+    for k in a.codebook_sizes:
+        if k == default_k:
+            continue
+        t = time.time()
+        cfg_k = dataclasses.replace(base, vq=dataclasses.replace(base.vq, num_codes=k))
+        _train_order(cfg_k, out / f"k{k}", log)
+        wall[f"train_order_k{k}"] = time.time() - t
+        k_dirs[k] = out / f"k{k}"
+
+    sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
+                    block_rows=a.block_rows)
+    t = time.time()
+    if env is None:
+        from order_jax import envs
+
+        env = envs.make_env(a.env)
+    methods = evaluate_run(out / "main", seeds, a.env, PIPELINE_METHODS + tuple(a.methods), sweep_kw,
+                           env=env, log=log)
+    size_of = {"order": default_k} if a.codebook_sizes else {}
+    for k, d in k_dirs.items():
+        if k == default_k or k not in a.codebook_sizes:
+            continue
+        methods[f"order_k{k}"] = evaluate_run(d, seeds, a.env, ("order",), sweep_kw, env=env, log=log)["order"]
+        size_of[f"order_k{k}"] = k
+    wall["evaluate"] = time.time() - t
+    wall["total"] = time.time() - t0
+    results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
+               "default_codebook_size": default_k, "codebook_size_of": size_of,
+               "command": "python -m order_jax.experiments.reproduce " + " ".join(getattr(a, "argv", [])),
+               "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods}
+    written = write_outputs(results, out, a.env)
+    log(f"[reproduce] wrote {', '.join(str(p) for p in written)} (total {wall['total']:.0f} s)")
+    return results
+
+
+def main(argv=None) -> int:
+    p = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = p.parse_args(argv)
+    check_args(p, a)
+    a.argv = argv
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:   # before JAX starts
+        n = a.host_devices or os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    run(a, log=lambda msg: print(msg, flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Experiments (order_jax.experiments): every extra method trains at tiny scale on a tiny
+synthetic dataset, is saved per training seed, loads back through policy_io and runs through
+evaluate.evaluate (on a pure-JAX toy env with hopper's sizes: an MJX compile would cost
+30–60 s); the reproduce outputs are written from those sweeps; bad CLI arguments and bad
+configs give errors naming the flag or field."""
+
+import json
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from order_jax import config, evaluate, iql, pipeline, policy_io
+from order_jax.experiments import phases, reproduce
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_pipeline import _write_synthetic  # noqa: E402
+
+M, A = 11, 3
+SEEDS = (0, 1)
+
+
+class ToyState(NamedTuple):
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    t: jax.Array
+
+
+class ToyEnv:
+    """obs drifts with the action; reward = −|action|², so a policy's actions reach the return."""
+
+    action_size = A
+
+    def reset(self, key):
+        return ToyState(jax.random.normal(key, (M,)), jnp.float32(0), jnp.float32(0), jnp.int32(0))
+
+    def step(self, s, action):
+        obs = 0.9 * s.obs + 0.1 * jnp.pad(action, (0, M - A))
+        return ToyState(obs, -jnp.sum(action ** 2), jnp.float32(0), s.t + 1)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp")
+    data = root / "synthetic.hdf5"
+    _write_synthetic(data, n=960)
+    cfg = config.preset("tiny", dataset=str(data), seeds=SEEDS)
+    run_dir = root / "run"
+    # raw_proxy reads the pipeline's raw IQL actor (saved as iql_fz); an untrained one of the
+    # tiny config stands in for it here, so the test does not train the whole pipeline.
+    for seed, d in pipeline.seed_run_dirs(run_dir, SEEDS).items():
+        actor = iql.init(jax.random.PRNGKey(seed), cfg.raw, M, A).actor.params
+        policy_io.save_policy(d, "iql_fz", "raw", actor, {
+            "env": "hopper", "obs_dim": M, "act_dim": A, "fill": "zero",
+            "configs": {"iql": policy_io.config_dict(cfg.raw)}})
+    summary = phases.train_extras(cfg, phases.preset("tiny"), run_dir, log=lambda s: None)
+    return cfg, run_dir, summary
+
+
+def test_every_method_is_saved_per_seed_and_loads(trained):
+    cfg, run_dir, summary = trained
+    kinds = {"iql_r": "iql_r", "iql_r_fixed": "iql_r", "continuous": "continuous", "raw_proxy": "raw_proxy"}
+    firsts = {}
+    for seed, d in pipeline.seed_run_dirs(run_dir, SEEDS).items():
+        loaded = policy_io.load_policies(d, list(kinds), env="hopper")
+        for m, (_, params, spec) in loaded.items():
+            assert spec["kind"] == kinds[m] and spec["train_seed"] == seed
+        firsts[seed] = loaded
+    # seeds are different runs; RUN_DIR/policies holds the first seed's
+    for m in kinds:
+        a = jax.tree.leaves(firsts[0][m][1])
+        b = jax.tree.leaves(firsts[1][m][1])
+        assert any(not np.array_equal(x, y) for x, y in zip(a, b)), m
+        top = json.loads((run_dir / "policies" / m / "spec.json").read_text())
+        assert top["params_sha256"] == firsts[0][m][2]["params_sha256"]
+    # every phase logged finite metrics for both seeds
+    rows = [json.loads(x) for x in (run_dir / "experiments.jsonl").read_text().splitlines()]
+    assert {r["phase"] for r in rows} == set(phases.PHASES)
+    for r in rows:
+        for v in r["metrics"].values():
+            assert len(v) == 2 and np.all(np.isfinite(v))
+
+
+def test_fixed_variant_records_its_observation_function(trained):
+    _, run_dir, _ = trained
+    spec = json.loads((run_dir / "seed-0" / "policies" / "iql_r_fixed" / "spec.json").read_text())
+    want = list(phases.fixed_mask(M, 0.5, 0))
+    assert spec["fixed_mask"] == want == spec["configs"]["iql_r"]["fixed_mask"]
+    assert sum(want) == M - 6                     # round(0.5 · 11) factors hidden
+    free = json.loads((run_dir / "seed-0" / "policies" / "iql_r" / "spec.json").read_text())
+    assert free["configs"]["iql_r"]["fixed_mask"] is None and "fixed_mask" not in free
+
+
+def test_fixed_mask_properties():
+    for ratio in (0.0, 0.3, 0.5, 0.99):
+        m = np.array(phases.fixed_mask(M, ratio, 3))
+        assert set(np.unique(m)) <= {0.0, 1.0} and m.sum() >= 1
+        assert m.sum() == M - min(round(ratio * M), M - 1)
+    assert phases.fixed_mask(M, 0.5, 1) == phases.fixed_mask(M, 0.5, 1)
+    assert phases.fixed_mask(M, 0.5, 1) != phases.fixed_mask(M, 0.5, 2)
+
+
+def test_policies_run_through_the_sweep_and_reproduce_writes_figures(trained, tmp_path):
+    cfg, run_dir, _ = trained
+    kw = dict(scenarios=("dynamic", "reduction"), ratios=(0.0, 0.5), episodes=2, episode_length=6,
+              block_rows=8)
+    curves = reproduce.evaluate_run(run_dir, SEEDS, "hopper", reproduce.EXTRA_METHODS, kw,
+                                    env=ToyEnv(), log=None)
+    for m, c in curves.items():
+        mean = np.asarray(c["score_mean"])
+        assert mean.shape == (2, 2) and np.all(np.isfinite(mean)), m
+        assert c["se_over"] == "training seeds" and set(c["per_seed_mean"]) == {"0", "1"}
+        per = np.asarray(list(c["per_seed_mean"].values()))
+        np.testing.assert_allclose(mean, per.mean(0), rtol=1e-9)
+        np.testing.assert_allclose(c["score_se"], per.std(0, ddof=1) / np.sqrt(2), rtol=1e-9)
+        # returns are −Σ|a|²: a policy that acts (it does: random init) scores below zero-action
+        zero = np.asarray(evaluate.evaluate("hopper", _zero_policy(), None, evaluate.SweepConfig(seeds=(0,), **kw),
+                                            env=ToyEnv(), log=None).score_mean)
+        assert np.all(mean < zero), m
+    results = {"env": "hopper", "codebook_size_of": {"order": 40, "order_k5": 5},
+               "methods": {**curves, "order": curves["continuous"], "order_k5": curves["raw_proxy"]}}
+    written = reproduce.write_outputs(results, tmp_path, "hopper")
+    names = {p.name for p in written}
+    assert names == {"results.json", "results.csv", "fig4_5.png", "fig6bc.png", "fig6d.png"}
+    assert all(p.stat().st_size > 0 for p in written)
+    ks, ms, _ = reproduce.k_curve(results)["dynamic"]
+    assert ks == [5, 40]
+    assert ms[0] == pytest.approx(np.mean(curves["raw_proxy"]["score_mean"][0]))
+
+
+def _zero_policy():
+    from order_jax import policies
+
+    return policies.Policy(lambda p, b: (), lambda p, c, o, m, a, k: (jnp.zeros((o.shape[0], A)), c))
+
+
+def test_raw_proxy_without_the_pipeline_actor_is_a_clear_error(tmp_path):
+    cfg = config.preset("tiny", seeds=(0,))
+    with pytest.raises(policy_io.PolicyFileError, match="raw IQL actor.*pipeline.train"):
+        phases.train_extras(cfg, phases.preset("tiny"), tmp_path, methods=("raw_proxy",), log=lambda s: None)
+
+
+def test_experiment_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="unknown experiment preset 'huge'"):
+        phases.preset("huge")
+    with pytest.raises(ValueError, match="fixed_ratio"):
+        phases.preset("tiny", fixed_ratio=1.0)
+    with pytest.raises(ValueError, match="vae steps .* multiple of the chunk"):
+        phases.preset("tiny", chunk=30)
+    with pytest.raises(ValueError, match="unknown method"):
+        phases.train_extras(config.preset("tiny"), phases.preset("tiny"), "/nonexistent", methods=("sac",))
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--env", "ant"], "--env: unknown environment 'ant'"),
+    (["--preset", "huge"], "--preset: unknown preset 'huge'"),
+    (["--env", "walker2d"], "--dataset: the embedded dataset is hopper-medium"),
+    (["--dataset", "/no/such.hdf5"], "--dataset: /no/such.hdf5 is not a file"),
+    (["--seeds", "0,0"], "--seeds: expected distinct"),
+    (["--seeds", "a"], "--seeds: expected a comma list of int"),
+    (["--codebook-sizes", "1,5"], "--codebook-sizes: expected distinct sizes >= 2"),
+    (["--episodes", "0"], "--episodes: must be >= 1"),
+    (["--ratios", "0.5,1.5"], "--ratios: expected missing ratios in [0, 1]"),
+    (["--max-steps", "0"], "--max-steps: must be >= 1"),
+    (["--methods", "iql_r,sac"], "--methods: unknown method(s) ['sac']"),
+])
+def test_reproduce_cli_errors_name_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit) as e:
+        reproduce.main(argv)
+    assert e.value.code == 2
+    assert flag in capsys.readouterr().err
