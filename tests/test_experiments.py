@@ -174,3 +174,17 @@ def test_reproduce_cli_errors_name_the_flag(argv, flag, capsys):
         reproduce.main(argv)
     assert e.value.code == 2
     assert flag in capsys.readouterr().err
+
+
+def test_alignment_measures_on_masked_factors(trained):
+    from order_jax.experiments import alignment
+
+    cfg, run_dir, _ = trained
+    pipeline.write_json_atomic(run_dir / "config.json", cfg.to_dict())   # what pipeline.train writes
+    res = alignment.alignment(run_dir, ratios=(0.1, 0.9), windows=4, window=8)
+    assert set(res) == {"continuous", "raw"}          # no ORDER policy in this run dir
+    for v, r in res.items():
+        assert r["ratios"] == [0.1, 0.9] and len(r["measure"]) == 2
+        assert all(np.isfinite(m) and m >= 0 for m in r["measure"]), (v, r)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        alignment.alignment(run_dir / "seed-0", ratios=(0.5,))

@@ -228,6 +228,7 @@ def k_figure(results: dict, path: Path, env: str) -> Path:
         line, = ax.plot(ks, ms, marker="o", label=scen)
         ax.fill_between(ks, ms - ses, ms + ses, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xscale("log")
+    ax.minorticks_off()          # only the K values themselves are labelled
     ax.set_xticks(data[next(iter(data))][0], [str(k) for k in data[next(iter(data))][0]])
     ax.set_xlabel("codebook size K")
     ax.set_ylabel("normalised score (mean over η)")
