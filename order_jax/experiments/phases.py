@@ -199,6 +199,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     log_path = run_dir / "experiments.jsonl"
     pipeline.write_json_atomic(run_dir / "experiments_config.json", exp_cfg.to_dict())
     wall, states, final = {}, {}, {}
+    # Inits are jitted whole: Flax/optax init op by op under vmap is slow on a loaded CPU.
 
     def run(phase, update, sample, data_axes, init_state, phase_data):
         t0 = time.time()
@@ -222,23 +223,23 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
             continue
         rc = rcfgs[name]
         episodes = ds.make_episodes(data, min_len=rc.window)
-        init = jax.vmap(lambda k: R.init(k, rc, M, A, mean, std, scale))(_init_keys(_keys(seeds, name)))
+        init = jax.jit(jax.vmap(lambda k: R.init(k, rc, M, A, mean, std, scale)))(_init_keys(_keys(seeds, name)))
         run(name, R.make_update(rc), R.window_sampler(rc), None, init, episodes)
 
     if "continuous" in methods:
         vc, hc, pc = exp_cfg.vae, exp_cfg.cont_head, exp_cfg.cont_proxy
-        init = jax.vmap(lambda k: training.create(C.init_from_data(k, vc, obs), C.optimizer(vc)))(
+        init = jax.jit(jax.vmap(lambda k: training.create(C.init_from_data(k, vc, obs), C.optimizer(vc))))(
             _init_keys(_keys(seeds, "vae")))
         # vq.make_sampler reads only batch_size: uniform rows of the observations.
         vae = run("vae", C.make_update(vc), vq.make_sampler(vc), None, init, obs).params
         rep = jax.jit(jax.vmap(lambda p, x: C.represent(p, vc, x), in_axes=(0, None)))
         batch = pipeline.to_batch(data)
         head_data = batch._replace(observations=rep(vae, obs), next_observations=rep(vae, data.next_observations))
-        init = jax.vmap(lambda k: iql.init(k, hc, M * vc.latent_dim, A))(_init_keys(_keys(seeds, "cont_head")))
+        init = jax.jit(jax.vmap(lambda k: iql.init(k, hc, M * vc.latent_dim, A)))(_init_keys(_keys(seeds, "cont_head")))
         run("cont_head", lambda s, b, k: iql.update(hc, s, b, k),
             lambda k, d: iql.sample_batch(k, d, hc.batch_size), pipeline.HEAD_AXES, init, head_data)
         episodes = ds.make_episodes(data, min_len=1)
-        init = jax.vmap(lambda k, v: training.create(C.proxy_init(k, pc, v, vc, A), proxy.optimizer(pc)))(
+        init = jax.jit(jax.vmap(lambda k, v: training.create(C.proxy_init(k, pc, v, vc, A), proxy.optimizer(pc))))(
             _init_keys(_keys(seeds, "cont_proxy")), vae)
         run("cont_proxy", C.make_proxy_update(pc, vc), proxy.make_sampler(C.window_sampler(pc)),
             (None, 0), init, (episodes, vae))
@@ -247,7 +248,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         pc = exp_cfg.raw_proxy
         enc = RP.encoder_from_data(obs)
         episodes = ds.make_episodes(data, min_len=1)
-        init = jax.vmap(lambda k: training.create(RP.proxy_init(k, pc, M, A), proxy.optimizer(pc)))(
+        init = jax.jit(jax.vmap(lambda k: training.create(RP.proxy_init(k, pc, M, A), proxy.optimizer(pc))))(
             _init_keys(_keys(seeds, "raw_proxy")))
         run("raw_proxy", RP.make_proxy_update(pc), proxy.make_sampler(C.window_sampler(pc)),
             (None, None), init, (episodes, enc))
@@ -258,9 +259,13 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     if S > 1:
         targets[-1] = run_dir
     cd = policy_io.config_dict
+    # Per-seed slices are taken on the host: indexing device arrays leaf by leaf would compile
+    # one tiny program per leaf shape (measured: ~40 compiles, tens of seconds on this CPU).
+    states, raw_actor = jax.device_get((states, raw_actor))
+    enc = jax.device_get(RP.encoder_from_data(obs))
     for i, (seed, out) in enumerate(targets.items()):
         j = 0 if seed == -1 else i
-        take = lambda tree: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
+        take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[j], tree)  # noqa: E731
         meta = {**common, "train_seed": int(train_cfg.seeds[j]), "experiment_preset": exp_cfg.preset}
         for name in ("iql_r", "iql_r_fixed"):
             if name in states:
@@ -274,7 +279,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
                 **meta, "configs": {"vae": cd(exp_cfg.vae), "proxy": cd(exp_cfg.cont_proxy),
                                     "iql": cd(exp_cfg.cont_head)}})
         if "raw_proxy" in states:
-            params = {"enc": RP.encoder_from_data(obs), "proxy": take(states["raw_proxy"].params),
+            params = {"enc": enc, "proxy": take(states["raw_proxy"].params),
                       "actor": take(raw_actor)}
             policy_io.save_policy(out, "raw_proxy", "raw_proxy", params, {
                 **meta, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}})
