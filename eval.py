@@ -126,18 +126,9 @@ def format_table(env: str, results: dict, scenarios, ratios) -> str:
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    import tempfile
+    from order_jax import atomic
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_text(path, text)
 
 
 def csv_text(results: dict) -> str:

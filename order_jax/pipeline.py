@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import iql, proxy, training, vq
+from order_jax import atomic, iql, proxy, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import formats
@@ -184,12 +184,7 @@ def _restore(mngr, step: int, like, run_dir: Path, phase: str):
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic.write_json(path, obj)
 
 
 def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
@@ -220,9 +215,7 @@ def _read_log(path: Path) -> list[dict]:
 
 
 def _rewrite_log(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-    os.replace(tmp, path)
+    atomic.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
 
 # ------------------------------------------------------------------------- the run

@@ -8,11 +8,11 @@ standard error, one panel per scenario (dynamic missing, factor reduction).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from order_jax import atomic
 
 _TITLES = {"dynamic": "dynamic missing", "reduction": "factor reduction"}
 
@@ -46,15 +46,17 @@ def sweep_figure(curves: dict, path, env: str, title: str | None = None) -> Path
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return save_figure(fig, path, dpi=120)
+
+
+def save_figure(fig, path, dpi: int = 120) -> Path:
+    """Writes `fig` as PNG atomically and closes it."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
+        with atomic.replacing(path, suffix=".tmp.png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

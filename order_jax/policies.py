@@ -41,7 +41,7 @@ class Policy(NamedTuple):
     act: Callable[..., tuple]
 
 
-def _memo(fn):
+def memo(fn):
     """lru_cache that falls back to a fresh build for unhashable arguments (e.g. list fields)."""
     cached = functools.lru_cache(maxsize=None)(fn)
 
@@ -61,7 +61,7 @@ def check_fill(fill: str) -> str:
     return fill
 
 
-@_memo
+@memo
 def raw_policy(action_fn: Callable, fill: str, obs_dim: int) -> Policy:
     """Policy acting on (filled) raw observations with `action_fn(params, x [B, M]) -> [B, A]`.
 
@@ -90,7 +90,7 @@ def raw_policy(action_fn: Callable, fill: str, obs_dim: int) -> Policy:
     return Policy(init_carry, act)
 
 
-@_memo
+@memo
 def _iql_action_fn(iql_cfg) -> Callable:
     from order_jax import iql
 
@@ -105,7 +105,7 @@ def iql_raw_policy(iql_cfg, fill: str, obs_dim: int) -> Policy:
     return raw_policy(_iql_action_fn(iql_cfg), fill, obs_dim)
 
 
-@_memo
+@memo
 def order_policy(vq_cfg, proxy_cfg, iql_cfg) -> Policy:
     """ORDER's deployed policy: a(t) = h(Φ̃(o_≤t, m_≤t, a_<t)).
 

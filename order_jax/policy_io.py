@@ -30,9 +30,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -40,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import serialization
 
-from order_jax import policies
+from order_jax import atomic, policies
 
 FORMAT, VERSION = "order-jax-policy", 1
 PARAMS_FILE, SPEC_FILE = "params.msgpack", "spec.json"
@@ -52,17 +50,7 @@ class PolicyFileError(ValueError):
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_bytes(path, data)
 
 
 def _config(cls, fields: Any, where: str):

@@ -18,31 +18,7 @@ it needs.
 
 from __future__ import annotations
 
-import functools
-from typing import Any, Callable, NamedTuple
-
-try:  # the project's Policy type (order_jax/policies.py); a field-compatible copy otherwise
-    from order_jax.policies import Policy
-except ImportError:  # pragma: no cover - only while policies.py does not exist yet
-    class Policy(NamedTuple):
-        init_carry: Callable[[Any, int], Any]
-        act: Callable[..., tuple]
-
-
-def memo(fn):
-    """lru_cache on the (hashable, frozen-dataclass) config arguments, so the same configs give
-    the same function objects and a jitted evaluator is not recompiled; falls back to a fresh
-    build when an argument is unhashable (e.g. a config holding a list)."""
-    cached = functools.lru_cache(maxsize=None)(fn)
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return cached(*args, **kwargs)
-        except TypeError:
-            return fn(*args, **kwargs)
-
-    return wrapper
+from order_jax.policies import Policy, memo  # noqa: F401  (re-exported for the submodules)
 
 
 def policy_kinds() -> dict:

@@ -173,18 +173,9 @@ def csv_text(results: dict) -> str:
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    import tempfile
+    from order_jax import atomic
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_text(path, text)
 
 
 def k_curve(results: dict) -> dict:
@@ -236,16 +227,9 @@ def k_figure(results: dict, path: Path, env: str) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    from order_jax.plots import save_figure
+
+    return save_figure(fig, path, dpi=120)
 
 
 def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
