@@ -32,9 +32,22 @@ def replacing(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Persists the rename itself (best effort: not every file system fsyncs a folder)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -16,11 +16,12 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from typing import Any, Mapping
 
 import h5py
 import numpy as np
+
+from order_jax import atomic
 
 FORMAT_NAME = "order-jax"
 FORMAT_VERSION = 1
@@ -194,10 +195,7 @@ def write_dataset(
     meta["format_version"] = FORMAT_VERSION
     meta_json = json.dumps(meta, sort_keys=True)
 
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic.replacing(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT_NAME
             f.attrs["format_version"] = FORMAT_VERSION
@@ -209,26 +207,6 @@ def write_dataset(
                 f.create_dataset(k, data=v, **kw)
             g = f.create_group("metadata")
             g.attrs["json"] = meta_json
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        # mkstemp makes the file private (0600); give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    # Persist the rename itself (best effort: not every filesystem lets a folder be fsync'ed).
-    try:
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
 
 
 # ---------------------------------------------------------------------------------------------
