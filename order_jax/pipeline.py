@@ -147,7 +147,7 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     episodes = ds.make_episodes(data, min_len=1)
     return {
         "vq": (vq_init, lambda deps: data.observations),
-        "head": (iql_init(cfg.head, obs_dim * cfg.vq.code_dim), head_data),
+        "head": (iql_init(cfg.head, vq.head_dim(cfg.vq, obs_dim)), head_data),
         "raw": (iql_init(cfg.raw, obs_dim), lambda deps: batch),
         "proxy": (proxy_init, proxy_data),
     }

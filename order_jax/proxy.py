@@ -204,6 +204,6 @@ def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_act
 
 
 def represent(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action):
-    """Φ̃(τ) for the decision head: flattened codes [B, M*D], and the new carry."""
+    """Φ̃(τ) for the decision head (`vq.head_features` of the predicted codes), and the new carry."""
     idx, carry = step(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action)
-    return vq.flatten(vq.lookup(vq_params, idx)), carry
+    return vq.head_features(vq_params, vq_cfg, idx), carry

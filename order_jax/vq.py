@@ -45,6 +45,14 @@ class VQConfig:
     restart_dead: bool = True
     usage_decay: float = 0.99
     restart_threshold: float = 0.05
+    # What the decision head reads for a code assignment: "codes" = the flattened code
+    # vectors [M*D] (the paper's z); "decoded" = the decoder's reconstruction Σ(z) [M], a
+    # fixed function of the same discrete codes in state units.
+    head_input: str = "codes"
+
+    def __post_init__(self):
+        if self.head_input not in ("codes", "decoded"):
+            raise ValueError(f"VQConfig.head_input must be 'codes' or 'decoded', got {self.head_input!r}")
 
 
 def quantize(z_e, codebook):
@@ -124,9 +132,20 @@ def flatten(z):
     return z.reshape(*z.shape[:-2], -1)
 
 
+def head_features(params, cfg: VQConfig, idx):
+    """What the decision head reads for code indices idx [..., M]: the flattened code vectors
+    [..., M*D] (head_input "codes"), or their decoding Σ(z) [..., M] ("decoded")."""
+    z = lookup(params, idx)
+    return flatten(z) if cfg.head_input == "codes" else decode(params, cfg, z)
+
+
+def head_dim(cfg: VQConfig, num_factors: int) -> int:
+    return num_factors * cfg.code_dim if cfg.head_input == "codes" else num_factors
+
+
 def represent(params, cfg: VQConfig, obs):
-    """z = Φ(s) as the decision head sees it: flattened quantised codes [..., M*D]."""
-    return flatten(lookup(params, encode_indices(params, cfg, obs)))
+    """z = Φ(s) as the decision head sees it (see `head_features`)."""
+    return head_features(params, cfg, encode_indices(params, cfg, obs))
 
 
 def decode(params, cfg: VQConfig, z_q):

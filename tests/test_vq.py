@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from order_jax import training, vq
 
@@ -107,3 +108,15 @@ def test_dead_code_restart_keeps_codes_alive():
     assert float(result[True]["vq/dead_codes"]) < 0.1
     assert float(result[True]["vq/dead_codes"]) < float(result[False]["vq/dead_codes"])
     assert float(result[True]["vq/perplexity"]) > float(result[False]["vq/perplexity"])
+
+
+def test_head_features_codes_or_decoded():
+    cfg, params, obs = _small()
+    idx = vq.encode_indices(params, cfg, obs)
+    np.testing.assert_allclose(vq.represent(params, cfg, obs), vq.flatten(vq.lookup(params, idx)))
+    dec_cfg = vq.VQConfig(**{**cfg.__dict__, "head_input": "decoded"})
+    feats = vq.represent(params, dec_cfg, obs)
+    assert feats.shape == (64, 4) and vq.head_dim(dec_cfg, 4) == 4 and vq.head_dim(cfg, 4) == 8
+    np.testing.assert_allclose(feats, vq.decode(params, dec_cfg, vq.lookup(params, idx)), rtol=1e-6)
+    with pytest.raises(ValueError, match="head_input"):
+        vq.VQConfig(head_input="raw")
