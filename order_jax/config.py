@@ -1,8 +1,9 @@
 """Run configuration: one frozen dataclass per phase, gathered in `TrainConfig`, and presets.
 
 Presets:
-  quick  the default; finishes on the embedded hopper-medium data in a few minutes on a
-         2-core CPU, compile included (small step counts, the reference network sizes).
+  quick  the default; finishes on the embedded hopper-medium data in under 10 minutes on a
+         2-core CPU, compile included (small step counts, the reference network sizes); its
+         decision head reads the decoded codes Σ(z) (VQConfig.head_input = "decoded").
   paper  the paper's scale: 200k encoder steps at batch 1024, K = 50 codes, 1M IQL steps,
          200k proxy steps on 64 windows × 64 steps.
   tiny   a few steps of tiny networks, for tests and smoke runs.
@@ -86,7 +87,9 @@ def preset(name: str, **overrides) -> TrainConfig:
     """The named preset with field overrides (e.g. env=, dataset=, seeds=)."""
     if name == "quick":
         cfg = TrainConfig(
-            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000),
+            # The head reads Σ(z), the decoding of the codes (measured: oracle 58.7 vs 47.3 with
+            # the code vectors at this scale; see README "Results").
+            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000, head_input="decoded"),
             head=IQLConfig(steps=20_000),
             raw=IQLConfig(steps=20_000),
             proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
