@@ -62,7 +62,6 @@ def test_choose_checkpoints():
         collect.choose_checkpoints(ck, "medium", medium_step=7)
 
 
-@pytest.mark.skipif(not os.path.exists(EMBEDDED), reason="embedded dataset not built yet")
 def test_embedded_default_loads_and_matches_metadata():
     arrays, meta = read_dataset(EMBEDDED, env="hopper")
     n = arrays["observations"].shape[0]
