@@ -209,9 +209,19 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
 
 
 def _read_log(path: Path) -> list[dict]:
+    """The metrics log; a last line cut short by a kill is dropped (its chunk is redone)."""
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                break
+            raise CheckpointError(f"{path}: line {i + 1} is not valid JSON ({e})") from e
+    return rows
 
 
 def _rewrite_log(path: Path, rows: list[dict]) -> None:

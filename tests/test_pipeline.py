@@ -152,3 +152,12 @@ def test_config_roundtrip_and_chunk_validation(data_path):
         dataclasses.replace(cfg, chunk=7)
     with pytest.raises(ValueError, match="unknown preset"):
         config.preset("huge")
+
+
+def test_metrics_log_cut_by_a_kill_is_tolerated_but_corruption_is_not(tmp_path):
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"phase": "vq", "chunk": 0}\n{"phase": "vq", "chu')
+    assert pipeline._read_log(log) == [{"phase": "vq", "chunk": 0}]
+    log.write_text('{"phase": "vq", "chu\n{"phase": "vq", "chunk": 1}\n')
+    with pytest.raises(pipeline.CheckpointError, match="line 1"):
+        pipeline._read_log(log)
