@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from order_jax import atomic  # no JAX import: XLA_FLAGS can still be set in main()
+
 
 def _floats(text: str) -> list[float]:
     return [float(t) for t in text.split(",") if t.strip()]
@@ -125,12 +127,6 @@ def format_table(env: str, results: dict, scenarios, ratios) -> str:
     return out.getvalue()
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    from order_jax import atomic
-
-    atomic.write_text(path, text)
-
-
 def csv_text(results: dict) -> str:
     import numpy as np
 
@@ -207,8 +203,8 @@ def main(argv=None) -> int:
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})
                     for m, r in results.items()},
     }
-    _atomic_text(out, json.dumps(doc, indent=1))
-    _atomic_text(out.with_suffix(".csv"), csv_text(results))
+    atomic.write_text(out, json.dumps(doc, indent=1))
+    atomic.write_text(out.with_suffix(".csv"), csv_text(results))
     plots.sweep_figure({m: r.to_dict() for m, r in results.items()}, out.with_suffix(".png"), env_name)
     print(f"wrote {out}, {out.with_suffix('.csv')}, {out.with_suffix('.png')}  (total {total:.1f} s)")
     return 0

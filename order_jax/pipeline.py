@@ -183,10 +183,6 @@ def _restore(mngr, step: int, like, run_dir: Path, phase: str):
             f"(corrupt, or written by another config): {type(e).__name__}: {e}") from e
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    atomic.write_json(path, obj)
-
-
 def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
     path = run_dir / "config.json"
     if path.exists():
@@ -205,7 +201,7 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
         raise CheckpointError(f"{run_dir}: nothing to resume (no config.json)")
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(path, cfg.to_dict())
+        atomic.write_json(path, cfg.to_dict())
 
 
 def _read_log(path: Path) -> list[dict]:
@@ -306,7 +302,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
     save_policies(cfg, run_dir, deps)
-    write_json_atomic(run_dir / "summary.json", summary)
+    atomic.write_json(run_dir / "summary.json", summary)
     return summary
 
 

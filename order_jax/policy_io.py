@@ -49,10 +49,6 @@ class PolicyFileError(ValueError):
     """A policy folder is missing, corrupt, or does not fit the requested env/config."""
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    atomic.write_bytes(path, data)
-
-
 def _config(cls, fields: Any, where: str):
     """Rebuilds a frozen config dataclass from JSON; lists become tuples (hashable)."""
     if not isinstance(fields, dict):
@@ -160,8 +156,8 @@ def save_policy(run_dir, method: str, kind: str, params, spec: dict) -> Path:
     text = json.dumps(full, indent=2, sort_keys=True, default=_json_default)
     folder = _folder(run_dir, method)
     folder.mkdir(parents=True, exist_ok=True)
-    _atomic_write(folder / PARAMS_FILE, blob)
-    _atomic_write(folder / SPEC_FILE, text.encode())
+    atomic.write_bytes(folder / PARAMS_FILE, blob)
+    atomic.write_bytes(folder / SPEC_FILE, text.encode())
     return folder
 
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import config, evaluate, iql, pipeline, policy_io
+from order_jax import atomic, config, evaluate, iql, pipeline, policy_io
 from order_jax.experiments import phases, reproduce
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -180,7 +180,7 @@ def test_alignment_measures_on_masked_factors(trained):
     from order_jax.experiments import alignment
 
     cfg, run_dir, _ = trained
-    pipeline.write_json_atomic(run_dir / "config.json", cfg.to_dict())   # what pipeline.train writes
+    atomic.write_json(run_dir / "config.json", cfg.to_dict())   # what pipeline.train writes
     res = alignment.alignment(run_dir, ratios=(0.1, 0.9), windows=4, window=8)
     assert set(res) == {"continuous", "raw"}          # no ORDER policy in this run dir
     for v, r in res.items():

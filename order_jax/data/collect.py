@@ -51,6 +51,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from order_jax import atomic
+
 LEVELS = ("random", "medium", "medium-replay", "medium-expert")
 COLLECT_VERSION = 1
 _CKPT_RE = re.compile(r"step_(\d{10})\.msgpack$")
@@ -64,16 +66,6 @@ def _patch_jax():
         from jax._src import api as _api
 
         jax.device_put_replicated = _api.device_put_replicated
-
-
-def _atomic_write_bytes(path: str, data: bytes) -> None:
-    from order_jax import atomic
-
-    atomic.write_bytes(path, data)
-
-
-def _atomic_write_json(path: str, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,8 +190,8 @@ def load_params(path: str, env: str, settings: PPOSettings):
 
 def save_policy(path: str, params, info: dict) -> None:
     """Writes normaliser + policy params (no value net: smaller) and a .json sidecar."""
-    _atomic_write_bytes(path, params_to_bytes(tuple(params[:2])))
-    _atomic_write_json(os.path.splitext(path)[0] + ".json", info)
+    atomic.write_bytes(path, params_to_bytes(tuple(params[:2])))
+    atomic.write_json(os.path.splitext(path)[0] + ".json", info, indent=1)
 
 
 def list_checkpoints(run_dir: str) -> list[dict]:
@@ -256,7 +248,7 @@ def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None,
             raise ValueError(f"{cpath}: run directory holds a different run ({old}); expected "
                              f"{cfg}. Use another --run-dir.")
     else:
-        _atomic_write_json(cpath, cfg)
+        atomic.write_json(cpath, cfg, indent=1)
     if os.path.exists(os.path.join(run_dir, "DONE")):
         log(f"[collect] {run_dir}: training already finished")
         return list_checkpoints(run_dir)
@@ -274,7 +266,7 @@ def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None,
     start = ckpts[-1]["step"] if ckpts else 0
     restore = load_params(ckpts[-1]["path"], env, settings) if ckpts else None
     if start >= total:
-        _atomic_write_bytes(os.path.join(run_dir, "DONE"), b"")
+        atomic.write_bytes(os.path.join(run_dir, "DONE"), b"")
         return ckpts
     remaining_evals = (total - start) // interval
     if restore is not None:
@@ -303,7 +295,7 @@ def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None,
         if not np.isfinite(ret):
             raise FloatingPointError(f"PPO eval return is {ret} at step {step} ({env}, physics "
                                      f"{spec.physics.as_dict()}): the simulation diverged")
-        _atomic_write_bytes(os.path.join(run_dir, "ckpt", f"step_{step:010d}.msgpack"),
+        atomic.write_bytes(os.path.join(run_dir, "ckpt", f"step_{step:010d}.msgpack"),
                             params_to_bytes(params))
         with open(os.path.join(run_dir, "progress.jsonl"), "a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -348,7 +340,7 @@ def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None,
         progress_fn=progress_fn,
         policy_params_fn=policy_params_fn,
     )
-    _atomic_write_bytes(os.path.join(run_dir, "DONE"), b"")
+    atomic.write_bytes(os.path.join(run_dir, "DONE"), b"")
     return list_checkpoints(run_dir)
 
 

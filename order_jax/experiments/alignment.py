@@ -231,9 +231,9 @@ def main(argv=None) -> int:
     out = Path(a.out) if a.out else Path(a.run_dir) / "alignment"
     res = alignment(a.run_dir, ratios, a.scenario, a.windows, a.window)
     out.mkdir(parents=True, exist_ok=True)
-    from order_jax.pipeline import write_json_atomic
+    from order_jax import atomic
 
-    write_json_atomic(out / "alignment.json", res)
+    atomic.write_json(out / "alignment.json", res)
     measure_figure(res, out / "fig6a_measure.png", f"{a.scenario} missing")
     for v, r in res.items():
         print(f"{v:<11} {r['name']:<15} " + " ".join(f"η={e:g}: {m:.3f}" for e, m in zip(r["ratios"], r["measure"])))

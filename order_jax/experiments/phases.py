@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import iql, pipeline, policy_io, proxy, training, vq
+from order_jax import atomic, iql, pipeline, policy_io, proxy, training, vq
 from order_jax.baselines import continuous as C
 from order_jax.baselines import raw_proxy as RP
 from order_jax.baselines import recurrent_iql as R
@@ -197,7 +197,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     seeds = jnp.asarray(train_cfg.seeds, jnp.uint32)
     S = len(train_cfg.seeds)
     log_path = run_dir / "experiments.jsonl"
-    pipeline.write_json_atomic(run_dir / "experiments_config.json", exp_cfg.to_dict())
+    atomic.write_json(run_dir / "experiments_config.json", exp_cfg.to_dict())
     wall, states, final = {}, {}, {}
     # Inits are jitted whole: Flax/optax init op by op under vmap is slow on a loaded CPU.
 
@@ -285,6 +285,6 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
                 **meta, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}})
     summary = {"run_dir": str(run_dir), "dataset": path, "seeds": list(train_cfg.seeds),
                "methods": list(methods), "wall_seconds": wall, "final_metrics": final}
-    pipeline.write_json_atomic(run_dir / "experiments_summary.json", summary)
+    atomic.write_json(run_dir / "experiments_summary.json", summary)
     return summary
 

@@ -36,6 +36,8 @@ import sys
 import time
 from pathlib import Path
 
+from order_jax import atomic
+
 FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_fixed")
 FIG6BC_METHODS = ("order", "continuous", "raw_proxy")
 EXTRA_METHODS = ("iql_r", "iql_r_fixed", "continuous", "raw_proxy")
@@ -172,12 +174,6 @@ def csv_text(results: dict) -> str:
     return buf.getvalue()
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    from order_jax import atomic
-
-    atomic.write_text(path, text)
-
-
 def k_curve(results: dict) -> dict:
     """Figure 6d's data: {scenario: (K [n], mean over η [n], s.e. [n])}, s.e. over training
     seeds of each seed's η-averaged score (over η-cells' s.e. in quadrature for one seed)."""
@@ -237,8 +233,8 @@ def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
 
     written = []
     json_path = out / "results.json"
-    _atomic_text(json_path, json.dumps(results, indent=1))
-    _atomic_text(out / "results.csv", csv_text(results))
+    atomic.write_text(json_path, json.dumps(results, indent=1))
+    atomic.write_text(out / "results.csv", csv_text(results))
     written += [json_path, out / "results.csv"]
     m = results["methods"]
     for name, keys, title in (("fig4_5.png", FIG45_METHODS, "Figures 4 (dynamic) and 5 (reduction)"),
