@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Evaluate a run directory's policies over a sweep of partial-observability settings.
 
-    python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction]
-                   [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
+    python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction[,fixed]]
+                   [--fixed-mask 1,0,1,...] [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
                    [--methods oracle,order,iql_fz,iql_fa] [--out FILE] [--max-steps N]
 
 Loads RUN_DIR/policies/<method>/ (order_jax.policy_io), runs every method's whole sweep —
@@ -47,7 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default=None, help="environment (default: the one the policies name)")
     p.add_argument("--scenarios", type=_names, default=["dynamic", "reduction"],
                    help="comma list of dynamic (each factor missing each step w.p. η) and/or "
-                        "reduction (each factor missing for the whole episode w.p. η)")
+                        "reduction (each factor missing for the whole episode w.p. η) and/or "
+                        "fixed (the one mask of --fixed-mask at every step; η is then only a label)")
+    p.add_argument("--fixed-mask", type=_floats, default=None, metavar="M0,M1,...",
+                   help="the 'fixed' scenario's observation function: one 0/1 per factor, 1 = observed")
     p.add_argument("--ratios", type=_floats, default=[round(0.1 * i, 1) for i in range(10)],
                    help="comma list of missing ratios η in [0, 1] (default 0,0.1,...,0.9)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
@@ -79,8 +82,16 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
     if a.env is not None and a.env not in envs.ENV_SPECS:
         p.error(f"--env: unknown environment {a.env!r}; known: {', '.join(sorted(envs.ENV_SPECS))}")
     for s in a.scenarios:
-        if s not in ("dynamic", "reduction"):
-            p.error(f"--scenarios: unknown scenario {s!r}; expected dynamic and/or reduction")
+        if s not in ("dynamic", "reduction", "fixed"):
+            p.error(f"--scenarios: unknown scenario {s!r}; expected dynamic, reduction and/or fixed")
+    if ("fixed" in a.scenarios) != (a.fixed_mask is not None):
+        p.error("--fixed-mask: give it exactly when --scenarios includes fixed")
+    if a.fixed_mask is not None:
+        if any(v not in (0.0, 1.0) for v in a.fixed_mask):
+            p.error(f"--fixed-mask: expected 0/1 per factor, got {a.fixed_mask}")
+        n = envs.get_spec(a.env).obs_dim if a.env is not None else None
+        if n is not None and len(a.fixed_mask) != n:
+            p.error(f"--fixed-mask: {len(a.fixed_mask)} entries, but {a.env} has {n} factors")
     if not a.scenarios or len(set(a.scenarios)) != len(a.scenarios):
         p.error("--scenarios: give each scenario once, at least one")
     if not a.ratios:
@@ -173,9 +184,14 @@ def main(argv=None) -> int:
         return 2
     env_name = a.env or next(iter(loaded.values()))[2]["env"]
     spec = envs.get_spec(env_name)
+    if a.fixed_mask is not None and len(a.fixed_mask) != spec.obs_dim:
+        print(f"eval.py: error: --fixed-mask: {len(a.fixed_mask)} entries, but {env_name} has "
+              f"{spec.obs_dim} factors", file=sys.stderr)
+        return 2
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps, block_rows=a.block_rows,
+                               fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask),
                                progress_every=0 if (a.quiet or a.compile_cache) else max((a.max_steps or spec.episode_length) // 10, 1))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "

@@ -42,6 +42,16 @@ from order_jax import masks as masks_lib
 from order_jax.policies import Policy
 
 DEFAULT_RATIOS = tuple(round(0.1 * i, 1) for i in range(10))
+# "fixed": one observation function for every step of every episode (SweepConfig.fixed_mask),
+# e.g. the one IQL_R-fixed was trained on; its η column is only a label.
+SCENARIOS = masks_lib.SCENARIOS + ("fixed",)
+FIXED = len(masks_lib.SCENARIOS)
+
+
+def scenario_index(name) -> int:
+    if name == "fixed":
+        return FIXED
+    return masks_lib.scenario_index(name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,15 +64,24 @@ class SweepConfig:
     masked_value: float = 0.0                       # what masked slots hold when handed over
     progress_every: int = 0                         # print "step t/T" every n steps (0: off)
     block_rows: int = 256                           # rows per block (same on any device count)
+    fixed_mask: tuple | None = None                 # [M] of 0/1 for the "fixed" scenario
 
     def __post_init__(self):
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
         object.__setattr__(self, "ratios", tuple(float(r) for r in self.ratios))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         for s in self.scenarios:
-            masks_lib.scenario_index(s)
-            if not isinstance(s, str):
-                raise ValueError(f"SweepConfig.scenarios: expected names {masks_lib.SCENARIOS}, got {s!r}")
+            if not isinstance(s, str) or s not in SCENARIOS:
+                raise ValueError(f"SweepConfig.scenarios: expected names from {SCENARIOS}, got {s!r}")
+        if self.fixed_mask is not None:
+            fm = tuple(float(v) for v in self.fixed_mask)
+            if not fm or any(v not in (0.0, 1.0) for v in fm):
+                raise ValueError(f"SweepConfig.fixed_mask: expected a sequence of 0/1 (1 = observed), "
+                                 f"got {self.fixed_mask!r}")
+            object.__setattr__(self, "fixed_mask", fm)
+        if ("fixed" in self.scenarios) != (self.fixed_mask is not None):
+            raise ValueError("SweepConfig: the 'fixed' scenario and fixed_mask go together "
+                             f"(scenarios {self.scenarios}, fixed_mask {self.fixed_mask})")
         if not self.scenarios or not self.ratios or not self.seeds:
             raise ValueError("SweepConfig: scenarios, ratios and seeds must be non-empty")
         for r in self.ratios:
@@ -100,6 +119,7 @@ class SweepResult:
             "env": self.env, "scenarios": list(c.scenarios), "ratios": list(c.ratios),
             "seeds": list(c.seeds), "episodes": int(c.episodes),
             "episode_length": int(self.episode_length), "masked_value": float(c.masked_value),
+            "fixed_mask": None if c.fixed_mask is None else list(c.fixed_mask),
             "returns": self.returns.tolist(), "lengths": self.lengths.tolist(),
             "nonfinite": self.nonfinite.tolist(), "scores": self.scores.tolist(),
             "score_mean": self.score_mean.tolist(), "score_se": self.score_se.tolist(),
@@ -118,25 +138,28 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
     """Runs one batch of episodes; pure and unjitted (call it inside jit / shard_map).
 
     reset_keys, policy_keys: [B, 2] PRNG keys; masks: [B, T, M] (1 = observed).
+    A policy with `uses_reward` also gets prev_reward=[B]: the previous step's reward (0 first).
     Returns (returns [B] f32, lengths [B] i32, nonfinite [B] bool). The reward of the step
     that terminates is counted (gym convention); nothing after it. A row whose state turns
     non-finite is ended at that step with that step's reward dropped.
     """
     B, T, _ = masks.shape
     state = jax.vmap(env.reset)(reset_keys)
+    zeros = jnp.zeros((B,), jnp.float32)
     carry0 = (state, policy.init_carry(params, B), jnp.zeros((B, env.action_size), jnp.float32),
-              jnp.zeros((B,), bool), jnp.zeros((B,), jnp.float32), jnp.zeros((B,), jnp.int32),
-              jnp.zeros((B,), bool))
+              zeros, jnp.zeros((B,), bool), zeros, jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
 
     def body(c, xs):
-        state, pcarry, prev_a, done, ret, length, bad = c
+        state, pcarry, prev_a, prev_r, done, ret, length, bad = c
         mask_t, t = xs
         # The only view of the state a policy ever gets: masked slots replaced, not multiplied.
         obs = jnp.where(mask_t > 0, state.obs, masked_value)
         keys_t = jax.vmap(jax.random.fold_in, in_axes=(0, None))(policy_keys, t)
-        action, pcarry = policy.act(params, pcarry, obs, mask_t, prev_a, keys_t)
+        extra = {"prev_reward": prev_r} if policy.uses_reward else {}
+        action, pcarry = policy.act(params, pcarry, obs, mask_t, prev_a, keys_t, **extra)
         nstate = jax.vmap(env.step)(state, action)
         finite = jnp.isfinite(nstate.reward) & jnp.all(jnp.isfinite(nstate.obs), axis=-1)
+        reward = jnp.where(finite, nstate.reward, 0.0)
         alive = ~done
         ret = ret + jnp.where(alive & finite, nstate.reward, 0.0)
         length = length + (alive & finite).astype(jnp.int32)
@@ -149,10 +172,10 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
         if progress is not None and progress_every > 0:
             jax.lax.cond(((t + 1) % progress_every == 0) | (t + 1 == T),
                          lambda: progress(t + 1), lambda: None)
-        return (state, pcarry, action, ndone, ret, length, bad), None
+        return (state, pcarry, action, reward, ndone, ret, length, bad), None
 
     xs = (jnp.swapaxes(masks, 0, 1), jnp.arange(T, dtype=jnp.int32))
-    (_, _, _, _, ret, length, bad), _ = jax.lax.scan(body, carry0, xs)
+    (_, _, _, _, _, ret, length, bad), _ = jax.lax.scan(body, carry0, xs)
     return ret, length, bad
 
 
@@ -200,29 +223,30 @@ def _program(env, policy, T, M, block, devices, progress_every, log):
     rep = NamedSharding(mesh, PartitionSpec())
     progress = _Progress(log) if progress_every else None
 
-    def one_block(params, masked_value, b, keys, scen, eta):
+    def one_block(params, masked_value, fixed, b, keys, scen, eta):
         reset_k, mask_k, pol_k = jax.vmap(_row_keys)(keys)
         m = jax.vmap(lambda k, s, e: masks_lib.sample_masks(k, s, e, 1, T, M)[0])(mask_k, scen, eta)
+        m = jnp.where((scen == FIXED)[:, None, None], jnp.broadcast_to(fixed, m.shape), m)
         cb = None if progress is None else (lambda t: jax.debug.callback(progress, b, t))
         return rollout(env, policy, params, reset_k, pol_k, m, masked_value=masked_value,
                        progress=cb, progress_every=progress_every)
 
-    def per_shard(params, masked_value, keys, scen, eta):
+    def per_shard(params, masked_value, fixed, keys, scen, eta):
         # Fixed-size row blocks run one after another: every block has the same shape whatever
         # the device count, so results do not depend on how the batch was split.
         nb = keys.shape[0] // block
         xs = (jnp.arange(nb), keys.reshape(nb, block, -1), scen.reshape(nb, block),
               eta.reshape(nb, block))
-        out = jax.lax.map(lambda x: one_block(params, masked_value, *x), xs)
+        out = jax.lax.map(lambda x: one_block(params, masked_value, fixed, *x), xs)
         return jax.tree.map(lambda a: a.reshape(nb * block), out)
 
     spec = PartitionSpec("batch")
     # check_vma=False: MJX's solver has lax.cond branches the varying-manual-axes check
     # rejects; rows are independent, so no collective is needed or emitted.
     sharded = jax.shard_map(per_shard, mesh=mesh,
-                            in_specs=(PartitionSpec(), PartitionSpec(), spec, spec, spec),
+                            in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(), spec, spec, spec),
                             out_specs=(spec, spec, spec), check_vma=False)
-    program = jax.jit(sharded, in_shardings=(rep, rep, rows, rows, rows),
+    program = jax.jit(sharded, in_shardings=(rep, rep, rep, rows, rows, rows),
                       out_shardings=(rows, rows, rows))
     # The env rides along so its id() cannot be reused by another env while cached.
     _PROGRAMS[cache_key] = (program, rows, rep, progress, {}, env)
@@ -248,7 +272,11 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     S, E, N, P = cfg.shape
     devices = list(devices if devices is not None else jax.devices())
 
-    scen_ids = np.array([masks_lib.scenario_index(s) for s in cfg.scenarios], np.int32)
+    if cfg.fixed_mask is not None and len(cfg.fixed_mask) != M:
+        raise ValueError(f"SweepConfig.fixed_mask: {len(cfg.fixed_mask)} entries, but {env_name} "
+                         f"observations have {M} factors")
+    fixed = np.asarray(cfg.fixed_mask if cfg.fixed_mask is not None else np.ones(M), np.float32)
+    scen_ids = np.array([scenario_index(s) for s in cfg.scenarios], np.int32)
     etas = np.array(cfg.ratios, np.float32)
     cells_s, cells_e = (1, 1) if full_state else (S, E)
     grid_s = np.broadcast_to(scen_ids[:cells_s, None, None, None], (cells_s, cells_e, N, P))
@@ -269,7 +297,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     program, rows, rep, progress, compiled_cache, _ = _program(
         env, policy, T, M, block, devices, int(cfg.progress_every), log)
     args = (jax.device_put(params, rep), jax.device_put(jnp.float32(cfg.masked_value), rep),
-            *(jax.device_put(a, rows) for a in flat))
+            jax.device_put(fixed, rep), *(jax.device_put(a, rows) for a in flat))
     sig = str(jax.tree.map(lambda a: (a.shape, str(a.dtype)), args))
     log(f"[eval] {env_name}: {n} episodes{f' + {pad} padding' if pad else ''} x {T} steps, "
         f"{len(devices)} device(s), blocks of {block}{', full state' if full_state else ''}")

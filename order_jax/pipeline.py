@@ -238,10 +238,15 @@ def _fmt(means: dict[str, list[float]]) -> str:
 
 
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
-          log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None) -> dict:
+          log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None,
+          skip: tuple[str, ...] = ()) -> dict:
     """Runs (or resumes) every phase; returns the summary. `stop_after=(phase, chunk)` stops
-    the program right after that chunk's checkpoint decision (used to test resume)."""
+    the program right after that chunk's checkpoint decision (used to test resume).
+    `skip=("raw",)` leaves out the raw-state IQL (and its iql_* policies): a codebook-size sweep
+    needs only ORDER, and the raw phase does not depend on the codebook."""
     run_dir = Path(run_dir)
+    if set(skip) - {"raw"}:
+        raise ValueError(f"pipeline.train: only the 'raw' phase can be skipped, got skip={skip}")
     t_start = time.time()
     # Data are validated before anything is written, so a bad dataset leaves no run behind.
     data, meta, scale, path = load_data(cfg)
@@ -255,6 +260,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     deps: dict[str, Any] = {}
     wall: dict[str, float] = {}
     for p_idx, name in enumerate(PHASES):
+        if name in skip:
+            continue
         (init_fn, data_fn), chunk_fn = inits[name], chunks[name]
         keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), p_idx))(seeds)
         total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
@@ -299,9 +306,11 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "run_dir": str(run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),
         "reward_scale": scale, "wall_seconds": {**wall, "total": time.time() - t_start},
         "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
+        "skipped_phases": sorted(skip),
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
-    save_policies(cfg, run_dir, deps)
+    save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
+                  act_dim=int(data.actions.shape[1]))
     atomic.write_json(run_dir / "summary.json", summary)
     return summary
 
@@ -314,13 +323,12 @@ def seed_run_dirs(run_dir: Path, seeds) -> dict[int, Path]:
     return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
 
 
-def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict) -> None:
-    """Writes oracle / order / iql_fz / iql_fa for eval.py, per training seed."""
+def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> None:
+    """Writes oracle / order (and, when the raw phase ran, iql_fz / iql_fa / iql_oracle) for
+    eval.py, per training seed."""
     from order_jax import policy_io
 
     d = cfg.to_dict()
-    obs_dim = int(deps["raw"].actor.params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[-2])
-    act_dim = int(deps["raw"].actor.params["params"]["Dense_0"]["bias"].shape[-1])
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
     order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
     targets = seed_run_dirs(run_dir, cfg.seeds)
@@ -332,10 +340,12 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict) -> None:
         seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
         order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
                         "actor": take(deps["head"].actor.params)}
-        raw_params = take(deps["raw"].actor.params)
         policy_io.save_policy(out, "oracle", "order", order_params,
                               {**seed_meta, "configs": order_cfgs, "full_state": True})
         policy_io.save_policy(out, "order", "order", order_params, {**seed_meta, "configs": order_cfgs})
+        if "raw" not in deps:
+            continue
+        raw_params = take(deps["raw"].actor.params)
         policy_io.save_policy(out, "iql_fz", "raw", raw_params,
                               {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "zero"})
         policy_io.save_policy(out, "iql_fa", "raw", raw_params,

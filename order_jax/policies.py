@@ -5,6 +5,10 @@ A `Policy` is a NamedTuple of two pure, batched functions:
     init_carry(params, batch_size) -> carry
     act(params, carry, obs [B, M], mask [B, M], prev_action [B, A], key [B]) -> (action [B, A], carry)
 
+and a flag `uses_reward` (default False): when True the evaluator also passes
+`prev_reward=` [B], the environment reward of the previous step (0 at an episode's first step),
+as a keyword argument — recurrent baselines in the style of Ni et al. read r_{t−1}.
+
 `mask` is 1 where a factor is observed. Masked slots of `obs` may hold anything (the
 evaluator puts 0 there, tests put NaN): every constructor here clears them with
 `jnp.where(mask > 0, obs, 0)` before reading, never `obs * mask` (NaN * 0 = NaN). `key` is one
@@ -39,6 +43,7 @@ FILLS = ("none", "zero", "last")
 class Policy(NamedTuple):
     init_carry: Callable[[Any, int], Any]
     act: Callable[..., tuple]
+    uses_reward: bool = False
 
 
 def memo(fn):

@@ -186,7 +186,9 @@ def _check_traces(policy, params, spec: dict, where: str) -> None:
         def one(p):
             carry = policy.init_carry(p, 2)
             keys = jax.random.split(jax.random.PRNGKey(0), 2)
-            return policy.act(p, carry, jnp.zeros((2, M)), jnp.ones((2, M)), jnp.zeros((2, A)), keys)[0]
+            extra = {"prev_reward": jnp.zeros((2,))} if policy.uses_reward else {}
+            return policy.act(p, carry, jnp.zeros((2, M)), jnp.ones((2, M)), jnp.zeros((2, A)), keys,
+                              **extra)[0]
         out = jax.eval_shape(one, params)
     except Exception as e:  # noqa: BLE001 — any failure here means params and spec disagree
         raise PolicyFileError(f"{where}: params do not fit the spec (obs_dim {M}, act_dim {A}, "

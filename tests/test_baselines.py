@@ -49,7 +49,8 @@ def _windows(data, T=8, B=6, key=1):
 T_R = 16
 RCFG = R.RecurrentIQLConfig(gru_hidden=32, embed=(32,), hidden=(64, 64), batch_size=32, window=T_R,
                             steps=1000, beta=10.0, discount=0.9, actor_lr=1e-3, critic_lr=1e-3,
-                            value_lr=1e-3, eta_range=(0.3, 0.9))
+                            value_lr=1e-3, eta_range=(0.3, 0.9),
+                            prev_reward=False)   # the bandit's step loop below has no reward to feed
 VCFG = continuous.VAEConfig(latent_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=128, lr=3e-3)
 PCFG = proxy.ProxyConfig(hidden=32, embed=(32,), head=(32,), lr=3e-3, batch_size=16, window=8)
 ICFG = iql.IQLConfig(hidden=(8,))
@@ -370,6 +371,12 @@ def test_policies_save_and_load_through_policy_io(tmp_path):
         assert loaded is pol and spec["kind"] == kinds[name]       # same configs, same functions
         for x, y in zip(jax.tree.leaves(loaded_params), jax.tree.leaves(params)):
             np.testing.assert_array_equal(x, y)
-    bad = {"iql_r": cfg_dict(R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True}))}
-    with pytest.raises(policy_io.PolicyFileError, match="prev_reward"):
-        policy_io.save_policy(tmp_path, "bad", "iql_r", all_params[0], {**meta, "configs": bad})
+    # r_{t-1} as an input: one more input column, and the evaluator is asked for the reward.
+    rcfg = R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True})
+    params_r = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
+        lambda: R.policy_params(R.init(jax.random.PRNGKey(0), rcfg, M_h, A_h))))
+    policy_io.save_policy(tmp_path, "with_r", "iql_r", params_r, {**meta, "configs": {"iql_r": cfg_dict(rcfg)}})
+    loaded, _, _ = policy_io.load_policies(tmp_path, ["with_r"])["with_r"]
+    assert loaded.uses_reward and not expected["iql_r"].uses_reward
+    with pytest.raises(policy_io.PolicyFileError, match="params do not fit"):   # 1 column short
+        policy_io.save_policy(tmp_path, "bad", "iql_r", all_params[0], {**meta, "configs": {"iql_r": cfg_dict(rcfg)}})

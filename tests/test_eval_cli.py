@@ -61,6 +61,10 @@ def _main(monkeypatch, *args):
     (["--scenarios", "dynamic,sideways"], "--scenarios"),
     (["--episodes", "0"], "--episodes"),
     (["--methods", "iql_fz,bogus"], "--methods"),
+    (["--scenarios", "fixed"], "--fixed-mask"),
+    (["--fixed-mask", "1,0,1"], "--fixed-mask"),
+    (["--scenarios", "fixed", "--fixed-mask", "1,0,1"], "--fixed-mask"),
+    (["--scenarios", "fixed", "--fixed-mask", "1,0,1,1,0,1,1,0,1,1,2"], "--fixed-mask"),
 ])
 def test_bad_arguments_fail_naming_the_flag(run_dir, args, flag, monkeypatch, capsys):
     assert _main(monkeypatch, run_dir, *args) == 2

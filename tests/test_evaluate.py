@@ -6,6 +6,7 @@ hopper one step at a time is checked once on a short horizon (two compiles, mark
 Sharded = unsharded on the real physics is in test_eval_cli.py (it needs a fresh process).
 """
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -101,6 +102,26 @@ def test_masked_values_never_reach_the_policy():
     assert (ret2 > base).all()
 
 
+def test_a_reward_reading_policy_gets_the_previous_steps_reward():
+    """uses_reward: act gets prev_reward = r_{t-1} (0 at t = 0); action[0] = prev_reward, so
+    r_t = r_{t-1} + 10 t and the return is known in closed form. A policy without the flag is
+    never passed the keyword (it would raise)."""
+    def act(params, carry, obs, mask, prev_action, key, prev_reward):
+        z = jnp.zeros_like(prev_reward)
+        return jnp.stack([prev_reward, z, z], -1), carry
+    pol = policies.Policy(lambda p, b: (), act, uses_reward=True)
+    ret, length, *_ = _toy_rollout(ToyEnv(), pol, T=15)
+    def closed_form(n):
+        r, total = 0.0, 0.0
+        for t in range(1, n + 1):
+            r = r + 10.0 * t
+            total += r
+        return total
+    np.testing.assert_allclose(ret, [closed_form(n) for n in length], rtol=1e-6)
+    assert (length > 3).any()
+    _toy_rollout(ToyEnv(), _constant_policy(0.0), T=4)   # no prev_reward keyword: no error
+
+
 def test_nonfinite_state_ends_the_episode_and_is_flagged():
     env = ToyEnv(nan_at=2)
     ret, length, bad, horizon, _ = _toy_rollout(env, _constant_policy(0.0), T=15)
@@ -163,10 +184,38 @@ def test_rerun_is_deterministic_and_reuses_the_program(toy_sweep):
 def test_sweep_config_rejects_bad_values():
     with pytest.raises(ValueError, match="outside"):
         evaluate.SweepConfig(ratios=(0.1, 1.5))
-    with pytest.raises(ValueError, match="unknown scenario"):
+    with pytest.raises(ValueError, match="expected names"):
         evaluate.SweepConfig(scenarios=("dynamic", "sideways"))
     with pytest.raises(ValueError, match="episodes"):
         evaluate.SweepConfig(episodes=0)
+    with pytest.raises(ValueError, match="go together"):
+        evaluate.SweepConfig(scenarios=("fixed",))
+    with pytest.raises(ValueError, match="go together"):
+        evaluate.SweepConfig(fixed_mask=(1, 0))
+    with pytest.raises(ValueError, match="0/1"):
+        evaluate.SweepConfig(scenarios=("fixed",), fixed_mask=(1, 0.5))
+
+
+def test_fixed_scenario_shows_exactly_the_fixed_mask_at_every_step(toy_sweep):
+    """Beside the random scenarios in one program: each row's spy sees the fixed mask (observed
+    share known exactly; which factors, via a spy reading factor 1 only), whatever its η."""
+    _, env, frac, _ = toy_sweep
+    fm = (1, 0, 1, 1, 0, 0, 1, 0, 1, 1, 0)
+    cfg = evaluate.SweepConfig(scenarios=("dynamic", "fixed"), ratios=(0.0, 0.7), seeds=(0,),
+                               episodes=8, episode_length=12, block_rows=32, fixed_mask=fm)
+    res = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None)
+    base = np.array([[sum(10.0 * t for t in range(1, n + 1)) for n in row] for row in res.lengths[1].reshape(2, -1)])
+    want = base + res.lengths[1].reshape(2, -1) * np.mean(fm)
+    np.testing.assert_allclose(res.returns[1].reshape(2, -1), want, rtol=1e-6)    # both η columns
+    dyn_full = res.returns[0, 0].ravel() - np.array([sum(10.0 * t for t in range(1, n + 1))
+                                                    for n in res.lengths[0, 0].ravel()])
+    np.testing.assert_allclose(dyn_full, res.lengths[0, 0].ravel())             # η = 0: all seen
+    one = _spy_policy(lambda o, m: m[:, 1] + m[:, 2])                            # factor 1 hidden
+    r1 = evaluate.evaluate("hopper", one, None, cfg, env=env, log=None)
+    extra = r1.returns[1] - np.vectorize(lambda n: sum(10.0 * t for t in range(1, n + 1)))(r1.lengths[1])
+    np.testing.assert_allclose(extra, r1.lengths[1] * 1.0)
+    with pytest.raises(ValueError, match="3 entries"):
+        evaluate.evaluate("hopper", frac, None, dataclasses.replace(cfg, fixed_mask=(1, 0, 1)), env=env, log=None)
 
 
 # ------------------------------------------------------------ the real MJX hopper

@@ -122,12 +122,32 @@ def test_policies_run_through_the_sweep_and_reproduce_writes_figures(trained, tm
         zero = np.asarray(evaluate.evaluate("hopper", _zero_policy(), None, evaluate.SweepConfig(seeds=(0,), **kw),
                                             env=ToyEnv(), log=None).score_mean)
         assert np.all(mean < zero), m
-    results = {"env": "hopper", "codebook_size_of": {"order": 40, "order_k5": 5},
-               "methods": {**curves, "order": curves["continuous"], "order_k5": curves["raw_proxy"]}}
+    # The fixed observation function, evaluated through the same path, cached on disk.
+    mask = phases.fixed_mask(M, 0.5, 0)
+    fkw = dict(kw, scenarios=("fixed",), ratios=(0.5,), fixed_mask=mask)
+    msgs = []
+    fixed = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), fkw, env=ToyEnv(),
+                                   log=msgs.append, cache_dir=tmp_path / "cache")
+    assert np.asarray(fixed["iql_r_fixed"]["score_mean"]).shape == (1, 1)
+    assert not any("cached" in m for m in msgs)
+    again = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), fkw, env=None,
+                                   log=msgs.append, cache_dir=tmp_path / "cache")
+    assert again == json.loads(json.dumps(fixed)) and any("cached" in m for m in msgs)
+    other = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), dict(fkw, episodes=3),
+                                   env=ToyEnv(), log=None, cache_dir=tmp_path / "cache")
+    assert other["iql_r_fixed"]["episodes_per_seed"] == 3        # another sweep: not the cache
+    results = {"env": "hopper", "preset": "tiny", "train_seeds": list(SEEDS),
+               "codebook_size_of": {"order": 40, "order_k5": 5}, "wall_seconds": {"total": 1.0},
+               "methods": {**curves, "order": curves["continuous"], "order_k5": curves["raw_proxy"]},
+               "fixed": {"mask": list(mask), "hidden_factors": ["a"], "episodes_per_seed": 2,
+                         "methods": fixed}}
     written = reproduce.write_outputs(results, tmp_path, "hopper")
     names = {p.name for p in written}
-    assert names == {"results.json", "results.csv", "fig4_5.png", "fig6bc.png", "fig6d.png"}
+    assert names == {"results.json", "results.csv", "results.md", "fig4_5.png", "fig6bc.png", "fig6d.png"}
     assert all(p.stat().st_size > 0 for p in written)
+    assert "fixed,0.5" in (tmp_path / "results.csv").read_text()
+    md = (tmp_path / "results.md").read_text()
+    assert "## fixed observation function" in md and "| iql_r_fixed |" in md and "| 5 |" in md
     ks, ms, _ = reproduce.k_curve(results)["dynamic"]
     assert ks == [5, 40]
     assert ms[0] == pytest.approx(np.mean(curves["raw_proxy"]["score_mean"][0]))

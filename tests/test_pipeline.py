@@ -96,6 +96,22 @@ def test_same_seed_gives_identical_metrics(run_a, data_path, tmp_path):
     assert [r["metrics"] for r in _rows(tmp_path / "b")] == [r["metrics"] for r in _rows(run_dir)]
 
 
+def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path):
+    """A codebook-size sweep skips the raw IQL: ORDER's phases (own keys) give the same metrics,
+    only oracle/order are saved, and no raw checkpoint is written."""
+    run_dir, summary = run_a
+    from order_jax import policy_io
+
+    got = pipeline.train(_cfg(data_path), tmp_path / "k", log=lambda s: None, skip=("raw",))
+    assert got["skipped_phases"] == ["raw"] and "raw" not in got["final_metrics"]
+    for p in ("vq", "head", "proxy"):
+        assert got["final_metrics"][p] == summary["final_metrics"][p]
+    assert set(policy_io.load_policies(tmp_path / "k")) == {"oracle", "order"}
+    assert not (tmp_path / "k" / "checkpoints" / "raw").exists()
+    with pytest.raises(ValueError, match="only the 'raw'"):
+        pipeline.train(_cfg(data_path), tmp_path / "k2", skip=("vq",))
+
+
 @pytest.mark.parametrize("stop,every", [(("vq", 1), 1), (("head", 0), 1), (("proxy", 1), 1), (("raw", 0), 2)])
 def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_path, stop, every):
     """every=2 stops before the phase's first checkpoint: the resumed run redoes that chunk

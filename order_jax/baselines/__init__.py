@@ -38,10 +38,6 @@ def policy_kinds() -> dict:
 
     def build_iql_r(spec, where):
         c = cfg(spec, where, recurrent_iql.RecurrentIQLConfig, "iql_r", ("iql_r",))
-        if c.prev_reward:
-            raise policy_io.PolicyFileError(
-                f"{where}: configs.iql_r.prev_reward is true, but the evaluator's Policy "
-                f"interface passes no previous reward")
         return recurrent_iql.policy(c, int(spec["act_dim"]))
 
     def build_continuous(spec, where):

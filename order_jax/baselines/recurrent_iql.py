@@ -65,7 +65,7 @@ class RecurrentIQLConfig:
     exp_adv_max: float = 100.0
     eta_range: tuple = (0.1, 0.9)     # as the proxy encoder's training masks
     fixed_mask: tuple | None = None   # [M] of 0/1: train on this one observation function
-    prev_reward: bool = False         # feed r_{t−1} (the Policy interface has no reward: see act)
+    prev_reward: bool = True          # feed r_{t−1} (Ni et al.'s (o_t, a_{t−1}, r_{t−1}) inputs)
 
     def __post_init__(self):
         for name in ("embed", "hidden", "eta_range"):
@@ -321,9 +321,9 @@ def policy(cfg: RecurrentIQLConfig, act_dim: int) -> Policy:
     """IQL_R as a Policy; params = policy_params(state); carry = the actor GRU state [B, H].
 
     act(params, carry, obs [B, M], mask [B, M], prev_action [B, A], key, prev_reward=None):
-    deterministic tanh(mean). With cfg.prev_reward the evaluator must pass `prev_reward` [B]
-    (the raw environment reward of the previous step; 0 at an episode's first step) — the
-    project's Policy interface does not carry it, so the default config does not use it.
+    deterministic tanh(mean). With cfg.prev_reward the policy has `uses_reward`, and the
+    evaluator passes `prev_reward` [B] (the raw environment reward of the previous step; 0 at an
+    episode's first step), put on the training scale here with norm["reward_scale"].
     """
     nets = _Nets(cfg, act_dim)
 
@@ -341,4 +341,4 @@ def policy(cfg: RecurrentIQLConfig, act_dim: int) -> Policy:
         mean, _ = nets.actor.apply(params["actor"]["head"], h)
         return mean, carry
 
-    return Policy(init_carry, act)
+    return Policy(init_carry, act, uses_reward=bool(cfg.prev_reward))

@@ -18,9 +18,16 @@ episodes when only one seed is given; the JSON says which).
 Writes OUT/results.json (everything, per-seed means included), OUT/results.csv,
 OUT/fig4_5.png (Figure 4 = dynamic panel, Figure 5 = reduction panel: order, iql_fa, iql_fz,
 iql_r, iql_r_fixed), OUT/fig6bc.png (discrete vs continuous vs raw, both scenarios) and
-OUT/fig6d.png (score averaged over η vs K, per scenario). A run directory that already holds a
-finished phase set is resumed (pipeline) or reused (extras with the same config), so a second
-call re-evaluates without retraining.
+OUT/fig6d.png (score averaged over η vs K, per scenario), and OUT/results.md (the same numbers
+as tables). The codebook-size runs skip the raw-state IQL phase (it does not depend on K).
+
+Beside the two random scenarios, every method is also evaluated on the one fixed observation
+function IQL_R-fixed was trained on (`phases.fixed_mask`; evaluate's "fixed" scenario), with as
+many episodes per training seed as one seed's random sweep has rows, so the compiled sweep is
+reused. A run directory that already holds a finished phase set is resumed (pipeline) or
+reused (extras with the same config), and an evaluation already in OUT/eval_cache/ with the same
+sweep and the same policy checksums is read back, so a second call retrains and re-evaluates
+nothing it already has.
 """
 
 from __future__ import annotations
@@ -74,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
                    help="extra methods to train (default iql_r,iql_r_fixed,continuous,raw_proxy)")
-    p.add_argument("--block-rows", type=int, default=256, help="evaluation rows per block (default 256)")
+    p.add_argument("--block-rows", type=int, default=100,
+                   help="evaluation rows per block (default 100: one seed's 2 x 10 x 10 sweep is one "
+                        "block per core on 2 cores, no padding rows)")
     p.add_argument("--host-devices", type=int, default=None,
                    help="CPU devices to shard evaluation over (default: number of cores)")
     return p
@@ -136,16 +145,42 @@ def aggregate(per_seed: dict) -> dict:
             "eval_wall_s": float(sum(r.timings["compile_s"] + r.timings["run_s"] for r in results))}
 
 
-def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=None, log=print) -> dict:
+def _cache_key(run_dir: Path, seeds, env_name: str, method: str, sweep_kw: dict) -> dict:
+    """What an evaluation depends on: the sweep, the env and every seed's params checksum."""
+    from order_jax import pipeline
+
+    sums = {}
+    for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
+        spec = json.loads((d / "policies" / method / "spec.json").read_text())
+        sums[str(seed)] = spec.get("params_sha256")
+    return {"env": env_name, "method": method, "run_dir": str(run_dir),
+            "sweep": json.loads(json.dumps(sweep_kw)), "params_sha256": sums}
+
+
+def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=None, log=print,
+                 cache_dir: Path | None = None) -> dict:
     """{method: curve} for `methods` saved in every training seed's folder of run_dir.
     Each training seed s is evaluated with SweepConfig(seeds=(s,), **sweep_kw), so every method
-    of one seed sees the same start states and masks."""
+    of one seed sees the same start states and masks. With `cache_dir`, a curve whose inputs
+    (_cache_key) match a file there is read back instead of re-run; new curves are written."""
     from order_jax import envs, evaluate, pipeline, policy_io
 
-    env = env if env is not None else envs.make_env(env_name)
     log = log or (lambda *_: None)
     out = {}
     for m in methods:
+        path = key = None
+        if cache_dir is not None:
+            key = _cache_key(Path(run_dir), seeds, env_name, m, sweep_kw)
+            tag = "-".join(sweep_kw.get("scenarios", ("dynamic", "reduction")))
+            path = Path(cache_dir) / f"{Path(run_dir).name}-{m}-{tag}.json"
+            if path.exists():
+                cached = json.loads(path.read_text())
+                if cached.get("key") == key:
+                    log(f"[reproduce] eval {m} ({run_dir}, {tag}): cached in {path}")
+                    out[m] = cached["curve"]
+                    continue
+        if env is None:
+            env = envs.make_env(env_name)
         per_seed = {}
         for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
             policy, params, spec = policy_io.load_policy(d, m, env=env_name)
@@ -154,6 +189,8 @@ def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=Non
             per_seed[seed] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
                                                full_state=policy_io.full_state(spec), log=log)
         out[m] = aggregate(per_seed)
+        if path is not None:
+            atomic.write_json(path, {"key": key, "curve": out[m]})
     return out
 
 
@@ -171,6 +208,10 @@ def csv_text(results: dict) -> str:
             for j, eta in enumerate(c["ratios"]):
                 w.writerow([key, k, scen, eta, f"{c['score_mean'][i][j]:.4f}",
                             f"{c['score_se'][i][j]:.4f}", c["se_over"], len(c["per_seed_mean"])])
+    for key, c in (results.get("fixed") or {}).get("methods", {}).items():
+        w.writerow([key, results["codebook_size_of"].get(key, ""), "fixed", c["ratios"][0],
+                    f"{c['score_mean'][0][0]:.4f}", f"{c['score_se'][0][0]:.4f}", c["se_over"],
+                    len(c["per_seed_mean"])])
     return buf.getvalue()
 
 
@@ -228,6 +269,47 @@ def k_figure(results: dict, path: Path, env: str) -> Path:
     return save_figure(fig, path, dpi=120)
 
 
+def _cell(c, i, j) -> str:
+    return f"{c['score_mean'][i][j]:.1f} ± {c['score_se'][i][j]:.1f}"
+
+
+def markdown(results: dict) -> str:
+    """The results as Markdown tables: methods × η per scenario, the fixed observation function,
+    score vs K, wall times."""
+    m = results["methods"]
+    lines = [f"# {results['env']} ({results['preset']} preset), training seeds "
+             f"{results['train_seeds']}", "",
+             f"Normalised score, mean ± s.e. over {next(iter(m.values()))['se_over']}; "
+             f"{next(iter(m.values()))['episodes_per_seed']} episodes per training seed per cell.", ""]
+    first = next(iter(m.values()))
+    for i, scen in enumerate(first["scenarios"]):
+        lines += [f"## {scen}", "", "| method | " + " | ".join(f"η={r:g}" for r in first["ratios"]) + " |",
+                  "|---|" + "---|" * len(first["ratios"])]
+        for key, c in m.items():
+            lines.append(f"| {key} | " + " | ".join(_cell(c, i, j) for j in range(len(c["ratios"]))) + " |")
+        lines.append("")
+    fixed = results.get("fixed")
+    if fixed:
+        lines += ["## fixed observation function", "",
+                  f"mask {fixed['mask']} (1 = observed; hidden: {', '.join(fixed['hidden_factors'])}), "
+                  f"{fixed['episodes_per_seed']} episodes per training seed", "",
+                  "| method | score |", "|---|---|"]
+        for key, c in fixed["methods"].items():
+            lines.append(f"| {key} | {_cell(c, 0, 0)} |")
+        lines.append("")
+    kc = k_curve(results)
+    if kc:
+        lines += ["## codebook size (mean over η)", "", "| K | " + " | ".join(kc) + " |",
+                  "|---|" + "---|" * len(kc)]
+        ks = next(iter(kc.values()))[0]
+        for n, k in enumerate(ks):
+            lines.append(f"| {k} | " + " | ".join(f"{v[1][n]:.1f} ± {v[2][n]:.1f}" for v in kc.values()) + " |")
+        lines.append("")
+    lines += ["## wall time (s)", "", "| part | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.0f} |" for k, v in results["wall_seconds"].items()]
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
     from order_jax import plots
 
@@ -235,7 +317,8 @@ def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
     json_path = out / "results.json"
     atomic.write_text(json_path, json.dumps(results, indent=1))
     atomic.write_text(out / "results.csv", csv_text(results))
-    written += [json_path, out / "results.csv"]
+    atomic.write_text(out / "results.md", markdown(results))
+    written += [json_path, out / "results.csv", out / "results.md"]
     m = results["methods"]
     for name, keys, title in (("fig4_5.png", FIG45_METHODS, "Figures 4 (dynamic) and 5 (reduction)"),
                               ("fig6bc.png", FIG6BC_METHODS, "Figure 6b/c: discrete vs continuous vs raw")):
@@ -250,14 +333,14 @@ def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
 # ---------------------------------------------------------------------------------- main
 
 
-def _train_order(cfg, run_dir: Path, log) -> None:
+def _train_order(cfg, run_dir: Path, log, skip=()) -> None:
     from order_jax import pipeline
 
     done = (run_dir / "summary.json").exists()
     if done:
         log(f"[reproduce] {run_dir}: pipeline run already finished, reusing it")
         return
-    pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log)
+    pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log, skip=skip)
 
 
 def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> None:
@@ -300,31 +383,50 @@ def run(a, env=None, log=print) -> dict:
             continue
         t = time.time()
         cfg_k = dataclasses.replace(base, vq=dataclasses.replace(base.vq, num_codes=k))
-        _train_order(cfg_k, out / f"k{k}", log)
+        _train_order(cfg_k, out / f"k{k}", log, skip=("raw",))
         wall[f"train_order_k{k}"] = time.time() - t
         k_dirs[k] = out / f"k{k}"
 
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
                     block_rows=a.block_rows)
-    t = time.time()
+    cache = out / "eval_cache"
     if env is None:
         from order_jax import envs
 
-        env = envs.make_env(a.env)
-    methods = evaluate_run(out / "main", seeds, a.env, PIPELINE_METHODS + tuple(a.methods), sweep_kw,
-                           env=env, log=log)
+        env = envs.make_env(a.env)      # one env for every sweep: compiled programs are reused
+    t = time.time()
+    trained = PIPELINE_METHODS + tuple(a.methods)
+    methods = evaluate_run(out / "main", seeds, a.env, trained, sweep_kw, env=env, log=log, cache_dir=cache)
     size_of = {"order": default_k} if a.codebook_sizes else {}
     for k, d in k_dirs.items():
         if k == default_k or k not in a.codebook_sizes:
             continue
-        methods[f"order_k{k}"] = evaluate_run(d, seeds, a.env, ("order",), sweep_kw, env=env, log=log)["order"]
+        methods[f"order_k{k}"] = evaluate_run(d, seeds, a.env, ("order",), sweep_kw, env=env, log=log,
+                                              cache_dir=cache)["order"]
         size_of[f"order_k{k}"] = k
     wall["evaluate"] = time.time() - t
+    # The fixed observation function: as many episodes as one seed's random sweep has rows.
+    from order_jax import envs
+
+    M = envs.get_spec(a.env).obs_dim
+    mask = phases.fixed_mask(M, exp_cfg.fixed_ratio, exp_cfg.fixed_seed)
+    hidden_share = round(1.0 - sum(mask) / M, 3)
+    fixed_kw = dict(sweep_kw, scenarios=("fixed",), ratios=(hidden_share,), fixed_mask=mask,
+                    episodes=2 * len(a.ratios) * a.episodes)
+    t = time.time()
+    fixed_methods = tuple(x for x in trained if x != "oracle")
+    fixed = {"mask": list(mask), "hidden_share": hidden_share,
+             "hidden_factors": [envs.get_spec(a.env).factor_names[i] for i in range(M) if mask[i] == 0],
+             "episodes_per_seed": fixed_kw["episodes"],
+             "methods": evaluate_run(out / "main", seeds, a.env, fixed_methods, fixed_kw, env=env,
+                                     log=log, cache_dir=cache)}
+    wall["evaluate_fixed"] = time.time() - t
     wall["total"] = time.time() - t0
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
                "command": "python -m order_jax.experiments.reproduce " + " ".join(getattr(a, "argv", [])),
-               "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods}
+               "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods,
+               "fixed": fixed}
     written = write_outputs(results, out, a.env)
     log(f"[reproduce] wrote {', '.join(str(p) for p in written)} (total {wall['total']:.0f} s)")
     return results
