@@ -12,8 +12,8 @@ the measure is taken on masked factors at valid steps only:
   raw         normalised MSE of the standardised factor value (var of a standardised factor = 1)
 
 The t-SNE panels (scikit-learn's `TSNE`) embed, per variant and ratio, the flattened true and
-proxy representations of the same steps together; scikit-learn is not one of the project's
-pinned packages, so `tsne_figure` imports it only when asked and says how to get it.
+proxy representations of the same steps together; scikit-learn is the optional `figures`
+extra (pip install -e '.[figures]'), so `tsne_figure` imports it only when asked.
 
   alignment(run_dir, ratios, scenario, windows, window, key) -> {variant: {"ratios", "measure", "name"}}
   tsne_figure(run_dir, path, ratios, scenario, windows, window, points, key) -> path
@@ -163,9 +163,9 @@ def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "dynamic"
     try:
         from sklearn.manifold import TSNE
     except ImportError:
-        raise ImportError("the t-SNE panels need scikit-learn, which is not a pinned package of "
-                          "this project: install it into a separate environment (see "
-                          "docs/REPRODUCE.md), or run without --tsne for the numeric measure") from None
+        raise ImportError("the t-SNE panels need scikit-learn, the project's optional 'figures' "
+                          "extra: pip install -e '.[figures]' (see docs/REPRODUCE.md), or run "
+                          "without --tsne for the numeric measure") from None
     import matplotlib
 
     matplotlib.use("Agg")
