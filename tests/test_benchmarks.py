@@ -135,3 +135,18 @@ def test_markdown_table_and_bad_arguments():
         bench_core.parse_args(["--blocks", "quantize,nope"])
     with pytest.raises(SystemExit):
         bench_core.parse_args(["--torch-threads", "0"])
+
+
+def test_bench_paper_quick_projects_every_phase(tmp_path):
+    """bench_paper.py --quick in a subprocess: one row per pipeline phase, positive finite
+    rates, and projected seconds = steps / rate (no timing asserted)."""
+    out = tmp_path / "paper.json"
+    run = subprocess.run([sys.executable, os.path.join(BENCH, "bench_paper.py"), "--quick", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["phase"] for r in rows] == ["vq", "head", "raw", "proxy"]
+    for r in rows:
+        assert math.isfinite(r["updates_per_s"]) and r["updates_per_s"] > 0
+        assert r["projected_s"] == pytest.approx(r["steps"] / r["updates_per_s"])
+    assert "| tiny   | proxy" in run.stdout or "| tiny | proxy" in run.stdout

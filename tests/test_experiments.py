@@ -206,5 +206,11 @@ def test_alignment_measures_on_masked_factors(trained):
     for v, r in res.items():
         assert r["ratios"] == [0.1, 0.9] and len(r["measure"]) == 2
         assert all(np.isfinite(m) and m >= 0 for m in r["measure"]), (v, r)
+        per = np.array(list(r["per_seed"].values()))                   # one row per training seed
+        assert per.shape == (len(SEEDS), 2)
+        np.testing.assert_allclose(r["measure"], per.mean(0))
+        np.testing.assert_allclose(r["measure_se"], per.std(0, ddof=1) / np.sqrt(len(SEEDS)))
+        np.testing.assert_allclose(r["nmse"], r["measure"])              # continuous / raw: same
+    assert not np.allclose(*res["raw"]["per_seed"].values())            # seeds really differ
     with pytest.raises(FileNotFoundError, match="config.json"):
         alignment.alignment(run_dir / "seed-0", ratios=(0.5,))

@@ -11,6 +11,11 @@ the measure is taken on masked factors at valid steps only:
               dataset variance of that factor's true posterior means (1 = predicting the mean)
   raw         normalised MSE of the standardised factor value (var of a standardised factor = 1)
 
+and, for all three, "nmse": the normalised MSE in each variant's own representation space (for
+the discrete one between predicted and true code vectors), a common scale for Figure 6a. A
+multi-seed run is measured per training seed (RUN_DIR/seed-<s>) and averaged, ± s.e. over
+seeds. The t-SNE panels use the first seed's policies (RUN_DIR/policies).
+
 The t-SNE panels (scikit-learn's `TSNE`) embed, per variant and ratio, the flattened true and
 proxy representations of the same steps together; scikit-learn is the optional `figures`
 extra (pip install -e '.[figures]'), so `tsne_figure` imports it only when asked.
@@ -48,6 +53,7 @@ def _cfg(spec, name, cls):
 
 
 def _data(run_dir: Path):
+    """(dataset, {train_seed: folder holding that seed's policies})."""
     from order_jax import pipeline
     from order_jax.config import TrainConfig
 
@@ -56,7 +62,7 @@ def _data(run_dir: Path):
         raise FileNotFoundError(f"{path}: not a pipeline run directory (no config.json)")
     cfg = TrainConfig.from_dict(json.loads(path.read_text()))
     data, *_ = pipeline.load_data(cfg)
-    return data
+    return data, pipeline.seed_run_dirs(run_dir, cfg.seeds)
 
 
 def _predictions(variant: str, policy_spec, params, w, mask):
@@ -96,21 +102,14 @@ def _windows(data, windows: int, window: int, key):
     return ds.sample_windows(key, episodes, windows, window)
 
 
-def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows: int = 64,
-              window: int = 32, key=None) -> dict:
-    """{variant: {"method", "name", "ratios", "measure"}} over `ratios`; every variant and ratio
-    sees the same windows; masks at different η come from the same key (nested)."""
-    run_dir = Path(run_dir)
-    key = jax.random.PRNGKey(0) if key is None else key
-    k_win, k_mask = jax.random.split(key)
-    data = _data(run_dir)
-    w = _windows(data, windows, window, k_win)
+def _one_seed(run_dir: Path, w, ratios, scenario: str, k_mask) -> dict:
+    """{variant: ([measure per η], [normalised MSE per η])} for the policies in run_dir."""
     valid = w.valid[..., None]                                     # [B, T, 1]
     B, T, M = w.observations.shape
     out = {}
     for variant, (spec, params) in _loaded(run_dir).items():
-        vals = []
-        # variance of the true representation per (factor, dim) over the dataset, for the NMSE
+        vals, nmse = [], []
+        # variance of the true representation per (factor, dim) over the windows, for the NMSE
         true_all = _predictions(variant, spec, params, w, jnp.ones((B, T, M)))[0]
         var = jnp.var(true_all.reshape(-1, *true_all.shape[-2:]), axis=0) + 1e-8     # [M, D]
         for eta in ratios:
@@ -118,13 +117,37 @@ def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows
             true, pred, ti, pi = _predictions(variant, spec, params, w, mask)
             wgt = (1.0 - mask) * valid                       # masked pairs at valid steps
             n = float(jnp.maximum(wgt.sum(), 1.0))
-            if variant == "discrete":
-                vals.append(float(((ti == pi) * wgt).sum() / n))
-            else:
-                err = jnp.mean((pred - true) ** 2 / var, axis=-1)     # [B, T, M]
-                vals.append(float((err * wgt).sum() / n))
+            err = jnp.mean((pred - true) ** 2 / var, axis=-1)     # [B, T, M]
+            nmse.append(float((err * wgt).sum() / n))
+            vals.append(float(((ti == pi) * wgt).sum() / n) if variant == "discrete" else nmse[-1])
+        out[variant] = (vals, nmse)
+    return out
+
+
+def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows: int = 64,
+              window: int = 32, key=None) -> dict:
+    """{variant: {"method", "name", "ratios", "measure", "measure_se", "nmse", "nmse_se",
+    "per_seed"}} over `ratios`: mean over the run's training seeds (± s.e. over them; 0 for one
+    seed). "nmse" is the normalised MSE for every variant (for the discrete one, between the
+    predicted and the true code vectors), so the three can be compared on one scale. Every
+    seed, variant and ratio sees the same windows; masks at different η come from the same key
+    (nested)."""
+    run_dir = Path(run_dir)
+    key = jax.random.PRNGKey(0) if key is None else key
+    k_win, k_mask = jax.random.split(key)
+    data, seed_dirs = _data(run_dir)
+    w = _windows(data, windows, window, k_win)
+    per_seed = {seed: _one_seed(d, w, ratios, scenario, k_mask) for seed, d in seed_dirs.items()}
+    out = {}
+    for variant in next(iter(per_seed.values())):
+        vals = np.array([per_seed[s][variant][0] for s in per_seed])         # [S, E]
+        nmse = np.array([per_seed[s][variant][1] for s in per_seed])
+        se = (lambda a: (a.std(0, ddof=1) / np.sqrt(len(a))).tolist() if len(a) > 1
+              else [0.0] * a.shape[1])
         out[variant] = {"method": VARIANTS[variant], "name": MEASURES[variant],
-                        "ratios": [float(r) for r in ratios], "measure": vals}
+                        "ratios": [float(r) for r in ratios], "measure": vals.mean(0).tolist(),
+                        "measure_se": se(vals), "nmse": nmse.mean(0).tolist(), "nmse_se": se(nmse),
+                        "per_seed": {str(s): per_seed[s][variant][0] for s in per_seed}}
     return out
 
 
@@ -136,8 +159,11 @@ def measure_figure(result: dict, path, title: str = "") -> Path:
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     for variant, r in result.items():
-        ax = axes[0] if variant == "discrete" else axes[1]
-        ax.plot(r["ratios"], r["measure"], marker="o", label=variant)
+        if variant == "discrete":
+            axes[0].errorbar(r["ratios"], r["measure"], yerr=r.get("measure_se"), marker="o",
+                             capsize=2, label=variant)
+        axes[1].errorbar(r["ratios"], r.get("nmse", r["measure"]), yerr=r.get("nmse_se"), marker="o",
+                         capsize=2, label=variant)
     axes[0].set_ylabel("code accuracy (masked factors)")
     axes[1].set_ylabel("normalised MSE (masked factors)")
     for ax in axes:
@@ -174,7 +200,7 @@ def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "dynamic"
     run_dir = Path(run_dir)
     key = jax.random.PRNGKey(0) if key is None else key
     k_win, k_mask = jax.random.split(key)
-    w = _windows(_data(run_dir), windows, window, k_win)
+    w = _windows(_data(run_dir)[0], windows, window, k_win)
     B, T, M = w.observations.shape
     loaded = _loaded(run_dir)
     fig, axes = plt.subplots(len(loaded), len(ratios), figsize=(3.2 * len(ratios), 3.0 * len(loaded)),
@@ -236,7 +262,10 @@ def main(argv=None) -> int:
     atomic.write_json(out / "alignment.json", res)
     measure_figure(res, out / "fig6a_measure.png", f"{a.scenario} missing")
     for v, r in res.items():
-        print(f"{v:<11} {r['name']:<15} " + " ".join(f"η={e:g}: {m:.3f}" for e, m in zip(r["ratios"], r["measure"])))
+        print(f"{v:<11} {r['name']:<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
+                                                     zip(r["ratios"], r["measure"], r["measure_se"])))
+        print(f"{v:<11} {'normalised MSE':<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
+                                                            zip(r["ratios"], r["nmse"], r["nmse_se"])))
     if a.tsne:
         tsne_figure(a.run_dir, out / "fig6a_tsne.png", tsne_ratios, a.scenario, a.windows, a.window, a.points)
     print(f"wrote {out}")
