@@ -214,6 +214,7 @@ def main(argv=None) -> int:
         "env": env_name, "command": " ".join([Path(sys.argv[0]).name] + list(argv if argv is not None else sys.argv[1:])),
         "physics": spec.physics.as_dict(), "devices": len(jax.devices()),
         "scenarios": list(cfg.scenarios), "ratios": list(cfg.ratios), "seeds": list(cfg.seeds),
+        "fixed_mask": None if cfg.fixed_mask is None else list(cfg.fixed_mask),
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
         "total_wall_s": total,
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})

@@ -94,8 +94,9 @@ def main(argv=None) -> int:
           f"{r['compile_and_first_call_s']:.1f}", f"{r['projected_s']:,.0f}"] for r in rows]))
     for preset in presets:
         total = sum(r["projected_s"] for r in rows if r["preset"] == preset)
-        print(f"\n{preset}: {total:,.0f} s = {total / 3600:.2f} h of updates per seed (compile, "
-              "checkpoints and logging not included)")
+        n = len(presets[preset].seeds)
+        print(f"\n{preset}: {total:,.0f} s = {total / 3600:.2f} h of updates for {n} seed(s) "
+              "(compile, checkpoints and logging not included)")
     if a.out:
         write_json_atomic(a.out, {"machine": info, "rows": rows})
     return 0

@@ -278,19 +278,28 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     fixed = np.asarray(cfg.fixed_mask if cfg.fixed_mask is not None else np.ones(M), np.float32)
     scen_ids = np.array([scenario_index(s) for s in cfg.scenarios], np.int32)
     etas = np.array(cfg.ratios, np.float32)
-    cells_s, cells_e = (1, 1) if full_state else (S, E)
-    grid_s = np.broadcast_to(scen_ids[:cells_s, None, None, None], (cells_s, cells_e, N, P))
-    grid_e = np.broadcast_to(etas[None, :cells_e, None, None], (cells_s, cells_e, N, P))
+    # Cells actually run: the oracle's result cannot depend on (scenario, η) and a fixed
+    # scenario's on η (same keys), so those run once and are copied (see `source` below).
     if full_state:
-        grid_e = np.zeros_like(grid_e)   # η = 0: every factor observed
+        cells = [(0, 0)]
+        cell_s, cell_e = np.array([masks_lib.DYNAMIC], np.int32), np.zeros(1, np.float32)  # η = 0
+    else:
+        cells = [(i, j) for i in range(S) for j in range(E) if not (scen_ids[i] == FIXED and j > 0)]
+        cell_s = np.array([scen_ids[i] for i, _ in cells], np.int32)
+        cell_e = np.array([etas[j] for _, j in cells], np.float32)
+    source = {(i, j): 0 if full_state else cells.index((i, 0) if scen_ids[i] == FIXED else (i, j))
+              for i in range(S) for j in range(E)}
+    C = len(cells)
     keys = np.asarray(episode_keys(cfg.seeds, P))                       # [N, P, 2]
-    grid_k = np.broadcast_to(keys[None, None], (cells_s, cells_e, N, P, 2))
-    n = cells_s * cells_e * N * P
+    grid_k = np.broadcast_to(keys[None], (C, N, P, 2))
+    grid_s = np.broadcast_to(cell_s[:, None, None], (C, N, P))
+    grid_e = np.broadcast_to(cell_e[:, None, None], (C, N, P))
+    n = C * N * P
     # The block size depends on the sweep only, never on the device count (bitwise-identical
     # results on 1 or N devices); rows are padded to whole blocks on every device.
     block = min(int(cfg.block_rows), n)
     pad = (-n) % (block * len(devices))
-    flat = [a.reshape((n,) + a.shape[4:]) for a in (grid_k, grid_s, grid_e)]
+    flat = [a.reshape((n,) + a.shape[3:]) for a in (grid_k, grid_s, grid_e)]
     # Padding rows repeat row 0 (valid keys); they are dropped after the run.
     flat = [np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) if pad else a for a in flat]
 
@@ -319,8 +328,8 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
         f"{env_steps:,} env-steps, padding and steps after done included)")
 
     def unflat(a):
-        a = np.asarray(a)[:n].reshape(cells_s, cells_e, N, P)
-        return np.broadcast_to(a, (S, E, N, P)).copy()
+        a = np.asarray(a)[:n].reshape(C, N, P)
+        return np.stack([np.stack([a[source[i, j]] for j in range(E)]) for i in range(S)])
 
     returns = unflat(ret).astype(np.float64)
     lengths = unflat(length).astype(np.int64)

@@ -165,6 +165,31 @@ def test_recurrent_carry_resets_at_episode_starts():
     np.testing.assert_allclose(jnp.stack(acts, 1), a[:, 4:], rtol=1e-5, atol=1e-6)
 
 
+def test_step_with_raw_rewards_equals_scan_with_scaled_rewards():
+    """prev_reward=True: act gets the environment's raw r_{t-1} and scales it by
+    norm["reward_scale"]; actor_actions (the training form) gets rewards already scaled. With a
+    scale != 1 the two agree only if the scaling happens exactly once."""
+    cfg = R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True})
+    scale = 0.37
+    params = R.policy_params(R.init(jax.random.PRNGKey(0), cfg, M, A, reward_scale=scale))
+    T = 6
+    obs = jax.random.normal(jax.random.PRNGKey(1), (2, T, M))
+    mask = (jax.random.uniform(jax.random.PRNGKey(4), (2, T, M)) > 0.3).astype(jnp.float32)
+    prev_a = jax.random.uniform(jax.random.PRNGKey(2), (2, T, A), minval=-1, maxval=1)
+    raw_r = 5.0 * jax.random.normal(jax.random.PRNGKey(3), (2, T)).at[:, 0].set(0.0)
+    resets = jnp.zeros((2, T)).at[:, 0].set(1.0)
+    want = R.actor_actions(params["actor"], params["norm"], cfg, obs, mask, prev_a, resets, raw_r * scale)
+    pol = R.policy(cfg, A)
+    assert pol.uses_reward
+    carry, acts = pol.init_carry(params, 2), []
+    for t in range(T):
+        a, carry = pol.act(params, carry, obs[:, t], mask[:, t], prev_a[:, t], None, prev_reward=raw_r[:, t])
+        acts.append(a)
+    np.testing.assert_allclose(jnp.stack(acts, 1), want, rtol=1e-5, atol=1e-6)
+    unscaled = R.actor_actions(params["actor"], params["norm"], cfg, obs, mask, prev_a, resets, raw_r)
+    assert not np.allclose(unscaled, want, atol=1e-4)          # the reward input matters
+
+
 # ------------------------------------------------------------------------------------------
 # Gaussian proxies: closed form
 

@@ -137,6 +137,7 @@ def test_markdown_table_and_bad_arguments():
         bench_core.parse_args(["--torch-threads", "0"])
 
 
+@pytest.mark.slow
 def test_bench_paper_quick_projects_every_phase(tmp_path):
     """bench_paper.py --quick in a subprocess: one row per pipeline phase, positive finite
     rates, and projected seconds = steps / rate (no timing asserted)."""

@@ -214,6 +214,14 @@ def test_fixed_scenario_shows_exactly_the_fixed_mask_at_every_step(toy_sweep):
     r1 = evaluate.evaluate("hopper", one, None, cfg, env=env, log=None)
     extra = r1.returns[1] - np.vectorize(lambda n: sum(10.0 * t for t in range(1, n + 1)))(r1.lengths[1])
     np.testing.assert_allclose(extra, r1.lengths[1] * 1.0)
+    # The fixed scenario's η columns share one run (same keys, same mask): 2 + 1 cells, not 4.
+    cells = 3 * cfg.seeds.__len__() * cfg.episodes
+    assert res.timings["batch"] == cells + (-cells) % (cells * len(jax.devices()))
+    # An oracle is shown everything even when the first scenario is the fixed one.
+    full = evaluate.evaluate("hopper", frac, None, dataclasses.replace(cfg, scenarios=("fixed", "dynamic")),
+                             env=env, log=None, full_state=True)
+    seen_all = np.vectorize(lambda n: sum(10.0 * t for t in range(1, n + 1)))(full.lengths) + full.lengths
+    np.testing.assert_allclose(full.returns, seen_all, rtol=1e-6)
     with pytest.raises(ValueError, match="3 entries"):
         evaluate.evaluate("hopper", frac, None, dataclasses.replace(cfg, fixed_mask=(1, 0, 1)), env=env, log=None)
 

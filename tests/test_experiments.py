@@ -130,12 +130,20 @@ def test_policies_run_through_the_sweep_and_reproduce_writes_figures(trained, tm
                                    log=msgs.append, cache_dir=tmp_path / "cache")
     assert np.asarray(fixed["iql_r_fixed"]["score_mean"]).shape == (1, 1)
     assert not any("cached" in m for m in msgs)
-    again = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), fkw, env=None,
+    again = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), fkw, env=ToyEnv(),
                                    log=msgs.append, cache_dir=tmp_path / "cache")
     assert again == json.loads(json.dumps(fixed)) and any("cached" in m for m in msgs)
     other = reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), dict(fkw, episodes=3),
                                    env=ToyEnv(), log=None, cache_dir=tmp_path / "cache")
     assert other["iql_r_fixed"]["episodes_per_seed"] == 3        # another sweep: not the cache
+
+    class OtherEnv(ToyEnv):
+        pass
+
+    msgs.clear()
+    reproduce.evaluate_run(run_dir, SEEDS, "hopper", ("iql_r_fixed",), fkw, env=OtherEnv(),
+                           log=msgs.append, cache_dir=tmp_path / "cache")
+    assert not any("cached" in m for m in msgs)                  # another env: not the cache
     results = {"env": "hopper", "preset": "tiny", "train_seeds": list(SEEDS),
                "codebook_size_of": {"order": 40, "order_k5": 5}, "wall_seconds": {"total": 1.0},
                "methods": {**curves, "order": curves["continuous"], "order_k5": curves["raw_proxy"]},

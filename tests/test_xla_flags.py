@@ -63,5 +63,6 @@ def test_without_the_flag_the_same_program_hangs_here():
                              text=True, timeout=60)
     except subprocess.TimeoutExpired:
         return
-    pytest.skip(f"the program finished without the flag here (rc {out.returncode}): the XLA "
-                "deadlock this flag avoids did not occur on this machine / version")
+    assert out.returncode == 0, out.stderr[-2000:]        # a crash is a failure, not a skip
+    pytest.skip("the program finished without the flag here: the XLA deadlock this flag "
+                "avoids did not occur on this machine / version")

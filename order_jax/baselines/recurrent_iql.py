@@ -303,7 +303,9 @@ def make_train(cfg: RecurrentIQLConfig, episodes):
 
 def actor_actions(actor_params, norm, cfg: RecurrentIQLConfig, obs, mask, prev_actions,
                   resets=None, prev_rewards=None):
-    """Deterministic actions [B, T, A] over windows obs/mask [B, T, M] (the scanned form of act)."""
+    """Deterministic actions [B, T, A] over windows obs/mask [B, T, M] (the scanned form of act).
+    `prev_rewards` are on the training scale (already multiplied by the reward scale), whereas
+    the policy's `act` takes the environment's raw reward and scales it itself."""
     act_dim = prev_actions.shape[-1]
     x = step_inputs(norm, cfg, obs, mask, prev_actions, prev_rewards)
     mean, _ = GaussianActor(tuple(cfg.hidden), act_dim).apply(

@@ -8,7 +8,8 @@ the measure is taken on masked factors at valid steps only:
   discrete    code accuracy: share of masked (step, factor) pairs whose predicted code index
               equals Φ's code of the full state (chance ≈ 1/K)
   continuous  normalised MSE: mean over masked pairs of |μ̃ − μ|² / (D · var), var = the
-              dataset variance of that factor's true posterior means (1 = predicting the mean)
+              variance of that factor's true posterior means over the windows' valid steps
+              (1 = predicting the mean)
   raw         normalised MSE of the standardised factor value (var of a standardised factor = 1)
 
 and, for all three, "nmse": the normalised MSE in each variant's own representation space (for
@@ -109,9 +110,11 @@ def _one_seed(run_dir: Path, w, ratios, scenario: str, k_mask) -> dict:
     out = {}
     for variant, (spec, params) in _loaded(run_dir).items():
         vals, nmse = [], []
-        # variance of the true representation per (factor, dim) over the windows, for the NMSE
+        # variance of the true representation per (factor, dim) over the windows' valid steps
         true_all = _predictions(variant, spec, params, w, jnp.ones((B, T, M)))[0]
-        var = jnp.var(true_all.reshape(-1, *true_all.shape[-2:]), axis=0) + 1e-8     # [M, D]
+        flat, wv = true_all.reshape(-1, *true_all.shape[-2:]), w.valid.reshape(-1, 1, 1)
+        mu = (flat * wv).sum(0) / jnp.maximum(wv.sum(), 1.0)
+        var = ((flat - mu) ** 2 * wv).sum(0) / jnp.maximum(wv.sum(), 1.0) + 1e-8     # [M, D]
         for eta in ratios:
             mask = masks_lib.sample_masks(k_mask, scenario, float(eta), B, T, M)
             true, pred, ti, pi = _predictions(variant, spec, params, w, mask)

@@ -145,16 +145,35 @@ def aggregate(per_seed: dict) -> dict:
             "eval_wall_s": float(sum(r.timings["compile_s"] + r.timings["run_s"] for r in results))}
 
 
-def _cache_key(run_dir: Path, seeds, env_name: str, method: str, sweep_kw: dict) -> dict:
-    """What an evaluation depends on: the sweep, the env and every seed's params checksum."""
+def _env_id(env) -> dict:
+    """What the cached numbers depend on in the env: its type and its physics options."""
+    from order_jax import envs
+
+    try:
+        physics = envs.physics_of(env).as_dict()
+    except AttributeError:      # a test double
+        physics = None
+    return {"type": f"{type(env).__module__}.{type(env).__qualname__}", "physics": physics}
+
+
+def _cache_key(run_dir: Path, seeds, env_name: str, env, method: str, sweep_kw: dict) -> dict | None:
+    """What an evaluation depends on: the sweep, the env (name, type, physics), every seed's
+    whole policy spec (configs, fill, params checksum) and the code version. None (no caching)
+    when a spec is missing, so load_policy reports it."""
+    import hashlib
+
+    import order_jax
     from order_jax import pipeline
 
-    sums = {}
+    specs = {}
     for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
-        spec = json.loads((d / "policies" / method / "spec.json").read_text())
-        sums[str(seed)] = spec.get("params_sha256")
-    return {"env": env_name, "method": method, "run_dir": str(run_dir),
-            "sweep": json.loads(json.dumps(sweep_kw)), "params_sha256": sums}
+        path = d / "policies" / method / "spec.json"
+        if not path.exists():
+            return None
+        specs[str(seed)] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return {"env": env_name, "env_id": _env_id(env), "method": method, "run_dir": str(run_dir),
+            "sweep": json.loads(json.dumps(sweep_kw)), "spec_sha256": specs,
+            "order_jax": order_jax.__version__}
 
 
 def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=None, log=print,
@@ -166,21 +185,23 @@ def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=Non
     from order_jax import envs, evaluate, pipeline, policy_io
 
     log = log or (lambda *_: None)
+    env = env if env is not None else envs.make_env(env_name)
     out = {}
     for m in methods:
         path = key = None
         if cache_dir is not None:
-            key = _cache_key(Path(run_dir), seeds, env_name, m, sweep_kw)
+            key = _cache_key(Path(run_dir), seeds, env_name, env, m, sweep_kw)
             tag = "-".join(sweep_kw.get("scenarios", ("dynamic", "reduction")))
             path = Path(cache_dir) / f"{Path(run_dir).name}-{m}-{tag}.json"
-            if path.exists():
-                cached = json.loads(path.read_text())
+            if key is not None and path.exists():
+                try:
+                    cached = json.loads(path.read_text())
+                except json.JSONDecodeError:
+                    cached = {}          # unreadable: evaluate again and overwrite
                 if cached.get("key") == key:
                     log(f"[reproduce] eval {m} ({run_dir}, {tag}): cached in {path}")
                     out[m] = cached["curve"]
                     continue
-        if env is None:
-            env = envs.make_env(env_name)
         per_seed = {}
         for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
             policy, params, spec = policy_io.load_policy(d, m, env=env_name)
@@ -189,7 +210,7 @@ def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=Non
             per_seed[seed] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
                                                full_state=policy_io.full_state(spec), log=log)
         out[m] = aggregate(per_seed)
-        if path is not None:
+        if path is not None and key is not None:
             atomic.write_json(path, {"key": key, "curve": out[m]})
     return out
 
@@ -406,13 +427,14 @@ def run(a, env=None, log=print) -> dict:
         size_of[f"order_k{k}"] = k
     wall["evaluate"] = time.time() - t
     # The fixed observation function: as many episodes as one seed's random sweep has rows.
-    from order_jax import envs
+    from order_jax import envs, evaluate
 
     M = envs.get_spec(a.env).obs_dim
     mask = phases.fixed_mask(M, exp_cfg.fixed_ratio, exp_cfg.fixed_seed)
     hidden_share = round(1.0 - sum(mask) / M, 3)
+    main_scenarios = evaluate.SweepConfig().scenarios          # what the main sweeps ran
     fixed_kw = dict(sweep_kw, scenarios=("fixed",), ratios=(hidden_share,), fixed_mask=mask,
-                    episodes=2 * len(a.ratios) * a.episodes)
+                    episodes=len(main_scenarios) * len(a.ratios) * a.episodes)
     t = time.time()
     fixed_methods = tuple(x for x in trained if x != "oracle")
     fixed = {"mask": list(mask), "hidden_share": hidden_share,
