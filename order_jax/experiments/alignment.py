@@ -267,8 +267,9 @@ def main(argv=None) -> int:
     for v, r in res.items():
         print(f"{v:<11} {r['name']:<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
                                                      zip(r["ratios"], r["measure"], r["measure_se"])))
-        print(f"{v:<11} {'normalised MSE':<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
-                                                            zip(r["ratios"], r["nmse"], r["nmse_se"])))
+        if v == "discrete":          # the others' measure is already the normalised MSE
+            print(f"{v:<11} {'normalised MSE':<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
+                                                                zip(r["ratios"], r["nmse"], r["nmse_se"])))
     if a.tsne:
         tsne_figure(a.run_dir, out / "fig6a_tsne.png", tsne_ratios, a.scenario, a.windows, a.window, a.points)
     print(f"wrote {out}")
