@@ -326,7 +326,9 @@ def markdown(results: dict) -> str:
         for n, k in enumerate(ks):
             lines.append(f"| {k} | " + " | ".join(f"{v[1][n]:.1f} ± {v[2][n]:.1f}" for v in kc.values()) + " |")
         lines.append("")
-    lines += ["## wall time (s)", "", "| part | seconds |", "|---|---|"]
+    lines += ["## wall time (s)", "", "Training rows are each run's own wall time (also when this call "
+              "reused the run); evaluation rows and the total are this call's (a cached evaluation "
+              "costs nothing).", "", "| part | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in results["wall_seconds"].items()]
     return "\n".join(lines) + "\n"
 
@@ -354,17 +356,21 @@ def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
 # ---------------------------------------------------------------------------------- main
 
 
-def _train_order(cfg, run_dir: Path, log, skip=()) -> None:
+def _train_order(cfg, run_dir: Path, log, skip=()) -> float:
+    """Trains (or reuses) a pipeline run; returns its training wall time from summary.json, so
+    a reused run reports what it took when it was trained."""
     from order_jax import pipeline
 
     done = (run_dir / "summary.json").exists()
     if done:
         log(f"[reproduce] {run_dir}: pipeline run already finished, reusing it")
-        return
-    pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log, skip=skip)
+        return float(json.loads((run_dir / "summary.json").read_text())["wall_seconds"]["total"])
+    summary = pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log, skip=skip)
+    return float(summary["wall_seconds"]["total"])
 
 
-def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> None:
+def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
+    """Trains (or reuses) the extra methods; returns their training wall time (summed phases)."""
     from order_jax.experiments import phases
 
     summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
@@ -372,8 +378,9 @@ def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> None:
         old = json.loads(summ.read_text())
         if json.loads(conf.read_text()) == exp_cfg.to_dict() and set(methods) <= set(old["methods"]):
             log(f"[reproduce] {run_dir}: extra methods {methods} already trained, reusing them")
-            return
-    phases.train_extras(cfg, exp_cfg, run_dir, methods=methods, log=log)
+            return float(sum(old["wall_seconds"].values()))
+    summary = phases.train_extras(cfg, exp_cfg, run_dir, methods=methods, log=log)
+    return float(sum(summary["wall_seconds"].values()))
 
 
 def run(a, env=None, log=print) -> dict:
@@ -391,21 +398,16 @@ def run(a, env=None, log=print) -> dict:
     default_k = base.vq.num_codes
     wall = {}
 
-    t = time.time()
-    _train_order(base, out / "main", log)
-    wall["train_order_main"] = time.time() - t
-    t = time.time()
+    # Training walls are the runs' own (a reused run reports what it took when trained).
+    wall["train_order_main"] = _train_order(base, out / "main", log)
     if a.methods:
-        _train_extras(base, exp_cfg, out / "main", tuple(a.methods), log)
-    wall["train_extras"] = time.time() - t
+        wall["train_extras"] = _train_extras(base, exp_cfg, out / "main", tuple(a.methods), log)
     k_dirs = {default_k: out / "main"}
     for k in a.codebook_sizes:
         if k == default_k:
             continue
-        t = time.time()
         cfg_k = dataclasses.replace(base, vq=dataclasses.replace(base.vq, num_codes=k))
-        _train_order(cfg_k, out / f"k{k}", log, skip=("raw",))
-        wall[f"train_order_k{k}"] = time.time() - t
+        wall[f"train_order_k{k}"] = _train_order(cfg_k, out / f"k{k}", log, skip=("raw",))
         k_dirs[k] = out / f"k{k}"
 
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
