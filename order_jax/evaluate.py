@@ -74,11 +74,8 @@ class SweepConfig:
             if not isinstance(s, str) or s not in SCENARIOS:
                 raise ValueError(f"SweepConfig.scenarios: expected names from {SCENARIOS}, got {s!r}")
         if self.fixed_mask is not None:
-            fm = tuple(float(v) for v in self.fixed_mask)
-            if not fm or any(v not in (0.0, 1.0) for v in fm):
-                raise ValueError(f"SweepConfig.fixed_mask: expected a sequence of 0/1 (1 = observed), "
-                                 f"got {self.fixed_mask!r}")
-            object.__setattr__(self, "fixed_mask", fm)
+            object.__setattr__(self, "fixed_mask",
+                               masks_lib.as_fixed_mask(self.fixed_mask, "SweepConfig.fixed_mask"))
         if ("fixed" in self.scenarios) != (self.fixed_mask is not None):
             raise ValueError("SweepConfig: the 'fixed' scenario and fixed_mask go together "
                              f"(scenarios {self.scenarios}, fixed_mask {self.fixed_mask})")

@@ -40,6 +40,15 @@ def scenario_index(scenario) -> int:
     return scenario
 
 
+def as_fixed_mask(value, where: str) -> tuple:
+    """One observation function as a tuple of floats 0/1 (1 = observed); ValueError naming
+    `where` for an empty sequence or any other value."""
+    fm = tuple(float(v) for v in value)
+    if not fm or any(v not in (0.0, 1.0) for v in fm):
+        raise ValueError(f"{where}: expected a non-empty sequence of 0/1 (1 = observed), got {value!r}")
+    return fm
+
+
 def dynamic_missing(key, eta, T: int, M: int):
     """[T, M] mask, each entry observed independently with probability 1 - η."""
     check_ratio(eta)

@@ -71,11 +71,8 @@ class RecurrentIQLConfig:
         for name in ("embed", "hidden", "eta_range"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         if self.fixed_mask is not None:
-            fm = tuple(float(v) for v in self.fixed_mask)
-            if not fm or any(v not in (0.0, 1.0) for v in fm):
-                raise ValueError(f"RecurrentIQLConfig.fixed_mask: expected a non-empty sequence of "
-                                 f"0/1 (1 = observed), got {self.fixed_mask!r}")
-            object.__setattr__(self, "fixed_mask", fm)
+            object.__setattr__(self, "fixed_mask",
+                               masks_lib.as_fixed_mask(self.fixed_mask, "RecurrentIQLConfig.fixed_mask"))
         if self.window < 1 or self.batch_size < 1:
             raise ValueError(f"RecurrentIQLConfig: window and batch_size must be >= 1, got "
                              f"{self.window}, {self.batch_size}")
