@@ -387,7 +387,7 @@ def run(a, env=None, log=print) -> dict:
     """Trains (or reuses) and evaluates everything `a` (parsed args) asks for; writes outputs."""
     import jax
 
-    from order_jax import config
+    from order_jax import config, envs, evaluate
     from order_jax.experiments import phases
 
     t0 = time.time()
@@ -414,8 +414,6 @@ def run(a, env=None, log=print) -> dict:
                     block_rows=a.block_rows)
     cache = out / "eval_cache"
     if env is None:
-        from order_jax import envs
-
         env = envs.make_env(a.env)      # one env for every sweep: compiled programs are reused
     t = time.time()
     trained = PIPELINE_METHODS + tuple(a.methods)
@@ -429,8 +427,6 @@ def run(a, env=None, log=print) -> dict:
         size_of[f"order_k{k}"] = k
     wall["evaluate"] = time.time() - t
     # The fixed observation function: as many episodes as one seed's random sweep has rows.
-    from order_jax import envs, evaluate
-
     M = envs.get_spec(a.env).obs_dim
     mask = phases.fixed_mask(M, exp_cfg.fixed_ratio, exp_cfg.fixed_seed)
     hidden_share = round(1.0 - sum(mask) / M, 3)
