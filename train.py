@@ -4,6 +4,7 @@ raw-state IQL behind the zero-fill / last-value-fill baselines.
     python train.py                                  # quick preset, embedded hopper-medium data
     python train.py --preset paper --seeds 0,1,2 --out runs/hopper-paper
     python train.py --out runs/x --resume            # continue an interrupted run
+    python train.py --eval-every 5                   # also evaluate in MJX every 5 chunks (eval.jsonl)
 
 Then evaluate the run directory it prints with `python eval.py RUN_DIR`.
 """
@@ -46,13 +47,42 @@ def parse_args(argv=None):
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (same options required)")
+    g = p.add_argument_group(
+        "evaluation between chunks",
+        "run the policy a phase is training in the MJX env after every N-th chunk and at the "
+        "phase's end (head: oracle on the full state; raw: raw-state IQL on the full state; "
+        "proxy: ORDER under masks); rows go to RUN_DIR/eval.jsonl. Costs one compile per "
+        "policy kind (tens of seconds here) plus the episodes. Not part of the run's config: "
+        "--resume may change these")
+    g.add_argument("--eval-every", type=int, default=0, metavar="N",
+                   help="evaluate after every N-th chunk (0: no evaluation during training)")
+    g.add_argument("--eval-episodes", type=int, default=5, help="episodes per training seed")
+    g.add_argument("--eval-scenario", default="dynamic", choices=["dynamic", "reduction"],
+                   help="mask scenario of the proxy phase's evaluation")
+    g.add_argument("--eval-eta", type=float, default=0.5, help="missing ratio of the proxy phase's evaluation")
+    g.add_argument("--eval-max-steps", type=int, default=None,
+                   help="episode length (default: the env's 1000)")
+    g.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
     p.add_argument("--host-devices", type=int, default=None,
                    help="expose N CPU devices to XLA (sets --xla_force_host_platform_device_count "
                         "before JAX starts); training itself runs on one")
     args = p.parse_args(argv)
     if args.resume and args.out is None:
         p.error("--resume needs --out RUN_DIR (the run to continue)")
+    if args.eval_every < 0:
+        p.error(f"--eval-every: expected N >= 0, got {args.eval_every}")
     return args
+
+
+def chunk_eval_config(args):
+    """The ChunkEvalConfig the --eval-* options ask for, or None (--eval-every 0)."""
+    if not args.eval_every:
+        return None
+    from order_jax.chunk_eval import ChunkEvalConfig
+
+    return ChunkEvalConfig(every=args.eval_every, episodes=args.eval_episodes,
+                           scenario=args.eval_scenario, eta=args.eval_eta,
+                           episode_length=args.eval_max_steps, seed=args.eval_seed)
 
 
 def main(argv=None) -> int:
@@ -69,11 +99,17 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"train.py: error: --env: {e}", file=sys.stderr)
         return 2
+    try:
+        chunk_eval = chunk_eval_config(args)
+    except ValueError as e:
+        print(f"train.py: error: --eval-* options: {e}", file=sys.stderr)
+        return 2
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
     print(f"[train] preset {args.preset}, env {args.env}, seeds {list(args.seeds)}, run dir {out}", flush=True)
     try:
-        summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True))
+        summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True),
+                                 chunk_eval=chunk_eval)
     except (DatasetError, FileNotFoundError, pipeline.CheckpointError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2

@@ -7,13 +7,15 @@ Phases (each a pure, jitted chunk of `lax.scan`ned updates, vmapped over seeds):
   proxy  the proxy encoder Φ̃ on masked trajectory windows (both scenarios in turn), aligned
          to the frozen codes of Φ.
 A thin host loop runs one chunk per call, logs the chunk's mean metrics (JSONL), writes an
-orbax checkpoint every `checkpoint_every` chunks and at each phase's end. All randomness of
+orbax checkpoint every `checkpoint_every` chunks and at each phase's end, and (with
+`chunk_eval=`, order_jax.chunk_eval) evaluates the phase's policy in the env between chunks. All randomness of
 chunk c of a phase comes from fold_in(phase key, c), so a run resumed from any checkpoint
 repeats the uninterrupted run's numbers exactly.
 
 Run directory:
   config.json            the TrainConfig (a resume with another config is refused)
   metrics.jsonl          one line per (phase, chunk): step, seconds, steps/s, mean metrics per seed
+  eval.jsonl             with chunk_eval: one line per evaluation between chunks
   checkpoints/<phase>/   orbax checkpoints of the vmapped phase state
   policies/<method>/     what eval.py loads (order_jax.policy_io)
   summary.json           wall times and final metrics
@@ -239,9 +241,11 @@ def _fmt(means: dict[str, list[float]]) -> str:
 
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
           log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None,
-          skip: tuple[str, ...] = ()) -> dict:
+          skip: tuple[str, ...] = (), chunk_eval=None, eval_env=None) -> dict:
     """Runs (or resumes) every phase; returns the summary. `stop_after=(phase, chunk)` stops
     the program right after that chunk's checkpoint decision (used to test resume).
+    `chunk_eval`: a `chunk_eval.ChunkEvalConfig` to evaluate between chunks (eval.jsonl);
+    `eval_env` replaces the MJX env it builds (tests).
     `skip=("raw",)` leaves out the raw-state IQL (and its iql_* policies): a codebook-size sweep
     needs only ORDER, and the raw phase does not depend on the codebook."""
     run_dir = Path(run_dir)
@@ -257,6 +261,14 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     seeds = jnp.asarray(cfg.seeds, jnp.uint32)
     log_path = run_dir / "metrics.jsonl"
     rows = _read_log(log_path)
+    eval_path = run_dir / "eval.jsonl"
+    eval_rows = _read_log(eval_path)
+    evaluator = None
+    if chunk_eval is not None:
+        from order_jax.chunk_eval import ChunkEvaluator
+
+        evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
+                                   int(data.actions.shape[1]), env=eval_env, log=log)
     deps: dict[str, Any] = {}
     wall: dict[str, float] = {}
     for p_idx, name in enumerate(PHASES):
@@ -276,6 +288,9 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
             log(f"[{name}] resumed at step {latest}")
         rows = [r for r in rows if r["phase"] != name or r["chunk"] < done_chunks]
         _rewrite_log(log_path, rows)
+        if eval_path.exists():
+            eval_rows = [r for r in eval_rows if r["phase"] != name or r["chunk"] < done_chunks]
+            _rewrite_log(eval_path, eval_rows)
         phase_data = data_fn(deps)
         t0 = time.time()
         for c in range(done_chunks, n_chunks):
@@ -297,6 +312,13 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                 f"{', compile included' if c == done_chunks else ''})")
             if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
                 _save(mngr, step, state)
+            if evaluator is not None and chunk_eval.due(c, n_chunks):
+                erow = evaluator(name, c, step, state, deps)
+                if erow is not None:
+                    eval_rows.append(erow)
+                    with open(eval_path, "a") as f:
+                        f.write(json.dumps(erow, sort_keys=True) + "\n")
+                    log(evaluator.describe(erow))
             if stop_after == (name, c):
                 return {"stopped": stop_after}
         mngr.close()
@@ -307,6 +329,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "reward_scale": scale, "wall_seconds": {**wall, "total": time.time() - t_start},
         "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
         "skipped_phases": sorted(skip),
+        "last_chunk_eval": {r["phase"]: r for r in eval_rows},
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
     save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
