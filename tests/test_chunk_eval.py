@@ -15,7 +15,7 @@ from order_jax.chunk_eval import ChunkEvalConfig
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_experiments import ToyEnv  # noqa: E402
-from test_pipeline import _cfg, _rows, _write_synthetic  # noqa: E402
+from test_pipeline import _cfg, _rows, data_path  # noqa: E402,F401  (data_path: the fixture)
 
 CE = ChunkEvalConfig(every=2, episodes=4, scenario="dynamic", eta=0.5, episode_length=12, seed=3)
 
@@ -27,13 +27,6 @@ def _eval_rows(run_dir):
 
 def _metrics(run_dir):
     return [(r["phase"], r["chunk"], r["metrics"]) for r in _rows(run_dir)]
-
-
-@pytest.fixture(scope="module")
-def data_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "synthetic.hdf5"
-    _write_synthetic(path)
-    return path
 
 
 @pytest.fixture(scope="module")
