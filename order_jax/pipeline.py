@@ -8,9 +8,9 @@ Phases (each a pure, jitted chunk of `lax.scan`ned updates, vmapped over seeds):
          to the frozen codes of Φ.
 A thin host loop runs one chunk per call, logs the chunk's mean metrics (JSONL), writes an
 orbax checkpoint every `checkpoint_every` chunks and at each phase's end, and (with
-`chunk_eval=`, order_jax.chunk_eval) evaluates the phase's policy in the env between chunks. All randomness of
-chunk c of a phase comes from fold_in(phase key, c), so a run resumed from any checkpoint
-repeats the uninterrupted run's numbers exactly.
+`chunk_eval=`, order_jax.chunk_eval) evaluates the phase's policy in the env between chunks.
+All randomness of chunk c of a phase comes from fold_in(phase key, c), so a run resumed from
+any checkpoint repeats the uninterrupted run's numbers exactly.
 
 Run directory:
   config.json            the TrainConfig (a resume with another config is refused)
@@ -310,8 +310,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                 f.write(json.dumps(row, sort_keys=True) + "\n")
             log(f"[{name}] step {step}/{total}  {_fmt(means)}  ({row['steps_per_s']:.0f} steps/s"
                 f"{', compile included' if c == done_chunks else ''})")
-            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
-                _save(mngr, step, state)
+            # Evaluated before the checkpoint: a kill in between redoes the chunk and its row,
+            # so every checkpointed chunk that was due has its row.
             if evaluator is not None and chunk_eval.due(c, n_chunks):
                 erow = evaluator(name, c, step, state, deps)
                 if erow is not None:
@@ -319,6 +319,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                     with open(eval_path, "a") as f:
                         f.write(json.dumps(erow, sort_keys=True) + "\n")
                     log(evaluator.describe(erow))
+            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
+                _save(mngr, step, state)
             if stop_after == (name, c):
                 return {"stopped": stop_after}
         mngr.close()
