@@ -222,3 +222,11 @@ def test_alignment_measures_on_masked_factors(trained):
     assert not np.allclose(*res["raw"]["per_seed"].values())            # seeds really differ
     with pytest.raises(FileNotFoundError, match="config.json"):
         alignment.alignment(run_dir / "seed-0", ratios=(0.5,))
+
+
+@pytest.mark.parametrize("ratios, episodes, devices", [(10, 10, 2), (10, 5, 2), (3, 7, 2), (10, 10, 1), (4, 3, 4)])
+def test_default_block_rows_leave_no_padding(ratios, episodes, devices):
+    n = 2 * ratios * episodes                 # one seed's sweep
+    block = reproduce.default_block_rows(ratios, episodes, devices)
+    assert n % (block * devices) == 0 and block * devices == n   # one block per device, no padding
+    assert reproduce.default_block_rows(10, 10, 2) == 100                   # the earlier fixed default

@@ -81,9 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
                    help="extra methods to train (default iql_r,iql_r_fixed,continuous,raw_proxy)")
-    p.add_argument("--block-rows", type=int, default=100,
-                   help="evaluation rows per block (default 100: one seed's 2 x 10 x 10 sweep is one "
-                        "block per core on 2 cores, no padding rows)")
+    p.add_argument("--block-rows", type=int, default=None,
+                   help="evaluation rows per block (default: one seed's 2 scenarios x ratios x "
+                        "episodes split evenly over the devices, so no padding rows; 100 for the "
+                        "default sweep on 2 cores)")
     p.add_argument("--host-devices", type=int, default=None,
                    help="CPU devices to shard evaluation over (default: number of cores)")
     return p
@@ -115,13 +116,23 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
     bad = [m for m in a.methods if m not in EXTRA_METHODS]
     if bad:
         p.error(f"--methods: unknown method(s) {bad}; expected some of {', '.join(EXTRA_METHODS)}")
-    if a.block_rows < 1:
+    if a.block_rows is not None and a.block_rows < 1:
         p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
     if a.host_devices is not None and a.host_devices < 1:
         p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
 
 
 # --------------------------------------------------------------------------- evaluation
+
+
+def default_block_rows(n_ratios: int, episodes: int, n_devices: int | None = None) -> int:
+    """One training seed's sweep (2 scenarios x ratios x episodes rows) in one block per device:
+    a fixed-size block that divides the sweep leaves no padding rows to simulate."""
+    if n_devices is None:
+        import jax   # not at module level: --host-devices must reach XLA_FLAGS first
+
+        n_devices = len(jax.devices())
+    return max(1, math.ceil(2 * n_ratios * episodes / n_devices))
 
 
 def aggregate(per_seed: dict) -> dict:
@@ -411,7 +422,7 @@ def run(a, env=None, log=print) -> dict:
         k_dirs[k] = out / f"k{k}"
 
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
-                    block_rows=a.block_rows)
+                    block_rows=a.block_rows or default_block_rows(len(a.ratios), a.episodes))
     cache = out / "eval_cache"
     if env is None:
         env = envs.make_env(a.env)      # one env for every sweep: compiled programs are reused
