@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -80,10 +80,9 @@ def _runner(env, policy: policies.Policy, T: int, M: int):
 class ChunkEvaluator:
     """Holds the env and the compiled rollouts of one training run (see the module docstring)."""
 
-    def __init__(self, cfg: ChunkEvalConfig, train_cfg, obs_dim: int, act_dim: int, env=None,
-                 log: Callable[[str], None] = print):
+    def __init__(self, cfg: ChunkEvalConfig, train_cfg, obs_dim: int, act_dim: int, env=None):
         spec = envs_lib.get_spec(train_cfg.env)
-        self.cfg, self.train_cfg, self.log = cfg, train_cfg, log
+        self.cfg, self.train_cfg = cfg, train_cfg
         self.env = env if env is not None else envs_lib.make_env(train_cfg.env)
         self.T = int(cfg.episode_length or spec.episode_length)
         self.M, self.A = obs_dim, act_dim
@@ -92,24 +91,34 @@ class ChunkEvaluator:
         self.policies = {"order": policies.order_policy(tc.vq, tc.proxy, tc.head),
                          "raw": policies.iql_raw_policy(tc.raw, "none", obs_dim)}
         self._runs: dict[str, Any] = {}
+        self._stand_in = None
 
     @staticmethod
     def describe(row: dict) -> str:
-        return describe(row)
+        """One log line for an eval.jsonl row."""
+        where = "full state" if row["scenario"] == "full" else f"{row['scenario']} η={row['eta']:g}"
+        scores = ", ".join(f"{s:.1f}" for s in row["score"])
+        return (f"[eval] {row['phase']} step {row['step']}: {row['method']} ({where}, "
+                f"{row['episodes']} episodes) score per seed [{scores}]  ({row['seconds']:.1f} s)")
+
+    def _proxy_stand_in(self, vq_params):
+        # With every factor observed ORDER's policy reads only Φ(s): the proxy's weights do not
+        # reach the action, so freshly initialised ones stand in before phase 3 (built once).
+        if self._stand_in is None:
+            m, k, d = vq_params["codebook"].shape[-3:]
+            n = jax.tree.leaves(vq_params)[0].shape[0]
+            one = proxy.init(jax.random.PRNGKey(0), self.train_cfg.proxy, m, k, d, self.A)
+            self._stand_in = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), one)
+        return self._stand_in
 
     def _params(self, phase: str, state, deps: dict):
         if phase == "raw":
             return "raw", state.actor.params, masks_lib.DYNAMIC, 0.0
         vq_params = deps["vq"].params
         if phase == "head":
-            # With every factor observed ORDER's policy reads only Φ(s): the proxy's weights do
-            # not reach the action, so freshly initialised ones stand in before phase 3.
-            m, k, d = vq_params["codebook"].shape[-3:]
-            n = jax.tree.leaves(vq_params)[0].shape[0]
-            one = proxy.init(jax.random.PRNGKey(0), self.train_cfg.proxy, m, k, d, self.A)
-            stand_in = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), one)
-            return "order", {"vq": vq_params, "proxy": stand_in, "actor": state.actor.params}, \
-                masks_lib.DYNAMIC, 0.0
+            params = {"vq": vq_params, "proxy": self._proxy_stand_in(vq_params),
+                      "actor": state.actor.params}
+            return "order", params, masks_lib.DYNAMIC, 0.0
         return "order", {"vq": vq_params, "proxy": state.params, "actor": deps["head"].actor.params}, \
             masks_lib.scenario_index(self.cfg.scenario), float(self.cfg.eta)
 
@@ -135,9 +144,3 @@ class ChunkEvaluator:
             "nonfinite": int(np.asarray(bad).sum()), "seconds": round(time.time() - t0, 3),
         }
 
-
-def describe(row: dict) -> str:
-    where = "full state" if row["scenario"] == "full" else f"{row['scenario']} η={row['eta']:g}"
-    scores = ", ".join(f"{s:.1f}" for s in row["score"])
-    return (f"[eval] {row['phase']} step {row['step']}: {row['method']} ({where}, "
-            f"{row['episodes']} episodes) score per seed [{scores}]  ({row['seconds']:.1f} s)")

@@ -268,7 +268,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         from order_jax.chunk_eval import ChunkEvaluator
 
         evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
-                                   int(data.actions.shape[1]), env=eval_env, log=log)
+                                   int(data.actions.shape[1]), env=eval_env)
     deps: dict[str, Any] = {}
     wall: dict[str, float] = {}
     for p_idx, name in enumerate(PHASES):
