@@ -70,8 +70,9 @@ def _runner(env, policy: policies.Policy, T: int, M: int):
     """jit(params [N, ...], keys [P, 2], scenario, η) -> returns, lengths, nonfinite [N, P]."""
 
     def run(params, keys, scen, eta):
-        reset_k, mask_k, pol_k = jax.vmap(evaluate._row_keys)(keys)
-        m = jax.vmap(lambda k: masks_lib.sample_masks(k, scen, eta, 1, T, M)[0])(mask_k)
+        B = keys.shape[0]
+        reset_k, pol_k, m = evaluate.row_inputs(keys, jnp.broadcast_to(scen, (B,)),
+                                                jnp.broadcast_to(eta, (B,)), T, M)
         return jax.vmap(lambda p: evaluate.rollout(env, policy, p, reset_k, pol_k, m))(params)
 
     return jax.jit(run)

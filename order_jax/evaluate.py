@@ -186,6 +186,15 @@ def _row_keys(k):
     return jax.random.fold_in(k, 0), jax.random.fold_in(k, 1), jax.random.fold_in(k, 2)
 
 
+def row_inputs(keys, scen, eta, T: int, M: int):
+    """What one row's episode is made of, from its episode key: keys [B, 2], scen / eta [B] ->
+    (reset keys [B, 2], policy keys [B, 2], masks [B, T, M]). The sweep and the evaluation
+    between training chunks both build rows here, so the same key gives the same episode."""
+    reset_k, mask_k, pol_k = jax.vmap(_row_keys)(keys)
+    m = jax.vmap(lambda k, s, e: masks_lib.sample_masks(k, s, e, 1, T, M)[0])(mask_k, scen, eta)
+    return reset_k, pol_k, m
+
+
 class _Progress:
     """Host callback printing each (block, step) once (every device calls it)."""
 
@@ -221,8 +230,7 @@ def _program(env, policy, T, M, block, devices, progress_every, log):
     progress = _Progress(log) if progress_every else None
 
     def one_block(params, masked_value, fixed, b, keys, scen, eta):
-        reset_k, mask_k, pol_k = jax.vmap(_row_keys)(keys)
-        m = jax.vmap(lambda k, s, e: masks_lib.sample_masks(k, s, e, 1, T, M)[0])(mask_k, scen, eta)
+        reset_k, pol_k, m = row_inputs(keys, scen, eta, T, M)
         m = jnp.where((scen == FIXED)[:, None, None], jnp.broadcast_to(fixed, m.shape), m)
         cb = None if progress is None else (lambda t: jax.debug.callback(progress, b, t))
         return rollout(env, policy, params, reset_k, pol_k, m, masked_value=masked_value,
