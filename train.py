@@ -5,6 +5,7 @@ raw-state IQL behind the zero-fill / last-value-fill baselines.
     python train.py --preset paper --seeds 0,1,2 --out runs/hopper-paper
     python train.py --out runs/x --resume            # continue an interrupted run
     python train.py --eval-every 5                   # also evaluate in MJX every 5 chunks (eval.jsonl)
+    python train.py --out runs/x --resume --phases proxy   # beside another process on head,raw
 
 Then evaluate the run directory it prints with `python eval.py RUN_DIR`.
 """
@@ -47,6 +48,15 @@ def parse_args(argv=None):
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (same options required)")
+    p.add_argument("--phases", type=lambda t: tuple(s.strip() for s in t.split(",") if s.strip()),
+                   default=None, metavar="P[,P...]",
+                   help="train only these phases (of vq, head, raw, proxy) now; the others are "
+                        "restored from --out when complete there, or left for a later --resume. "
+                        "head and proxy need vq complete. Two processes may train different phases "
+                        "of one run at once (e.g. --phases head,raw and --phases proxy after vq): "
+                        "on a CPU the proxy's recurrent scan leaves cores idle that IQL can use. "
+                        "Policies and summary.json are written by the call that completes the run "
+                        "(default: all phases)")
     g = p.add_argument_group(
         "evaluation between chunks",
         "run the policy a phase is training in the MJX env after every N-th chunk and at the "
@@ -104,12 +114,17 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"train.py: error: --eval-* options: {e}", file=sys.stderr)
         return 2
+    try:
+        pipeline.phases_to_train((), args.phases)
+    except ValueError as e:
+        print(f"train.py: error: --phases: {e}", file=sys.stderr)
+        return 2
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
     print(f"[train] preset {args.preset}, env {args.env}, seeds {list(args.seeds)}, run dir {out}", flush=True)
     try:
         summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True),
-                                 chunk_eval=chunk_eval)
+                                 phases=args.phases, chunk_eval=chunk_eval)
     except (DatasetError, FileNotFoundError, pipeline.CheckpointError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
@@ -117,7 +132,13 @@ def main(argv=None) -> int:
     print(f"[train] done in {wall['total']:.0f} s ("
           + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ")")
     print(f"[train] run directory: {out}")
-    print(f"[train] next: python eval.py {out}")
+    if summary.get("pending"):
+        resume = [f"--env {args.env}", f"--dataset {args.dataset}", f"--preset {args.preset}",
+                  "--seeds " + ",".join(map(str, args.seeds)), f"--out {out}", "--resume"]
+        print(f"[train] phases still to train: {', '.join(summary['pending'])}; "
+              f"next: python train.py {' '.join(resume)}")
+    else:
+        print(f"[train] next: python eval.py {out}")
     return 0
 
 

@@ -5,7 +5,9 @@ Presets:
          2-core CPU, compile included (small step counts, the reference network sizes); its
          decision head reads the decoded codes Σ(z) (VQConfig.head_input = "decoded").
   paper  the paper's scale: 200k encoder steps at batch 1024, K = 50 codes, 1M IQL steps,
-         200k proxy steps on 64 windows × 64 steps.
+         200k proxy steps on 64 windows × 64 steps; its head reads Σ(z) too, and its proxy
+         the codes standardised per factor (ProxyConfig.standardize_codes): at this scale the
+         codebook drifts far from the origin.
   tiny   a few steps of tiny networks, for tests and smoke runs.
 Configs round-trip through JSON (`to_dict` / `from_dict`), which is how a run directory
 records what trained it and how `--resume` refuses a checkpoint from another config.
@@ -96,10 +98,14 @@ def preset(name: str, **overrides) -> TrainConfig:
             chunk=1000, checkpoint_every=5, preset="quick")
     elif name == "paper":
         cfg = TrainConfig(
-            vq=VQConfig(num_codes=50, code_dim=2, batch_size=1024, steps=200_000),
+            # Over 200k steps hopper's code vectors drift to |e| ≈ 94 (std ≈ 1 around offsets of
+            # ≈ 13): an IQL head reading them raw saturated its tanh actor (every |a| = 1, oracle
+            # score 0.8 after 100k updates). So the head reads Σ(z), as in the quick preset, and
+            # the proxy reads the codes standardised per factor.
+            vq=VQConfig(num_codes=50, code_dim=2, batch_size=1024, steps=200_000, head_input="decoded"),
             head=IQLConfig(steps=1_000_000),
             raw=IQLConfig(steps=1_000_000),
-            proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
+            proxy=ProxyConfig(batch_size=64, window=64, steps=200_000, standardize_codes=True),
             chunk=5000, checkpoint_every=4, preset="paper")
     elif name == "tiny":
         cfg = TrainConfig(

@@ -35,17 +35,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import atomic, iql, proxy, training, vq
+from order_jax import atomic, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import formats
+from order_jax.run_log import CheckpointError
 
 PHASES = ("vq", "head", "raw", "proxy")
 DEFAULT_DATASET = "hopper-medium.hdf5"
 
 
-class CheckpointError(RuntimeError):
-    """A run directory's checkpoint is missing, corrupt or from another config."""
+# What each phase trains on besides the dataset: head reads Φ(s), proxy aligns to Φ's codes.
+DEPENDS = {"vq": (), "head": ("vq",), "raw": (), "proxy": ("vq",)}
 
 
 # ----------------------------------------------------------------------------- data
@@ -206,26 +207,6 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
         atomic.write_json(path, cfg.to_dict())
 
 
-def _read_log(path: Path) -> list[dict]:
-    """The metrics log; a last line cut short by a kill is dropped (its chunk is redone)."""
-    if not path.exists():
-        return []
-    lines = [line for line in path.read_text().splitlines() if line.strip()]
-    rows = []
-    for i, line in enumerate(lines):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            if i == len(lines) - 1:
-                break
-            raise CheckpointError(f"{path}: line {i + 1} is not valid JSON ({e})") from e
-    return rows
-
-
-def _rewrite_log(path: Path, rows: list[dict]) -> None:
-    atomic.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-
-
 # ------------------------------------------------------------------------- the run
 
 
@@ -239,18 +220,49 @@ def _fmt(means: dict[str, list[float]]) -> str:
     return "  ".join(f"{k.split('/')[-1]}={np.mean(means[k]):.4g}" for k in keep)
 
 
+def phases_to_train(skip: tuple[str, ...], phases: tuple[str, ...] | None) -> list[str]:
+    """The phases a `train(skip=, phases=)` call trains, in order; a bad request is a ValueError."""
+    if set(skip) - {"raw"}:
+        raise ValueError(f"pipeline.train: only the 'raw' phase can be skipped, got skip={skip}")
+    if phases is None:
+        return [p for p in PHASES if p not in skip]
+    allowed = [p for p in PHASES if p not in skip]
+    if not phases or any(p not in allowed for p in phases) or len(set(phases)) != len(phases):
+        raise ValueError(f"expected distinct phases from {', '.join(allowed)}, got {','.join(phases) or 'none'}")
+    return [p for p in PHASES if p in phases]
+
+
+def _check_inputs(run_dir: Path, name: str, available, evaluating: bool) -> None:
+    """Refuses to train `name` before the phases it reads are complete (`available`)."""
+    needs = DEPENDS[name] + (("head",) if evaluating and name == "proxy" else ())
+    missing = [d for d in needs if d not in available]
+    if missing:
+        raise CheckpointError(
+            f"{run_dir}: the {name} phase needs the {' and '.join(missing)} phase complete first"
+            + (" (evaluating the proxy between chunks runs ORDER, which needs the head)"
+               if "head" in missing else "")
+            + "; train it before, or in the same call")
+
+
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
           log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None,
-          skip: tuple[str, ...] = (), chunk_eval=None, eval_env=None) -> dict:
-    """Runs (or resumes) every phase; returns the summary. `stop_after=(phase, chunk)` stops
+          skip: tuple[str, ...] = (), phases: tuple[str, ...] | None = None,
+          chunk_eval=None, eval_env=None) -> dict:
+    """Runs (or resumes) the phases; returns the summary. `stop_after=(phase, chunk)` stops
     the program right after that chunk's checkpoint decision (used to test resume).
     `chunk_eval`: a `chunk_eval.ChunkEvalConfig` to evaluate between chunks (eval.jsonl);
     `eval_env` replaces the MJX env it builds (tests).
     `skip=("raw",)` leaves out the raw-state IQL (and its iql_* policies): a codebook-size sweep
-    needs only ORDER, and the raw phase does not depend on the codebook."""
+    needs only ORDER, and the raw phase does not depend on the codebook.
+    `phases`: train only these now. The others are restored from the run directory if they are
+    complete there, and otherwise left for a later call; the policies and summary.json are
+    written by the call that finds every phase complete (the summary then has no `pending`).
+    Two processes may train different phases of one run at once (see order_jax.run_log)."""
     run_dir = Path(run_dir)
-    if set(skip) - {"raw"}:
-        raise ValueError(f"pipeline.train: only the 'raw' phase can be skipped, got skip={skip}")
+    todo = phases_to_train(skip, phases)
+    if not resume:  # a new run has only what this call trains: refuse before writing anything
+        for i, name in enumerate(todo):
+            _check_inputs(run_dir, name, todo[:i], chunk_eval is not None)
     t_start = time.time()
     # Data are validated before anything is written, so a bad dataset leaves no run behind.
     data, meta, scale, path = load_data(cfg)
@@ -259,10 +271,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         f"act {data.actions.shape[1]}, reward scale {scale:.4g}")
     chunks, inits = chunk_fns(cfg), phase_inits(cfg, data)
     seeds = jnp.asarray(cfg.seeds, jnp.uint32)
-    log_path = run_dir / "metrics.jsonl"
-    rows = _read_log(log_path)
-    eval_path = run_dir / "eval.jsonl"
-    eval_rows = _read_log(eval_path)
+    metrics_log, eval_log = run_log.Log(run_dir / "metrics.jsonl"), run_log.Log(run_dir / "eval.jsonl")
     evaluator = None
     if chunk_eval is not None:
         from order_jax.chunk_eval import ChunkEvaluator
@@ -271,8 +280,15 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                                    int(data.actions.shape[1]), env=eval_env)
     deps: dict[str, Any] = {}
     wall: dict[str, float] = {}
+    pending: list[str] = []
     for p_idx, name in enumerate(PHASES):
         if name in skip:
+            continue
+        if name in todo:
+            _check_inputs(run_dir, name, deps, chunk_eval is not None)
+        elif any(d not in deps for d in DEPENDS[name]):
+            pending.append(name)
+            log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
             continue
         (init_fn, data_fn), chunk_fn = inits[name], chunks[name]
         keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), p_idx))(seeds)
@@ -280,60 +296,69 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         n_chunks = total // chunk
         state = init_fn(jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(keys), deps)
         mngr = _manager(run_dir, name)
-        done_chunks = 0
         latest = mngr.latest_step() if resume else None
-        if latest is not None:
-            state = _restore(mngr, latest, state, run_dir, name)
-            done_chunks = latest // chunk
-            log(f"[{name}] resumed at step {latest}")
-        rows = [r for r in rows if r["phase"] != name or r["chunk"] < done_chunks]
-        _rewrite_log(log_path, rows)
-        if eval_path.exists():
-            eval_rows = [r for r in eval_rows if r["phase"] != name or r["chunk"] < done_chunks]
-            _rewrite_log(eval_path, eval_rows)
-        phase_data = data_fn(deps)
-        t0 = time.time()
-        for c in range(done_chunks, n_chunks):
-            t_c = time.time()
-            state, metrics = chunk_fn(state, phase_data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
-            means = _chunk_means(metrics)
-            dt = time.time() - t_c
-            bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
-            if bad:
-                raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}; "
-                                         "no checkpoint written for it")
-            step = (c + 1) * chunk
-            row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
-                   "steps_per_s": round(chunk * len(cfg.seeds) / dt, 1), "metrics": means}
-            rows.append(row)
-            with open(log_path, "a") as f:
-                f.write(json.dumps(row, sort_keys=True) + "\n")
-            log(f"[{name}] step {step}/{total}  {_fmt(means)}  ({row['steps_per_s']:.0f} steps/s"
-                f"{', compile included' if c == done_chunks else ''})")
-            # Evaluated before the checkpoint: a kill in between redoes the chunk and its row,
-            # so every checkpointed chunk that was due has its row.
-            if evaluator is not None and chunk_eval.due(c, n_chunks):
-                erow = evaluator(name, c, step, state, deps)
-                if erow is not None:
-                    eval_rows.append(erow)
-                    with open(eval_path, "a") as f:
-                        f.write(json.dumps(erow, sort_keys=True) + "\n")
-                    log(evaluator.describe(erow))
-            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
-                _save(mngr, step, state)
-            if stop_after == (name, c):
-                return {"stopped": stop_after}
-        mngr.close()
+        if name not in todo:
+            if latest == total:
+                deps[name] = _restore(mngr, latest, state, run_dir, name)
+                log(f"[{name}] complete in the run directory; restored")
+            else:
+                pending.append(name)
+                log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
+            mngr.close()
+            continue
+        with run_log.phase_lock(run_dir, name):
+            done_chunks = 0
+            if latest is not None:
+                state = _restore(mngr, latest, state, run_dir, name)
+                done_chunks = latest // chunk
+                log(f"[{name}] resumed at step {latest}")
+            metrics_log.keep_chunks_before(name, done_chunks)
+            eval_log.keep_chunks_before(name, done_chunks)
+            phase_data = data_fn(deps)
+            t0 = time.time()
+            for c in range(done_chunks, n_chunks):
+                t_c = time.time()
+                state, metrics = chunk_fn(state, phase_data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
+                means = _chunk_means(metrics)
+                dt = time.time() - t_c
+                bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
+                if bad:
+                    raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}; "
+                                             "no checkpoint written for it")
+                step = (c + 1) * chunk
+                row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
+                       "steps_per_s": round(chunk * len(cfg.seeds) / dt, 1), "metrics": means}
+                metrics_log.append(row)
+                log(f"[{name}] step {step}/{total}  {_fmt(means)}  ({row['steps_per_s']:.0f} steps/s"
+                    f"{', compile included' if c == done_chunks else ''})")
+                # Evaluated before the checkpoint: a kill in between redoes the chunk and its row,
+                # so every checkpointed chunk that was due has its row.
+                if evaluator is not None and chunk_eval.due(c, n_chunks):
+                    erow = evaluator(name, c, step, state, deps)
+                    if erow is not None:
+                        eval_log.append(erow)
+                        log(evaluator.describe(erow))
+                if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
+                    _save(mngr, step, state)
+                if stop_after == (name, c):
+                    return {"stopped": stop_after}
+            mngr.close()
         wall[name] = time.time() - t0
         deps[name] = state
+    rows, eval_rows = metrics_log.rows(), eval_log.rows()
     summary = {
         "run_dir": str(run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),
         "reward_scale": scale, "wall_seconds": {**wall, "total": time.time() - t_start},
+        # Summed over the log: every process and resume that trained the phase.
+        "chunk_seconds": {p: round(sum(r["seconds"] for r in rows if r["phase"] == p), 3)
+                          for p in PHASES if p not in skip},
         "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
         "skipped_phases": sorted(skip),
         "last_chunk_eval": {r["phase"]: r for r in eval_rows},
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
+    if pending:
+        return {**summary, "pending": pending}
     save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
                   act_dim=int(data.actions.shape[1]))
     atomic.write_json(run_dir / "summary.json", summary)

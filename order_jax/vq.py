@@ -132,6 +132,15 @@ def flatten(z):
     return z.reshape(*z.shape[:-2], -1)
 
 
+def standardized_codes(params, idx):
+    """Code vectors of idx [..., M], standardised per factor by the mean and std of that
+    factor's own K codes: a fixed affine map of the codes, so a network reading them sees
+    O(1) inputs however far the codebook drifted in training (at the paper preset's 200k
+    steps hopper's codes reach |e| ≈ 94)."""
+    cb = jax.lax.stop_gradient(params["codebook"])          # [M, K, D]
+    return (lookup(params, idx) - cb.mean(-2)) / jnp.maximum(cb.std(-2), 1e-6)
+
+
 def head_features(params, cfg: VQConfig, idx):
     """What the decision head reads for code indices idx [..., M]: the flattened code vectors
     [..., M*D] (head_input "codes"), or their decoding Σ(z) [..., M] ("decoded")."""

@@ -5,10 +5,11 @@ import dataclasses
 import json
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
-from order_jax import config, pipeline
+from order_jax import config, pipeline, run_log
 from order_jax.data import formats
 
 
@@ -173,7 +174,105 @@ def test_config_roundtrip_and_chunk_validation(data_path):
 def test_metrics_log_cut_by_a_kill_is_tolerated_but_corruption_is_not(tmp_path):
     log = tmp_path / "metrics.jsonl"
     log.write_text('{"phase": "vq", "chunk": 0}\n{"phase": "vq", "chu')
-    assert pipeline._read_log(log) == [{"phase": "vq", "chunk": 0}]
+    assert run_log.read(log) == [{"phase": "vq", "chunk": 0}]
     log.write_text('{"phase": "vq", "chu\n{"phase": "vq", "chunk": 1}\n')
     with pytest.raises(pipeline.CheckpointError, match="line 1"):
-        pipeline._read_log(log)
+        run_log.read(log)
+
+
+def _by_phase(rows):
+    """Log rows in phase order (processes that train phases apart interleave their rows)."""
+    return sorted(rows, key=lambda r: (pipeline.PHASES.index(r["phase"]), r["chunk"]))
+
+
+def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_path):
+    """vq, then proxy alone, then head and raw: the same numbers as one call, and the
+    policies and summary.json only once every phase is complete."""
+    run_dir, summary = run_a
+    from order_jax import policy_io
+
+    out = tmp_path / "p"
+    first = pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("vq",))
+    assert first["pending"] == ["head", "raw", "proxy"]
+    assert not (out / "summary.json").exists() and not (out / "policies").exists()
+    second = pipeline.train(_cfg(data_path), out, resume=True, log=lambda s: None, phases=("proxy",))
+    assert second["pending"] == ["head", "raw"] and set(second["wall_seconds"]) == {"proxy", "total"}
+    last = pipeline.train(_cfg(data_path), out, resume=True, log=lambda s: None, phases=("raw", "head"))
+    assert "pending" not in last and last["final_metrics"] == summary["final_metrics"]
+    assert [r["metrics"] for r in _by_phase(_rows(out))] == [r["metrics"] for r in _rows(run_dir)]
+    assert json.loads((out / "summary.json").read_text())["final_metrics"] == summary["final_metrics"]
+    assert last["chunk_seconds"] == {p: pytest.approx(sum(r["seconds"] for r in _rows(out) if r["phase"] == p))
+                                     for p in pipeline.PHASES}
+    got, want = policy_io.load_policies(out), policy_io.load_policies(run_dir)
+    assert set(got) == set(want)
+    for method in want:
+        for a, b in zip(jax.tree.leaves(got[method][1]), jax.tree.leaves(want[method][1]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_phases_whose_inputs_are_missing_or_busy_are_refused(data_path, tmp_path):
+    with pytest.raises(pipeline.CheckpointError, match="head phase needs the vq phase"):
+        pipeline.train(_cfg(data_path), tmp_path / "q", log=lambda s: None, phases=("head",))
+    assert not (tmp_path / "q").exists()
+    pipeline.train(_cfg(data_path), tmp_path / "q", log=lambda s: None, phases=("raw",))
+    with pytest.raises(pipeline.CheckpointError, match="proxy phase needs the vq phase"):
+        pipeline.train(_cfg(data_path), tmp_path / "q", resume=True, log=lambda s: None, phases=("proxy",))
+    assert not (tmp_path / "q" / "checkpoints" / "proxy").exists()
+    # flock locks belong to an open file, so this process's own lock counts as another's.
+    with run_log.phase_lock(tmp_path / "r", "vq"):
+        with pytest.raises(run_log.PhaseBusy, match="another process is training the vq phase"):
+            pipeline.train(_cfg(data_path), tmp_path / "r", log=lambda s: None, phases=("vq",))
+    for bad, skip in [(("vq", "policy"), ()), (("raw",), ("raw",)), ((), ()), (("vq", "vq"), ())]:
+        with pytest.raises(ValueError, match="expected distinct phases"):
+            pipeline.phases_to_train(skip, bad)
+
+
+def test_log_rewrite_keeps_rows_another_process_appended(tmp_path):
+    """A truncation reads the file at that moment, not this process's copy from its start."""
+    path = tmp_path / "metrics.jsonl"
+    mine, theirs = run_log.Log(path), run_log.Log(path)
+    for c in range(3):
+        mine.append({"phase": "head", "chunk": c})
+    before = mine.rows()
+    theirs.append({"phase": "proxy", "chunk": 0})
+    mine.keep_chunks_before("head", 1)
+    assert len(before) == 3
+    assert mine.rows() == [{"phase": "head", "chunk": 0}, {"phase": "proxy", "chunk": 0}]
+
+
+def _train_script():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "train_script", Path(__file__).resolve().parents[1] / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_path, tmp_path, capsys):
+    train_script, out = _train_script(), tmp_path / "cli"
+    base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0"]
+    assert train_script.main([*base, "--phases", "vq", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "phases still to train: head, raw, proxy" in printed and "eval.py" not in printed
+    command = printed.split("next: python train.py ")[1].split("\n")[0].split()
+    assert train_script.main(command) == 0
+    assert f"next: python eval.py {out}" in capsys.readouterr().out
+    assert (out / "summary.json").exists()
+    assert train_script.main([*base, "--phases", "vq,critic", "--out", str(tmp_path / "bad")]) == 2
+    assert "--phases: expected distinct phases" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_vq_phase_does_not_read_what_the_head_and_proxy_take_from_it(data_path, tmp_path):
+    """head_input and standardize_codes change how Φ is read, not how it is trained: the VQ
+    phase's numbers are identical, so such runs may share one trained Φ."""
+    cfg = _cfg(data_path)
+    other = dataclasses.replace(cfg, vq=dataclasses.replace(cfg.vq, head_input="decoded"),
+                                proxy=dataclasses.replace(cfg.proxy, standardize_codes=True))
+    for c, name in ((cfg, "codes"), (other, "decoded")):
+        pipeline.train(c, tmp_path / name, log=lambda s: None, phases=("vq",))
+    a, b = _rows(tmp_path / "codes"), _rows(tmp_path / "decoded")
+    assert len(a) == 3 and [r["metrics"] for r in a] == [r["metrics"] for r in b]

@@ -4,6 +4,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from order_jax import masks, proxy, training, vq
 from order_jax.nets import gru_scan
@@ -58,13 +59,15 @@ def _setup():
     return vq_cfg, vq_params, obs
 
 
-def test_proxy_learns_masked_factor_from_observed_and_previous_step():
+@pytest.mark.parametrize("standardize", [False, True])
+def test_proxy_learns_masked_factor_from_observed_and_previous_step(standardize):
     vq_cfg, vq_params, obs = _setup()
     codes = vq.encode_indices(vq_params, vq_cfg, obs)
     # The frozen Φ separates the four levels of every factor.
     for i in range(3):
         assert len(np.unique(np.asarray(codes[..., i]))) == 4
-    cfg = proxy.ProxyConfig(hidden=64, embed=(64,), head=(64,), lr=3e-3, batch_size=32, window=16)
+    cfg = proxy.ProxyConfig(hidden=64, embed=(64,), head=(64,), lr=3e-3, batch_size=32, window=16,
+                            standardize_codes=standardize)
     zeros = jnp.zeros(obs.shape[:2] + (1,))
 
     def sample(key, _):
@@ -130,3 +133,23 @@ def test_precomputed_codes_give_the_same_loss_and_gradient():
     np.testing.assert_allclose(l1, l2, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_standardized_inputs_do_not_see_where_the_codebook_drifted():
+    """With standardize_codes the proxy's inputs are the same for a codebook moved by any
+    per-factor offset and scale; with raw code vectors they are not."""
+    vq_cfg, vq_params, obs = _setup()
+    drifted = {**vq_params, "codebook": vq_params["codebook"] * 7.0 + jnp.array([[[40.0, -90.0]], [[3.0, 5.0]], [[0.0, 60.0]]])}
+    idx = vq.encode_indices(vq_params, vq_cfg, obs[:4])
+    mask = masks.sample_masks(jax.random.PRNGKey(1), 0, 0.5, 4, 16, 3)
+    prev = jnp.zeros((4, 16, 1))
+    for standardize in (True, False):
+        cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), standardize_codes=standardize)
+        params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
+        a, b = (proxy.inputs_from_indices(params, cfg, p, idx, mask, prev) for p in (vq_params, drifted))
+        if standardize:
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+            observed = np.asarray(a[..., :6]).reshape(4, 16, 3, 2)[np.asarray(mask) > 0]
+            assert np.abs(observed).max() < 10.0
+        else:
+            assert float(jnp.abs(a - b).max()) > 1.0

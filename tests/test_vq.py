@@ -120,3 +120,14 @@ def test_head_features_codes_or_decoded():
     np.testing.assert_allclose(feats, vq.decode(params, dec_cfg, vq.lookup(params, idx)), rtol=1e-6)
     with pytest.raises(ValueError, match="head_input"):
         vq.VQConfig(head_input="raw")
+
+
+def test_standardized_codes_have_zero_mean_unit_std_over_each_factors_codebook():
+    cfg = vq.VQConfig(num_codes=6, code_dim=2, enc_hidden=(8,), dec_hidden=(8,))
+    params = vq.init(jax.random.PRNGKey(0), cfg, 4)
+    params = {**params, "codebook": params["codebook"] * 30.0 + 55.0}
+    every = jnp.broadcast_to(jnp.arange(6)[:, None], (6, 4))     # each code of each factor once
+    z = vq.standardized_codes(params, every)                       # [K, M, D]
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(z.std(0), 1.0, rtol=1e-4)
+    np.testing.assert_allclose(vq.standardized_codes(params, every[:2]), z[:2], rtol=1e-6)
