@@ -47,7 +47,9 @@ class VQConfig:
     restart_threshold: float = 0.05
     # What the decision head reads for a code assignment: "codes" = the flattened code
     # vectors [M*D] (the paper's z); "decoded" = the decoder's reconstruction Σ(z) [M], a
-    # fixed function of the same discrete codes in state units.
+    # fixed function of the same discrete codes in state units. Nothing bounds where the
+    # codebook drifts over long training (hopper, 200k steps: offsets ≈ 13, |e| up to 94),
+    # and an IQL head on raw code vectors saturated there; the presets use "decoded".
     head_input: str = "codes"
 
     def __post_init__(self):
