@@ -224,9 +224,9 @@ def phases_to_train(skip: tuple[str, ...], phases: tuple[str, ...] | None) -> li
     """The phases a `train(skip=, phases=)` call trains, in order; a bad request is a ValueError."""
     if set(skip) - {"raw"}:
         raise ValueError(f"pipeline.train: only the 'raw' phase can be skipped, got skip={skip}")
-    if phases is None:
-        return [p for p in PHASES if p not in skip]
     allowed = [p for p in PHASES if p not in skip]
+    if phases is None:
+        return allowed
     if not phases or any(p not in allowed for p in phases) or len(set(phases)) != len(phases):
         raise ValueError(f"expected distinct phases from {', '.join(allowed)}, got {','.join(phases) or 'none'}")
     return [p for p in PHASES if p in phases]
