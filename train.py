@@ -55,8 +55,8 @@ def parse_args(argv=None):
                         "head and proxy need vq complete. Two processes may train different phases "
                         "of one run at once (e.g. --phases head,raw and --phases proxy after vq): "
                         "on a CPU the proxy's recurrent scan leaves cores idle that IQL can use. "
-                        "Policies and summary.json are written by the call that completes the run "
-                        "(default: all phases)")
+                        "Policies and summary.json are written by the call that ends last, finding "
+                        "every phase complete (default: all phases)")
     g = p.add_argument_group(
         "evaluation between chunks",
         "run the policy a phase is training in the MJX env after every N-th chunk and at the "

@@ -255,8 +255,10 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     `skip=("raw",)` leaves out the raw-state IQL (and its iql_* policies): a codebook-size sweep
     needs only ORDER, and the raw phase does not depend on the codebook.
     `phases`: train only these now. The others are restored from the run directory if they are
-    complete there, and otherwise left for a later call; the policies and summary.json are
-    written by the call that finds every phase complete (the summary then has no `pending`).
+    complete there, and otherwise left for a later call. They are looked at again after this
+    call's own training (another process may have finished one meanwhile); the policies and
+    summary.json are written by the call that then finds every phase complete (the summary
+    then has no `pending`), so of two calls side by side the one that ends last writes them.
     Two processes may train different phases of one run at once (see order_jax.run_log)."""
     run_dir = Path(run_dir)
     todo = phases_to_train(skip, phases)
@@ -280,32 +282,44 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                                    int(data.actions.shape[1]), env=eval_env)
     deps: dict[str, Any] = {}
     wall: dict[str, float] = {}
+
+    def phase_keys(name):
+        return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), PHASES.index(name)))(seeds)
+
+    def init_state(name):
+        return inits[name][0](jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(phase_keys(name)), deps)
+
+    def restore_if_complete(name) -> bool:
+        """Restores a phase this call does not train into `deps` if the run directory has it
+        at its total steps (and the phases it reads are in `deps`)."""
+        if any(d not in deps for d in DEPENDS[name]):
+            log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
+            return False
+        mngr, total = _manager(run_dir, name), cfg.phase_steps()[name]
+        latest = mngr.latest_step()
+        if latest == total:
+            deps[name] = _restore(mngr, latest, init_state(name), run_dir, name)
+            log(f"[{name}] complete in the run directory; restored")
+        else:
+            log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
+        mngr.close()
+        return latest == total
+
     pending: list[str] = []
-    for p_idx, name in enumerate(PHASES):
+    for name in PHASES:
         if name in skip:
             continue
-        if name in todo:
-            _check_inputs(run_dir, name, deps, chunk_eval is not None)
-        elif any(d not in deps for d in DEPENDS[name]):
-            pending.append(name)
-            log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
+        if name not in todo:
+            if not restore_if_complete(name):
+                pending.append(name)
             continue
-        (init_fn, data_fn), chunk_fn = inits[name], chunks[name]
-        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), p_idx))(seeds)
+        _check_inputs(run_dir, name, deps, chunk_eval is not None)
+        data_fn, chunk_fn, keys = inits[name][1], chunks[name], phase_keys(name)
         total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
         n_chunks = total // chunk
-        state = init_fn(jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(keys), deps)
+        state = init_state(name)
         mngr = _manager(run_dir, name)
         latest = mngr.latest_step() if resume else None
-        if name not in todo:
-            if latest == total:
-                deps[name] = _restore(mngr, latest, state, run_dir, name)
-                log(f"[{name}] complete in the run directory; restored")
-            else:
-                pending.append(name)
-                log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
-            mngr.close()
-            continue
         with run_log.phase_lock(run_dir, name):
             done_chunks = 0
             if latest is not None:
@@ -345,6 +359,11 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
             mngr.close()
         wall[name] = time.time() - t0
         deps[name] = state
+    if pending:
+        # Another process may have finished a pending phase while this one trained (with
+        # `--phases`, the call training the longest phase ends last and must write the results).
+        log("[train] looking again at the phases not trained by this call")
+        pending = [name for name in pending if not restore_if_complete(name)]
     rows, eval_rows = metrics_log.rows(), eval_log.rows()
     summary = {
         "run_dir": str(run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),

@@ -210,6 +210,32 @@ def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_pa
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_call_that_ends_last_writes_the_results_though_it_started_first(run_a, data_path, tmp_path):
+    """Proxy starts while head and raw are untrained; they finish (another call) before the proxy
+    does, so the proxy's call, which found them pending at its start, writes summary and policies."""
+    run_dir, summary = run_a
+    from order_jax import policy_io
+
+    out = tmp_path / "overlap"
+    pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("vq",))
+    beside = []
+
+    def log(line):  # the other process's whole call runs while this one is in its first chunk
+        if line.startswith("[proxy] step") and not beside:
+            beside.append(pipeline.train(_cfg(data_path), out, resume=True, log=lambda s: None,
+                                         phases=("head", "raw")))
+
+    last = pipeline.train(_cfg(data_path), out, resume=True, log=log, phases=("proxy",))
+    assert beside[0]["pending"] == ["proxy"]
+    assert "pending" not in last and last["final_metrics"] == summary["final_metrics"]
+    assert json.loads((out / "summary.json").read_text())["final_metrics"] == summary["final_metrics"]
+    got, want = policy_io.load_policies(out), policy_io.load_policies(run_dir)
+    assert set(got) == set(want)
+    for method in want:
+        for a, b in zip(jax.tree.leaves(got[method][1]), jax.tree.leaves(want[method][1]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_phases_whose_inputs_are_missing_or_busy_are_refused(data_path, tmp_path):
     with pytest.raises(pipeline.CheckpointError, match="head phase needs the vq phase"):
         pipeline.train(_cfg(data_path), tmp_path / "q", log=lambda s: None, phases=("head",))
