@@ -55,8 +55,9 @@ def parse_args(argv=None):
                         "head and proxy need vq complete. Two processes may train different phases "
                         "of one run at once (e.g. --phases head,raw and --phases proxy after vq): "
                         "on a CPU the proxy's recurrent scan leaves cores idle that IQL can use. "
-                        "Policies and summary.json are written by the call that ends last, finding "
-                        "every phase complete (default: all phases)")
+                        "summary.json is written by the call that ends last, finding every phase "
+                        "complete; each call writes the policies whose phases are complete "
+                        "(iql_* once raw is; default: all phases)")
     g = p.add_argument_group(
         "evaluation between chunks",
         "run the policy a phase is training in the MJX env after every N-th chunk and at the "
@@ -137,6 +138,9 @@ def main(argv=None) -> int:
                   "--seeds " + ",".join(map(str, args.seeds)), f"--out {out}", "--resume"]
         print(f"[train] phases still to train: {', '.join(summary['pending'])}; "
               f"next: python train.py {' '.join(resume)}")
+        if summary["policies"]:
+            print(f"[train] policies already written: {', '.join(summary['policies'])}; evaluate them "
+                  f"with: python eval.py {out} --methods {','.join(summary['policies'])}")
     else:
         print(f"[train] next: python eval.py {out}")
     return 0

@@ -256,9 +256,10 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     needs only ORDER, and the raw phase does not depend on the codebook.
     `phases`: train only these now. The others are restored from the run directory if they are
     complete there, and otherwise left for a later call. They are looked at again after this
-    call's own training (another process may have finished one meanwhile); the policies and
-    summary.json are written by the call that then finds every phase complete (the summary
-    then has no `pending`), so of two calls side by side the one that ends last writes them.
+    call's own training (another process may have finished one meanwhile); summary.json is
+    written by the call that then finds every phase complete (the summary then has no
+    `pending`), so of two calls side by side the one that ends last writes it. Every call
+    writes the policies whose phases are complete (`save_policies`; summary["policies"]).
     Two processes may train different phases of one run at once (see order_jax.run_log)."""
     run_dir = Path(run_dir)
     todo = phases_to_train(skip, phases)
@@ -376,10 +377,12 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "last_chunk_eval": {r["phase"]: r for r in eval_rows},
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
+    # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
+    # while the proxy still trains (complete phases never change, so rewriting them is a no-op).
+    summary["policies"] = save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
+                                        act_dim=int(data.actions.shape[1]))
     if pending:
         return {**summary, "pending": pending}
-    save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
-                  act_dim=int(data.actions.shape[1]))
     atomic.write_json(run_dir / "summary.json", summary)
     return summary
 
@@ -392,10 +395,15 @@ def seed_run_dirs(run_dir: Path, seeds) -> dict[int, Path]:
     return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
 
 
-def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> None:
-    """Writes oracle / order (and, when the raw phase ran, iql_fz / iql_fa / iql_oracle) for
-    eval.py, per training seed."""
+def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> list[str]:
+    """Writes, per training seed, the policies for eval.py whose phases are in `deps`: oracle /
+    order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names."""
     from order_jax import policy_io
+
+    written = (["oracle", "order"] if all(p in deps for p in ("vq", "head", "proxy")) else []) \
+        + (["iql_fz", "iql_fa", "iql_oracle"] if "raw" in deps else [])
+    if not written:
+        return written
 
     d = cfg.to_dict()
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
@@ -407,11 +415,12 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
         j = 0 if seed == -1 else i          # RUN_DIR/policies of a multi-seed run: first seed
         take = lambda tree: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
         seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
-        order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
-                        "actor": take(deps["head"].actor.params)}
-        policy_io.save_policy(out, "oracle", "order", order_params,
-                              {**seed_meta, "configs": order_cfgs, "full_state": True})
-        policy_io.save_policy(out, "order", "order", order_params, {**seed_meta, "configs": order_cfgs})
+        if "order" in written:
+            order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
+                            "actor": take(deps["head"].actor.params)}
+            policy_io.save_policy(out, "oracle", "order", order_params,
+                                  {**seed_meta, "configs": order_cfgs, "full_state": True})
+            policy_io.save_policy(out, "order", "order", order_params, {**seed_meta, "configs": order_cfgs})
         if "raw" not in deps:
             continue
         raw_params = take(deps["raw"].actor.params)
@@ -421,3 +430,4 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
                               {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "last"})
         policy_io.save_policy(out, "iql_oracle", "raw", raw_params,
                               {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "none"})
+    return written

@@ -236,6 +236,24 @@ def test_call_that_ends_last_writes_the_results_though_it_started_first(run_a, d
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_raw_phase_alone_writes_the_raw_state_baselines(run_a, data_path, tmp_path):
+    """A call that completes only the raw phase writes iql_* (as one call does), not ORDER's."""
+    run_dir, _ = run_a
+    from order_jax import policy_io
+
+    out = tmp_path / "raw-only"
+    got = pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("raw",))
+    assert got["pending"] == ["vq", "head", "proxy"] and not (out / "summary.json").exists()
+    assert got["policies"] == ["iql_fz", "iql_fa", "iql_oracle"]
+    for seed_dir in [out, *pipeline.seed_run_dirs(out, (0, 1)).values()]:
+        assert policy_io.list_methods(seed_dir) == ["iql_fa", "iql_fz", "iql_oracle"]
+    mine, theirs = policy_io.load_policies(out), policy_io.load_policies(run_dir, methods=list(got["policies"]))
+    for method in got["policies"]:
+        assert mine[method][2]["fill"] == theirs[method][2]["fill"]
+        for a, b in zip(jax.tree.leaves(mine[method][1]), jax.tree.leaves(theirs[method][1]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_phases_whose_inputs_are_missing_or_busy_are_refused(data_path, tmp_path):
     with pytest.raises(pipeline.CheckpointError, match="head phase needs the vq phase"):
         pipeline.train(_cfg(data_path), tmp_path / "q", log=lambda s: None, phases=("head",))
