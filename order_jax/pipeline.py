@@ -378,7 +378,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
     }
     # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
-    # while the proxy still trains (complete phases never change, so rewriting them is a no-op).
+    # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).
     summary["policies"] = save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
                                         act_dim=int(data.actions.shape[1]))
     if pending:
