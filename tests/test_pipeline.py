@@ -185,11 +185,23 @@ def _by_phase(rows):
     return sorted(rows, key=lambda r: (pipeline.PHASES.index(r["phase"]), r["chunk"]))
 
 
+def _assert_same_policies(got_dir, want_dir, methods=None):
+    """The run directories hold the same methods (those of `want_dir`, or `methods`) with equal
+    specs' fills and equal parameters."""
+    from order_jax import policy_io
+
+    got, want = policy_io.load_policies(got_dir), policy_io.load_policies(want_dir, methods=methods)
+    assert set(got) == set(want)
+    for method in want:
+        assert got[method][2].get("fill") == want[method][2].get("fill")
+        for a, b in zip(jax.tree.leaves(got[method][1]), jax.tree.leaves(want[method][1]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_path):
     """vq, then proxy alone, then head and raw: the same numbers as one call, and the
     policies and summary.json only once every phase is complete."""
     run_dir, summary = run_a
-    from order_jax import policy_io
 
     out = tmp_path / "p"
     first = pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("vq",))
@@ -203,18 +215,13 @@ def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_pa
     assert json.loads((out / "summary.json").read_text())["final_metrics"] == summary["final_metrics"]
     assert last["chunk_seconds"] == {p: pytest.approx(sum(r["seconds"] for r in _rows(out) if r["phase"] == p))
                                      for p in pipeline.PHASES}
-    got, want = policy_io.load_policies(out), policy_io.load_policies(run_dir)
-    assert set(got) == set(want)
-    for method in want:
-        for a, b in zip(jax.tree.leaves(got[method][1]), jax.tree.leaves(want[method][1]), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _assert_same_policies(out, run_dir)
 
 
 def test_call_that_ends_last_writes_the_results_though_it_started_first(run_a, data_path, tmp_path):
     """Proxy starts while head and raw are untrained; they finish (another call) before the proxy
     does, so the proxy's call, which found them pending at its start, writes summary and policies."""
     run_dir, summary = run_a
-    from order_jax import policy_io
 
     out = tmp_path / "overlap"
     pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("vq",))
@@ -229,11 +236,7 @@ def test_call_that_ends_last_writes_the_results_though_it_started_first(run_a, d
     assert beside[0]["pending"] == ["proxy"]
     assert "pending" not in last and last["final_metrics"] == summary["final_metrics"]
     assert json.loads((out / "summary.json").read_text())["final_metrics"] == summary["final_metrics"]
-    got, want = policy_io.load_policies(out), policy_io.load_policies(run_dir)
-    assert set(got) == set(want)
-    for method in want:
-        for a, b in zip(jax.tree.leaves(got[method][1]), jax.tree.leaves(want[method][1]), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _assert_same_policies(out, run_dir)
 
 
 def test_raw_phase_alone_writes_the_raw_state_baselines(run_a, data_path, tmp_path):
@@ -247,11 +250,7 @@ def test_raw_phase_alone_writes_the_raw_state_baselines(run_a, data_path, tmp_pa
     assert got["policies"] == ["iql_fz", "iql_fa", "iql_oracle"]
     for seed_dir in [out, *pipeline.seed_run_dirs(out, (0, 1)).values()]:
         assert policy_io.list_methods(seed_dir) == ["iql_fa", "iql_fz", "iql_oracle"]
-    mine, theirs = policy_io.load_policies(out), policy_io.load_policies(run_dir, methods=list(got["policies"]))
-    for method in got["policies"]:
-        assert mine[method][2]["fill"] == theirs[method][2]["fill"]
-        for a, b in zip(jax.tree.leaves(mine[method][1]), jax.tree.leaves(theirs[method][1]), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _assert_same_policies(out, run_dir, methods=got["policies"])
 
 
 def test_phases_whose_inputs_are_missing_or_busy_are_refused(data_path, tmp_path):
