@@ -402,9 +402,6 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
 
     written = (["oracle", "order"] if all(p in deps for p in ("vq", "head", "proxy")) else []) \
         + (["iql_fz", "iql_fa", "iql_oracle"] if "raw" in deps else [])
-    if not written:
-        return written
-
     d = cfg.to_dict()
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
     order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
