@@ -96,6 +96,8 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error("--scenarios: give each scenario once, at least one")
     if not a.ratios:
         p.error("--ratios: at least one missing ratio")
+    if len(set(a.ratios)) != len(a.ratios):  # a repeated cell repeats its episodes: a smaller s.e.
+        p.error(f"--ratios: give each missing ratio once, got {a.ratios}")
     for r in a.ratios:
         if not (0.0 <= r <= 1.0):
             p.error(f"--ratios: missing ratio {r} outside [0, 1]")
@@ -103,6 +105,12 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error(f"--episodes: must be >= 1, got {a.episodes}")
     if not a.seeds:
         p.error("--seeds: at least one seed")
+    if any(s < 0 for s in a.seeds) or len(set(a.seeds)) != len(a.seeds):
+        p.error(f"--seeds: expected distinct non-negative integers, got {a.seeds}")
+    if max(a.seeds) > 2**32 - 1:  # seeds become uint32 PRNG keys
+        p.error(f"--seeds: expected seeds <= 4294967295 (2**32 - 1), got {max(a.seeds)}")
+    if a.methods is not None and (not a.methods or len(set(a.methods)) != len(a.methods)):
+        p.error(f"--methods: expected distinct method names, at least one, got {a.methods}")
     if a.max_steps is not None and a.max_steps < 1:
         p.error(f"--max-steps: must be >= 1, got {a.max_steps}")
     if a.host_devices is not None and a.host_devices < 1:
@@ -111,6 +119,18 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
     if not Path(a.run_dir).is_dir():
         p.error(f"RUN_DIR: {a.run_dir} is not a directory")
+    root = Path(a.run_dir) / "policies"
+    incomplete = sorted(d.name for d in root.iterdir() if d.is_dir() and not (d / "spec.json").exists()
+                        and (a.methods is None or d.name in a.methods)) if root.is_dir() else []
+    if incomplete:
+        p.error(f"RUN_DIR: {root / incomplete[0]} has no spec.json (a policy cut short while being "
+                "written: train.py --resume on the run writes it again"
+                + ("; or leave it out with --methods" if a.methods is None else "") + ")")
+    if a.out is not None:  # checked now: the files are written only after the whole sweep
+        above = next(q for q in Path(a.out).absolute().parents if q.exists())
+        if Path(a.out).is_dir() or not above.is_dir():
+            p.error(f"--out: {a.out if Path(a.out).is_dir() else above} is a "
+                    f"{'directory' if Path(a.out).is_dir() else 'file'}, expected a JSON file path")
 
 
 def set_xla_flags(host_devices: int | None) -> None:

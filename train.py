@@ -25,7 +25,26 @@ def _seeds(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
     if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"expected distinct non-negative integers, got {text!r}")
+    if max(seeds) > MAX_SEED:  # seeds become uint32 PRNG keys
+        raise argparse.ArgumentTypeError(f"expected seeds <= {MAX_SEED} (2**32 - 1), got {max(seeds)}")
     return seeds
+
+
+MAX_SEED = 2**32 - 1
+
+
+def _out_problem(out: str) -> str | None:
+    """Why `out` cannot be a run directory (it or a folder above it is a file), or None."""
+    path = os.path.abspath(out)
+    while not os.path.exists(path):
+        parent = os.path.dirname(path)
+        if parent == path:
+            return None
+        path = parent
+    if not os.path.isdir(path):
+        return f"{path} is a file, expected a run directory" + ("" if path == os.path.abspath(out)
+                                                                else " or a folder to create it in")
+    return None
 
 
 def parse_args(argv=None):
@@ -82,6 +101,10 @@ def parse_args(argv=None):
         p.error("--resume needs --out RUN_DIR (the run to continue)")
     if args.eval_every < 0:
         p.error(f"--eval-every: expected N >= 0, got {args.eval_every}")
+    if args.host_devices is not None and args.host_devices < 1:
+        p.error(f"--host-devices: expected N >= 1, got {args.host_devices}")
+    if args.out is not None and _out_problem(args.out):
+        p.error(f"--out: {_out_problem(args.out)}")
     return args
 
 
@@ -98,7 +121,7 @@ def chunk_eval_config(args):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.host_devices:
+    if args.host_devices is not None:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    f" --xla_force_host_platform_device_count={args.host_devices}")
     from order_jax import config, pipeline  # after XLA_FLAGS: JAX reads them at start
@@ -126,7 +149,7 @@ def main(argv=None) -> int:
     try:
         summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True),
                                  phases=args.phases, chunk_eval=chunk_eval)
-    except (DatasetError, FileNotFoundError, pipeline.CheckpointError) as e:
+    except (DatasetError, FileNotFoundError, pipeline.CheckpointError, pipeline.TrainingDiverged) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     wall = summary["wall_seconds"]

@@ -13,10 +13,16 @@ All randomness of chunk c of a phase comes from fold_in(phase key, c), so a run 
 any checkpoint repeats the uninterrupted run's numbers exactly.
 
 Run directory:
-  config.json            the TrainConfig (a resume with another config is refused)
+  config.json            the TrainConfig and the dataset's fingerprint (order_jax.data.fingerprint):
+                         a resume with another config, or with other data, is refused; the
+                         same data under another path is accepted
+  failed.json            only after a phase diverged (non-finite metrics): why; later calls
+                         on the run refuse it, saying so
   metrics.jsonl          one line per (phase, chunk): step, seconds, steps/s, mean metrics per seed
   eval.jsonl             with chunk_eval: one line per evaluation between chunks
-  checkpoints/<phase>/   orbax checkpoints of the vmapped phase state
+  checkpoints/<phase>/   orbax checkpoints of the vmapped phase state (the newest two); a resume
+                         falls back from an unreadable newest one to the one before, moving the
+                         unreadable one to checkpoints/<phase>.corrupt/
   policies/<method>/     what eval.py loads (order_jax.policy_io)
   summary.json           wall times and final metrics
 """
@@ -38,7 +44,7 @@ import numpy as np
 from order_jax import atomic, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
-from order_jax.data import formats
+from order_jax.data import fingerprint, formats
 from order_jax.run_log import CheckpointError
 
 PHASES = ("vq", "head", "raw", "proxy")
@@ -64,14 +70,41 @@ def resolve_dataset(name: str) -> Path:
 
 
 def load_data(cfg: TrainConfig):
-    """(Transitions on device with scaled rewards, metadata, reward scale factor)."""
+    """(Transitions on device with scaled rewards, metadata, reward scale factor, path).
+
+    metadata is the reader's (order_jax.data.formats) plus "fingerprint" (the data's
+    order_jax.data.fingerprint) and "episodes"."""
     path = resolve_dataset(cfg.dataset)
     arrays, meta = formats.read_dataset(str(path), env=cfg.env)
+    meta["fingerprint"] = fingerprint.of_arrays(arrays, meta["format"]["path"])
+    meta["episodes"] = meta["fingerprint"]["episodes"]
     data = ds.from_arrays(arrays, action_clip=1 - 1e-5)
     scale = 1.0
     if cfg.scale_rewards:
+        rets = ds.episode_returns(data.rewards, data.episode_ends)
+        if not rets.max() - rets.min() > 0:  # checked here: the scaling's ValueError names no file
+            raise formats.DatasetError(
+                path, "rewards", "episodes with different returns (rewards are scaled by "
+                "1000 / (max - min episode return))",
+                f"{len(rets)} episode(s) with returns in [{rets.min():.6g}, {rets.max():.6g}]")
         data, scale = ds.scale_rewards(data)
     return data, meta, float(scale), str(path)
+
+
+def describe_read(path: str, data: ds.Transitions, meta: dict) -> str:
+    """One line on what the reader did: format, episodes, transitions, rows dropped and
+    whether next_observations were derived."""
+    fmt = meta["format"]["name"]
+    if meta.get("next_observations_derived"):
+        nxt = (f"next_observations derived from the next row ({meta.get('rows_dropped', 0)} "
+               "rows dropped: those at timeouts and the last)")
+    elif fmt == "minari":
+        nxt = "next_observations from each episode's T+1 observations"
+    else:
+        nxt = "next_observations as stored"
+    return (f"[data] {path} ({fmt}): {meta['episodes']} episodes, {data.rewards.shape[0]} transitions, "
+            f"obs {data.observations.shape[1]}, act {data.actions.shape[1]}; {nxt}; "
+            f"sha256 {meta['fingerprint']['sha256'][:16]}…")
 
 
 def to_batch(data: ds.Transitions) -> iql.Batch:
@@ -174,6 +207,14 @@ def _save(mngr, step: int, state) -> None:
     mngr.wait_until_finished()
 
 
+def _short(e: BaseException, limit: int = 160) -> str:
+    """`Type: first line` of an exception, cut to `limit` characters (orbax and TensorStore
+    errors carry a multi-line spec dump that says nothing to a user)."""
+    first = (str(e).strip().splitlines() or [""])[0]
+    text = f"{type(e).__name__}: {first}"
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def _restore(mngr, step: int, like, run_dir: Path, phase: str):
     import orbax.checkpoint as ocp
 
@@ -183,12 +224,94 @@ def _restore(mngr, step: int, like, run_dir: Path, phase: str):
     except Exception as e:  # orbax raises many kinds; all mean "this checkpoint cannot be used"
         raise CheckpointError(
             f"{run_dir}/checkpoints/{phase}/{step}: cannot restore the {phase} checkpoint "
-            f"(corrupt, or written by another config): {type(e).__name__}: {e}") from e
+            f"(corrupt, or written by another config): {_short(e)}") from e
 
 
-def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
-    path = run_dir / "config.json"
+def _restore_newest_intact(mngr, like, run_dir: Path, phase: str, log):
+    """(manager, step, state) from the newest checkpoint of `phase` that restores; (manager,
+    None, like) when there is none. Unreadable newer ones are moved aside to
+    checkpoints/<phase>.corrupt/ (so the redone chunks can be saved under their steps again;
+    the caller holds the phase's lock). None intact: a CheckpointError naming the folder."""
+    steps = sorted(mngr.all_steps(), reverse=True)
+    bad: list[tuple[int, CheckpointError]] = []
+    for step in steps:
+        try:
+            state = _restore(mngr, step, like, run_dir, phase)
+        except CheckpointError as e:
+            bad.append((step, e))
+            log(f"[{phase}] checkpoint at step {step} cannot be restored ({_short(e.__cause__ or e)})")
+            continue
+        if bad:
+            mngr.close()
+            aside = run_dir / "checkpoints" / f"{phase}.corrupt"
+            for s, _ in bad:
+                aside.mkdir(parents=True, exist_ok=True)
+                dest, i = aside / str(s), 1
+                while dest.exists():
+                    dest, i = aside / f"{s}-{i}", i + 1
+                os.replace(run_dir / "checkpoints" / phase / str(s), dest)
+            log(f"[{phase}] falling back to the intact checkpoint at step {step}; moved the unreadable "
+                f"one(s) to {aside}")
+            mngr = _manager(run_dir, phase)  # a fresh manager: the old one still lists the moved steps
+        return mngr, step, state
+    if bad:
+        raise CheckpointError(
+            f"{run_dir / 'checkpoints' / phase}: no intact {phase} checkpoint (steps "
+            f"{', '.join(str(s) for s, _ in bad)} cannot be restored: {_short(bad[0][1].__cause__ or bad[0][1])}); "
+            f"delete that folder to train the {phase} phase again from its start (the same seeds "
+            "give the same numbers, so the phases trained on it stay valid)")
+    return mngr, None, like
+
+
+CONFIG_FILE, FAILED_FILE, FINGERPRINT_KEY = "config.json", "failed.json", "dataset_fingerprint"
+
+
+def read_run_config(run_dir: str | os.PathLike) -> tuple[TrainConfig, dict | None]:
+    """(TrainConfig, recorded dataset fingerprint or None) of a run directory's config.json."""
+    path = Path(run_dir) / CONFIG_FILE
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from e
+    fp = saved.pop(FINGERPRINT_KEY, None)
+    return TrainConfig.from_dict(saved), fp
+
+
+def _config_diff(saved, now, prefix: str = "") -> list[str]:
+    """'field (run: A, now: B)' for every leaf that differs between two config dicts."""
+    out = []
+    for k in sorted(set(saved) | set(now)):
+        a, b = saved.get(k), now.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} (run: {a!r}, now: {b!r})")
+    return out
+
+
+def _check_failed(run_dir: Path) -> None:
+    path = run_dir / FAILED_FILE
+    if not path.exists():
+        return
+    try:
+        why = json.loads(path.read_text()).get("error", "?")
+    except (json.JSONDecodeError, AttributeError):
+        why = "(failed.json unreadable)"
+    raise CheckpointError(
+        f"{run_dir}: this run failed ({why}); the same options and data fail the same way: fix the "
+        f"input, then delete {run_dir} or choose another --out")
+
+
+def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool, fp: dict, log) -> TrainConfig:
+    """Refuses a run directory that holds another run (or a failed one), a resume with
+    another config or other data; writes config.json for a new run. Returns the config to
+    train with: the recorded one when the same data were given under another path (so what
+    the run writes does not depend on how the path was typed)."""
+    path = run_dir / CONFIG_FILE
+    if run_dir.exists() and not run_dir.is_dir():
+        raise CheckpointError(f"{run_dir}: exists and is not a directory; choose another --out")
     if path.exists():
+        _check_failed(run_dir)
         if not resume:
             raise CheckpointError(f"{run_dir} already holds a run (config.json); pass --resume "
                                   "to continue it, or choose another --out")
@@ -196,15 +319,34 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool) -> None:
             saved = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise CheckpointError(f"{path}: not valid JSON ({e})") from e
-        if saved != cfg.to_dict():
-            diff = sorted(k for k in set(saved) | set(cfg.to_dict()) if saved.get(k) != cfg.to_dict().get(k))
+        saved_fp = saved.pop(FINGERPRINT_KEY, None)
+        now = cfg.to_dict()
+        diff = _config_diff({k: v for k, v in saved.items() if k != "dataset"},
+                            {k: v for k, v in now.items() if k != "dataset"})
+        if saved_fp is None and saved.get("dataset") != now["dataset"]:
+            # A run from before fingerprints: the path as typed is all there is to compare.
+            diff += _config_diff({"dataset": saved.get("dataset")}, {"dataset": now["dataset"]})
+        if diff:
             raise CheckpointError(f"{path}: the run was written by another config (fields differ: "
-                                  f"{', '.join(diff)}); resume with the same options or use another --out")
+                                  f"{'; '.join(diff)}); resume with the same options or use another --out")
+        if saved_fp is None:
+            log(f"[data] {path} records no dataset fingerprint (an older run); recording this data's")
+            atomic.write_json(path, {**saved, FINGERPRINT_KEY: fp})
+        elif fingerprint.differences(saved_fp, fp):
+            raise CheckpointError(
+                f"{path}: the dataset is not the one this run was trained on (differs in "
+                f"{', '.join(fingerprint.differences(saved_fp, fp))}): run: {fingerprint.describe(saved_fp)}; "
+                f"now ({cfg.dataset}): {fingerprint.describe(fp)}; give the run's data, or use another --out")
+        if saved["dataset"] != now["dataset"]:
+            log(f"[data] the run recorded the dataset as {saved['dataset']!r}; {now['dataset']!r} holds "
+                "the same arrays (same fingerprint), continuing")
+            cfg = TrainConfig.from_dict(saved)
     elif resume:
         raise CheckpointError(f"{run_dir}: nothing to resume (no config.json)")
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic.write_json(path, cfg.to_dict())
+        atomic.write_json(path, {**cfg.to_dict(), FINGERPRINT_KEY: fp})
+    return cfg
 
 
 # ------------------------------------------------------------------------- the run
@@ -218,6 +360,23 @@ def _chunk_means(metrics) -> dict[str, list[float]]:
 def _fmt(means: dict[str, list[float]]) -> str:
     keep = [k for k in means if not k.endswith(("/v", "/q", "/commit", "/observed", "/adv_weight"))]
     return "  ".join(f"{k.split('/')[-1]}={np.mean(means[k]):.4g}" for k in keep)
+
+
+class TrainingDiverged(FloatingPointError):
+    """A phase's metrics became non-finite; the run directory is marked failed (failed.json)."""
+
+
+def _mark_failed(run_dir: Path, phase: str, chunk: int, bad: list[str], data: ds.Transitions) -> None:
+    """Writes failed.json (a later call on the run says why and what to do) and raises
+    TrainingDiverged. The data's largest magnitudes are named: finite values too large for
+    float32 arithmetic (|x| near 3e38) are the usual cause of a divergence in the first chunks."""
+    big = {k: float(jnp.max(jnp.abs(getattr(data, k)))) for k in ("observations", "actions", "rewards")}
+    error = (f"non-finite metrics {', '.join(bad)} in the {phase} phase at chunk {chunk}, no checkpoint "
+             f"written for it; the data's largest |values|: "
+             + ", ".join(f"{k} {v:.3g}" for k, v in big.items()))
+    atomic.write_json(run_dir / FAILED_FILE, {"phase": phase, "chunk": chunk, "metrics": bad,
+                                              "max_abs": big, "error": error})
+    raise TrainingDiverged(f"{run_dir}: {error}; marked the run failed ({run_dir / FAILED_FILE})")
 
 
 def phases_to_train(skip: tuple[str, ...], phases: tuple[str, ...] | None) -> list[str]:
@@ -269,9 +428,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     t_start = time.time()
     # Data are validated before anything is written, so a bad dataset leaves no run behind.
     data, meta, scale, path = load_data(cfg)
-    _check_config(run_dir, cfg, resume)
-    log(f"[data] {path}: {data.rewards.shape[0]} transitions, obs {data.observations.shape[1]}, "
-        f"act {data.actions.shape[1]}, reward scale {scale:.4g}")
+    log(describe_read(path, data, meta) + f"; reward scale {scale:.4g}")
+    cfg = _check_config(run_dir, cfg, resume, meta["fingerprint"], log)
     chunks, inits = chunk_fns(cfg), phase_inits(cfg, data)
     seeds = jnp.asarray(cfg.seeds, jnp.uint32)
     metrics_log, eval_log = run_log.Log(run_dir / "metrics.jsonl"), run_log.Log(run_dir / "eval.jsonl")
@@ -298,13 +456,19 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
             return False
         mngr, total = _manager(run_dir, name), cfg.phase_steps()[name]
         latest = mngr.latest_step()
-        if latest == total:
-            deps[name] = _restore(mngr, latest, init_state(name), run_dir, name)
-            log(f"[{name}] complete in the run directory; restored")
-        else:
+        try:
+            if latest == total:
+                deps[name] = _restore(mngr, latest, init_state(name), run_dir, name)
+                log(f"[{name}] complete in the run directory; restored")
+                return True
             log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
-        mngr.close()
-        return latest == total
+            return False
+        except CheckpointError as e:  # left as it is: only a call training the phase repairs it
+            log(f"[{name}] its final checkpoint cannot be restored ({_short(e.__cause__ or e)}); a call "
+                f"that trains {name} falls back to an intact one")
+            return False
+        finally:
+            mngr.close()
 
     pending: list[str] = []
     for name in PHASES:
@@ -319,14 +483,13 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
         n_chunks = total // chunk
         state = init_state(name)
-        mngr = _manager(run_dir, name)
-        latest = mngr.latest_step() if resume else None
         with run_log.phase_lock(run_dir, name):
-            done_chunks = 0
-            if latest is not None:
-                state = _restore(mngr, latest, state, run_dir, name)
-                done_chunks = latest // chunk
-                log(f"[{name}] resumed at step {latest}")
+            mngr, done_chunks = _manager(run_dir, name), 0
+            if resume:
+                mngr, latest, state = _restore_newest_intact(mngr, state, run_dir, name, log)
+                if latest is not None:
+                    done_chunks = latest // chunk
+                    log(f"[{name}] resumed at step {latest}")
             metrics_log.keep_chunks_before(name, done_chunks)
             eval_log.keep_chunks_before(name, done_chunks)
             phase_data = data_fn(deps)
@@ -338,8 +501,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
                 dt = time.time() - t_c
                 bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
                 if bad:
-                    raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}; "
-                                             "no checkpoint written for it")
+                    mngr.close()
+                    _mark_failed(run_dir, name, c, bad, data)
                 step = (c + 1) * chunk
                 row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
                        "steps_per_s": round(chunk * len(cfg.seeds) / dt, 1), "metrics": means}
@@ -376,6 +539,11 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         "skipped_phases": sorted(skip),
         "last_chunk_eval": {r["phase"]: r for r in eval_rows},
         "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
+        "dataset_fingerprint": meta["fingerprint"],
+        "dataset_read": {"format": meta["format"]["name"], "episodes": meta["episodes"],
+                         "transitions": int(data.rewards.shape[0]),
+                         "next_observations_derived": bool(meta.get("next_observations_derived", False)),
+                         "rows_dropped": int(meta.get("rows_dropped", 0))},
     }
     # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
     # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).

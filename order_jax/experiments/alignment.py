@@ -30,7 +30,6 @@ extra (pip install -e '.[figures]'), so `tsne_figure` imports it only when asked
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -56,12 +55,11 @@ def _cfg(spec, name, cls):
 def _data(run_dir: Path):
     """(dataset, {train_seed: folder holding that seed's policies})."""
     from order_jax import pipeline
-    from order_jax.config import TrainConfig
 
     path = run_dir / "config.json"
     if not path.exists():
         raise FileNotFoundError(f"{path}: not a pipeline run directory (no config.json)")
-    cfg = TrainConfig.from_dict(json.loads(path.read_text()))
+    cfg, _ = pipeline.read_run_config(run_dir)
     data, *_ = pipeline.load_data(cfg)
     return data, pipeline.seed_run_dirs(run_dir, cfg.seeds)
 
