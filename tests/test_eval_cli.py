@@ -6,6 +6,7 @@ because the XLA device count is fixed when JAX starts)."""
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -65,6 +66,13 @@ def _main(monkeypatch, *args):
     (["--fixed-mask", "1,0,1"], "--fixed-mask"),
     (["--scenarios", "fixed", "--fixed-mask", "1,0,1"], "--fixed-mask"),
     (["--scenarios", "fixed", "--fixed-mask", "1,0,1,1,0,1,1,0,1,1,2"], "--fixed-mask"),
+    # Repeated seeds or ratios repeat episodes (a smaller standard error for the same evidence).
+    (["--seeds", "0,0"], "--seeds"),
+    (["--ratios", "0,0.5,0"], "--ratios"),
+    (["--seeds", "-1"], "--seeds"),
+    (["--seeds", "4294967296"], "--seeds"),
+    (["--methods", ""], "--methods"),
+    (["--methods", "iql_fz,iql_fz"], "--methods"),
 ])
 def test_bad_arguments_fail_naming_the_flag(run_dir, args, flag, monkeypatch, capsys):
     assert _main(monkeypatch, run_dir, *args) == 2
@@ -77,6 +85,40 @@ def test_missing_run_dir_and_env_mismatch(tmp_path, run_dir, monkeypatch, capsys
     assert "RUN_DIR" in capsys.readouterr().err
     assert _main(monkeypatch, run_dir, "--env", "walker2d", "--methods", "iql_fz") == 2
     assert "field 'env' is 'hopper'" in capsys.readouterr().err
+
+
+def _check_args(*args):
+    """eval.check_args alone: None when accepted, the exit code when refused."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    p = mod.build_parser()
+    try:
+        mod.check_args(p, p.parse_args([str(a) for a in args]))
+    except SystemExit as e:
+        return e.code
+    return None
+
+
+def test_policy_folder_without_spec_is_named_not_dropped(run_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    (run / "policies" / "order").mkdir()
+    (run / "policies" / "order" / "params.msgpack").write_bytes(b"cut short")
+    for extra in ([], ["--methods", "order,iql_fz"]):
+        assert _check_args(run, *extra) == 2
+        err = capsys.readouterr().err
+        assert f"RUN_DIR: {run / 'policies' / 'order'} has no spec.json" in err and "--resume" in err
+    assert _check_args(run, "--methods", "iql_fz") is None      # left out: the others evaluate
+
+
+def test_out_naming_a_directory_or_a_path_under_a_file_is_refused(run_dir, tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    for out, what in ((tmp_path, "directory"), (tmp_path / "file" / "x.json", "file")):
+        assert _check_args(run_dir, "--out", out) == 2
+        assert f"is a {what}, expected a JSON file path" in capsys.readouterr().err
 
 
 @pytest.mark.slow
