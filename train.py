@@ -17,6 +17,8 @@ import os
 import sys
 import time
 
+MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
+
 
 def _seeds(text: str) -> tuple[int, ...]:
     try:
@@ -25,12 +27,9 @@ def _seeds(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
     if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"expected distinct non-negative integers, got {text!r}")
-    if max(seeds) > MAX_SEED:  # seeds become uint32 PRNG keys
+    if max(seeds) > MAX_SEED:
         raise argparse.ArgumentTypeError(f"expected seeds <= {MAX_SEED} (2**32 - 1), got {max(seeds)}")
     return seeds
-
-
-MAX_SEED = 2**32 - 1
 
 
 def _out_problem(out: str) -> str | None:

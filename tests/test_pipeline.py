@@ -82,7 +82,9 @@ def test_every_phase_loss_goes_down(run_a):
 
 def test_run_directory_holds_config_summary_and_policies(run_a):
     run_dir, summary = run_a
-    assert json.loads((run_dir / "config.json").read_text()) == _cfg(summary["dataset"]).to_dict()
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved.pop("dataset_fingerprint") == summary["dataset_fingerprint"]
+    assert saved == _cfg(summary["dataset"]).to_dict()
     assert set(summary["wall_seconds"]) == {"vq", "head", "raw", "proxy", "total"}
     from order_jax import policy_io
 
@@ -136,15 +138,16 @@ def test_resume_with_another_config_is_refused(run_a, data_path, tmp_path):
         pipeline.train(other, out, resume=True, log=lambda s: None)
 
 
-def test_corrupt_checkpoint_is_a_clear_error(run_a, data_path, tmp_path):
+def test_corrupt_checkpoints_are_a_clear_error(run_a, data_path, tmp_path):
+    """Both kept checkpoints unreadable (one alone is fallen back from: test_reliability)."""
     run_dir, _ = run_a
     out = tmp_path / "e"
     shutil.copytree(run_dir, out)
-    ckpt = out / "checkpoints" / "raw" / "60"
-    for f in ckpt.rglob("*"):
-        if f.is_file():
-            f.write_bytes(b"garbage")
-    with pytest.raises(pipeline.CheckpointError, match="raw"):
+    for step in ("40", "60"):
+        for f in (out / "checkpoints" / "raw" / step).rglob("*"):
+            if f.is_file():
+                f.write_bytes(b"garbage")
+    with pytest.raises(pipeline.CheckpointError, match="checkpoints/raw: no intact raw checkpoint"):
         pipeline.train(_cfg(data_path), out, resume=True, log=lambda s: None)
 
 
