@@ -4,11 +4,12 @@
     python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction[,fixed]]
                    [--fixed-mask 1,0,1,...] [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
                    [--methods oracle,order,iql_fz,iql_fa] [--out FILE] [--max-steps N]
+                   [--backend mjx|native] [--compile-cache DIR|off]
 
 Loads RUN_DIR/policies/<method>/ (order_jax.policy_io), runs every method's whole sweep —
-scenarios × η × seeds × episodes — as one jitted program over all host devices
-(order_jax.evaluate), prints a table of normalised score ± standard error (methods × η per
-scenario), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv
+scenarios × η × seeds × episodes — with one jitted program per policy kind over all host
+devices (order_jax.evaluate), prints a table of normalised score ± standard error (methods × η
+per scenario; oracles, measured at η = 0 only, once), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv
 (one row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
 Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md.
 """
@@ -67,10 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--block-rows", type=int, default=256,
                    help="episodes stepped together per block (results do not depend on the "
                         "device count, only on this; default 256)")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent XLA compilation cache: a later run with the same configs and "
-                        "sweep shape skips compiling. Turns off the per-step progress lines "
-                        "(programs with host callbacks cannot be cached)")
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="JAX's persistent compilation cache: a later run with the same sweep "
+                        "shapes skips compiling (default: $ORDER_JAX_COMPILE_CACHE, else "
+                        "~/.cache/order-jax/jax; 'off' turns it off)")
+    p.add_argument("--backend", choices=("mjx", "native"), default="mjx",
+                   help="mjx (default): the jitted MJX sweep; native: MuJoCo's C batch "
+                        "(mujoco.batch, float64) with the same policies, start states and masks")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
     return p
 
@@ -125,16 +129,26 @@ def set_xla_flags(host_devices: int | None) -> None:
     os.environ["XLA_FLAGS"] = flags.strip()
 
 
-def format_table(env: str, results: dict, scenarios, ratios) -> str:
-    """Methods × η per scenario, cells 'mean ± se' of the normalised score."""
+def format_table(env: str, results: dict, scenarios, ratios, full_state=()) -> str:
+    """Methods × η per scenario, cells 'mean ± se' of the normalised score; methods in
+    `full_state` (oracles, measured at η = 0 only) get one line each, below."""
+    from order_jax.plots import method_label
+
     out = io.StringIO()
-    width = max([len(m) for m in results] + [6])
-    for i, scen in enumerate(scenarios):
+    partial = {m: r for m, r in results.items() if m not in full_state}
+    labels = {m: method_label(m) for m in results}
+    width = max([len(v) for v in labels.values()] + [6])
+    for i, scen in enumerate(scenarios if partial else ()):
         out.write(f"\n{env} — {scen} (normalised score ± s.e.)\n")
         out.write(f"{'method':<{width}} " + " ".join(f"{'η=' + format(r, 'g'):>13}" for r in ratios) + "\n")
-        for m, r in results.items():
+        for m, r in partial.items():
             cells = " ".join(f"{r.score_mean[i, j]:>6.1f} ± {r.score_se[i, j]:<4.1f}" for j in range(len(ratios)))
-            out.write(f"{m:<{width}} {cells}\n")
+            out.write(f"{labels[m]:<{width}} {cells}\n")
+    oracles = {m: r for m, r in results.items() if m in full_state}
+    if oracles:
+        out.write(f"\n{env} — full state, η = 0 (normalised score ± s.e.)\n")
+        for m, r in oracles.items():
+            out.write(f"{labels[m]:<{width}} {r.score_mean[0, 0]:>6.1f} ± {r.score_se[0, 0]:<4.1f}\n")
     return out.getvalue()
 
 
@@ -163,11 +177,12 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
 
     import jax  # noqa: E402 — XLA_FLAGS must be set first
-    from order_jax import envs, evaluate, plots, policy_io
+    from order_jax import envs, evaluate, native_eval, plots, policy_io
 
-    if a.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", str(a.compile_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from order_jax import compile_cache, sweep_programs
+
+    cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
+                                     else compile_cache.default_dir())
 
     log = (lambda *_: None) if a.quiet else (lambda msg: print(msg, flush=True))
     available = policy_io.list_methods(a.run_dir)
@@ -191,11 +206,11 @@ def main(argv=None) -> int:
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps, block_rows=a.block_rows,
-                               fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask),
-                               progress_every=0 if (a.quiet or a.compile_cache) else max((a.max_steps or spec.episode_length) // 10, 1))
+                               fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "
-        f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes")
+        f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes; backend {a.backend}, compile cache "
+        f"{cache_dir or 'off'}")
     t0 = time.perf_counter()
     env = envs.make_env(env_name)
     log(f"[eval.py] env built in {time.perf_counter() - t0:.1f} s")
@@ -204,11 +219,19 @@ def main(argv=None) -> int:
     for m in methods:
         policy, params, pspec = loaded[m]
         log(f"[eval.py] method {m} (kind {pspec['kind']}{', fill ' + pspec['fill'] if 'fill' in pspec else ''})")
-        results[m] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
-                                       full_state=policy_io.full_state(pspec), log=log)
+        full = policy_io.full_state(pspec)
+        if a.backend == "native":
+            results[m] = native_eval.evaluate(env_name, policy, params, cfg, env=env,
+                                              full_state=full, log=log)
+        else:
+            # One compiled program per policy kind: the raw fills share one (run-time fill).
+            policy, params = sweep_programs.shared(policy, params, pspec)
+            results[m] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
+                                           full_state=full, log=log)
     total = time.perf_counter() - t_start
 
-    print(format_table(env_name, results, cfg.scenarios, cfg.ratios))
+    full_methods = {m for m in methods if policy_io.full_state(loaded[m][2])}
+    print(format_table(env_name, results, cfg.scenarios, cfg.ratios, full_methods))
     out = Path(a.out) if a.out else Path(a.run_dir) / "eval" / f"{env_name}.json"
     doc = {
         "env": env_name, "command": " ".join([Path(sys.argv[0]).name] + list(argv if argv is not None else sys.argv[1:])),
@@ -216,13 +239,14 @@ def main(argv=None) -> int:
         "scenarios": list(cfg.scenarios), "ratios": list(cfg.ratios), "seeds": list(cfg.seeds),
         "fixed_mask": None if cfg.fixed_mask is None else list(cfg.fixed_mask),
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
-        "total_wall_s": total,
+        "total_wall_s": total, "backend": a.backend,
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})
                     for m, r in results.items()},
     }
     atomic.write_text(out, json.dumps(doc, indent=1))
     atomic.write_text(out.with_suffix(".csv"), csv_text(results))
-    plots.sweep_figure({m: r.to_dict() for m, r in results.items()}, out.with_suffix(".png"), env_name)
+    plots.sweep_figure({plots.method_label(m): dict(r.to_dict(), full_state=m in full_methods)
+                        for m, r in results.items()}, out.with_suffix(".png"), env_name)
     print(f"wrote {out}, {out.with_suffix('.csv')}, {out.with_suffix('.png')}  (total {total:.1f} s)")
     return 0
 

@@ -186,10 +186,13 @@ def physics_of(env) -> PhysicsOptions:
     return PhysicsOptions(iterations=int(opt.iterations), ls_iterations=int(opt.ls_iterations))
 
 
-def make_env(name: str, physics: Any = None):
+def make_env(name: str, physics: Any = None, *, terminate: bool = True):
     """The raw brax env `name` with backend="mjx" and physics options applied.
 
     physics: None -> the spec's setting; or PhysicsOptions / dict / 'default'.
+    terminate=False (benchmarks only, hopper / walker2d): brax's terminate_when_unhealthy off,
+    so every episode runs its full length (and the healthy reward is paid only while healthy)
+    — not the task the datasets and results are for.
     No episode or auto-reset wrapper: `env.reset(key) -> State`, `env.step(state, action)
     -> State` (State.obs [obs_dim], .reward, .done). Callers count the 1000-step limit.
     """
@@ -197,7 +200,10 @@ def make_env(name: str, physics: Any = None):
     opts = spec.physics if physics is None else PhysicsOptions.from_any(physics)
     from brax import envs as brax_envs  # heavy import (~3 s); keep module import light
 
-    env = brax_envs.get_environment(name, backend="mjx")
+    kwargs = {} if terminate else {"terminate_when_unhealthy": False}
+    if kwargs and name not in ("hopper", "walker2d"):
+        raise ValueError(f"make_env: terminate=False applies to hopper and walker2d, not {name!r}")
+    env = brax_envs.get_environment(name, backend="mjx", **kwargs)
     return with_physics(env, opts)
 
 

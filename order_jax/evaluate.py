@@ -1,12 +1,20 @@
 """The evaluation sweep — scenarios × missing ratios η × seeds × episodes — as one jitted program.
 
-Every (scenario, η, seed, episode) cell is one row of a single batch of MJX environments;
-`lax.scan` runs the episode's steps, masks for the whole episode are drawn up front from the
-row's key (`masks.sample_masks`), and a done flag in the scan carry stops reward from
-accumulating after termination (no auto-reset: a terminated row is frozen). The batch axis is
-split over all JAX devices (`shard_map` over a 1-D `Mesh`, inputs placed with
-`NamedSharding`); rows never talk to each other and every random draw comes from the row's own
-key, so sharded and unsharded results are identical.
+Every (scenario, η, seed, episode) cell is one row (one episode). Rows are queued per device;
+each device steps `block_rows` episodes side by side (the slots) in a `lax.while_loop`, and a
+slot whose episode has ended takes the next queued row (its start state from `env.reset`, its
+policy carry fresh), so no work is spent on finished episodes beyond a few steps of idle slots;
+the loop ends when the queue is empty and every slot is done. Masks for a row's whole episode
+are drawn up front from the row's key (`masks.sample_masks`); a done flag stops reward from
+accumulating after termination. The queue is split over all JAX devices (`shard_map` over a
+1-D `Mesh`, inputs placed with `NamedSharding`); rows never talk to each other and every random
+draw comes from the row's own key.
+
+Shapes are fixed (block_rows slots, queue_rows rows per device per call, whatever the sweep's
+size): a row's computation is the same vmapped program at any slot, so a (seed, episode,
+scenario, η) cell's return does not depend on which other cells share the sweep, nor on the
+device count (tested with `==`). A sweep larger than one call runs several calls of the same
+program; a smaller one leaves queue entries empty, and empty entries are never stepped.
 
 Keys: row (seed s, episode e) uses k = fold_in(PRNGKey(s), e); its reset state, its mask
 uniforms and its policy keys are all derived from k alone, so every (scenario, η) sees the same
@@ -15,12 +23,15 @@ not sampling noise of the start states).
 
 Public:
   SweepConfig          scenarios, ratios, seeds, episodes, episode_length, masked_value,
-                       progress_every, block_rows (rows per block; results depend on it, not
-                       on the device count).
+                       block_rows (slots per device), queue_rows (rows per device per call).
   SweepResult          returns / lengths / nonfinite / scores [S, E, N, P], score_mean / score_se
                        [S, E], timings; `.to_dict()` for JSON.
   rollout(env, policy, params, reset_keys [B], policy_keys [B], masks [B, T, M])
-                       -> (returns [B], lengths [B], nonfinite [B]); pure, unjitted.
+                       -> (returns [B], lengths [B], nonfinite [B]); every row from step 0 side
+                       by side, ending when all are done; pure, unjitted (chunk_eval, tests).
+  rollout_queue(env, policy, params, reset_keys [Q], policy_keys [Q], masks [Q, T, M], n_valid,
+                slots) -> (returns, lengths, nonfinite [Q], loop steps); the slot-refilling loop.
+  row_inputs(keys, scen, eta, T, M) -> (reset keys, policy keys, masks) of each row.
   evaluate(env_name, policy, params, cfg, env=None, full_state=False, log=print) -> SweepResult
 """
 
@@ -28,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 import time
 from typing import Callable, Sequence
 
@@ -46,6 +56,10 @@ DEFAULT_RATIOS = tuple(round(0.1 * i, 1) for i in range(10))
 # e.g. the one IQL_R-fixed was trained on; its η column is only a label.
 SCENARIOS = masks_lib.SCENARIOS + ("fixed",)
 FIXED = len(masks_lib.SCENARIOS)
+# Slots per device and queued rows per device per call (docs/EVAL.md has the measurements
+# behind them). Results depend on BLOCK_ROWS (the vmapped width), not on QUEUE_ROWS.
+BLOCK_ROWS = 64
+QUEUE_ROWS = 512
 
 
 def scenario_index(name) -> int:
@@ -62,8 +76,8 @@ class SweepConfig:
     episodes: int = 10                              # episodes per seed
     episode_length: int | None = None               # None: the env spec's (1000)
     masked_value: float = 0.0                       # what masked slots hold when handed over
-    progress_every: int = 0                         # print "step t/T" every n steps (0: off)
-    block_rows: int = 256                           # rows per block (same on any device count)
+    block_rows: int = BLOCK_ROWS                    # episodes stepped together (slots per device)
+    queue_rows: int = QUEUE_ROWS                    # episodes queued per device per program call
     fixed_mask: tuple | None = None                 # [M] of 0/1 for the "fixed" scenario
 
     def __post_init__(self):
@@ -86,6 +100,9 @@ class SweepConfig:
                 raise ValueError(f"SweepConfig.ratios: missing ratio {r} outside [0, 1]")
         if int(self.block_rows) < 1:
             raise ValueError(f"SweepConfig.block_rows must be >= 1, got {self.block_rows}")
+        if int(self.queue_rows) < int(self.block_rows):
+            raise ValueError(f"SweepConfig.queue_rows must be >= block_rows ({self.block_rows}), "
+                             f"got {self.queue_rows}")
         if int(self.episodes) < 1:
             raise ValueError(f"SweepConfig.episodes must be >= 1, got {self.episodes}")
         if self.episode_length is not None and int(self.episode_length) < 1:
@@ -130,50 +147,138 @@ def _where_rows(pred, new, old):
                         new, old)
 
 
+def _act_and_step(env, policy, params, state, pcarry, prev_a, prev_r, mask_t, keys, t,
+                  masked_value):
+    """One control step of B rows: the policy sees `where(mask, obs, masked_value)` only."""
+    obs = jnp.where(mask_t > 0, state.obs, masked_value)
+    keys_t = jax.vmap(jax.random.fold_in)(keys, t)
+    extra = {"prev_reward": prev_r} if policy.uses_reward else {}
+    action, pcarry = policy.act(params, pcarry, obs, mask_t, prev_a, keys_t, **extra)
+    nstate = jax.vmap(env.step)(state, action)
+    finite = jnp.isfinite(nstate.reward) & jnp.all(jnp.isfinite(nstate.obs), axis=-1)
+    return action, pcarry, nstate, finite
+
+
 def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
-            masked_value: float = 0.0, progress: Callable | None = None, progress_every: int = 0):
-    """Runs one batch of episodes; pure and unjitted (call it inside jit / shard_map).
+            masked_value: float = 0.0):
+    """Runs one batch of episodes side by side; pure and unjitted (call it inside jit).
 
     reset_keys, policy_keys: [B, 2] PRNG keys; masks: [B, T, M] (1 = observed).
     A policy with `uses_reward` also gets prev_reward=[B]: the previous step's reward (0 first).
     Returns (returns [B] f32, lengths [B] i32, nonfinite [B] bool). The reward of the step
     that terminates is counted (gym convention); nothing after it. A row whose state turns
-    non-finite is ended at that step with that step's reward dropped.
+    non-finite is ended at that step with that step's reward dropped. The loop stops as soon
+    as every row is done (a `while_loop`), so finished batches cost nothing more.
     """
     B, T, _ = masks.shape
     state = jax.vmap(env.reset)(reset_keys)
     zeros = jnp.zeros((B,), jnp.float32)
-    carry0 = (state, policy.init_carry(params, B), jnp.zeros((B, env.action_size), jnp.float32),
-              zeros, jnp.zeros((B,), bool), zeros, jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
+    c0 = (jnp.int32(0), state, policy.init_carry(params, B),
+          jnp.zeros((B, env.action_size), jnp.float32), zeros, jnp.zeros((B,), bool), zeros,
+          jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
+    t_all = jnp.zeros((B,), jnp.int32)
 
-    def body(c, xs):
-        state, pcarry, prev_a, prev_r, done, ret, length, bad = c
-        mask_t, t = xs
-        # The only view of the state a policy ever gets: masked slots replaced, not multiplied.
-        obs = jnp.where(mask_t > 0, state.obs, masked_value)
-        keys_t = jax.vmap(jax.random.fold_in, in_axes=(0, None))(policy_keys, t)
-        extra = {"prev_reward": prev_r} if policy.uses_reward else {}
-        action, pcarry = policy.act(params, pcarry, obs, mask_t, prev_a, keys_t, **extra)
-        nstate = jax.vmap(env.step)(state, action)
-        finite = jnp.isfinite(nstate.reward) & jnp.all(jnp.isfinite(nstate.obs), axis=-1)
-        reward = jnp.where(finite, nstate.reward, 0.0)
+    def body(c):
+        t, state, pcarry, prev_a, prev_r, done, ret, length, bad = c
+        mask_t = jax.lax.dynamic_index_in_dim(masks, t, axis=1, keepdims=False)
+        action, pcarry, nstate, finite = _act_and_step(
+            env, policy, params, state, pcarry, prev_a, prev_r, mask_t, policy_keys, t_all + t,
+            masked_value)
         alive = ~done
         ret = ret + jnp.where(alive & finite, nstate.reward, 0.0)
         length = length + (alive & finite).astype(jnp.int32)
         bad = bad | (alive & ~finite)
         ndone = done | (nstate.done > 0) | ~finite
-        # Rows done before this step stay at their terminal state, and a non-finite step is
-        # discarded: a finished row's (uncounted) state stays finite and the solver's work on
-        # it bounded.
+        # Finished rows stay at their last finite state, so their (uncounted) work is bounded.
         state = _where_rows(done | ~finite, state, nstate)
-        if progress is not None and progress_every > 0:
-            jax.lax.cond(((t + 1) % progress_every == 0) | (t + 1 == T),
-                         lambda: progress(t + 1), lambda: None)
-        return (state, pcarry, action, reward, ndone, ret, length, bad), None
+        reward = jnp.where(finite, nstate.reward, 0.0)
+        return (t + 1, state, pcarry, action, reward, ndone, ret, length, bad)
 
-    xs = (jnp.swapaxes(masks, 0, 1), jnp.arange(T, dtype=jnp.int32))
-    (_, _, _, _, _, ret, length, bad), _ = jax.lax.scan(body, carry0, xs)
+    def cond(c):
+        return (c[0] < T) & ~jnp.all(c[5])
+
+    _, _, _, _, _, _, ret, length, bad = jax.lax.while_loop(cond, body, c0)
     return ret, length, bad
+
+
+def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n_valid, *,
+                  slots: int, masked_value: float = 0.0, refill_min: int | None = None):
+    """Runs the first `n_valid` of Q queued episodes on `slots` side-by-side slots; pure.
+
+    reset_keys, policy_keys: [Q, 2]; masks: [Q, T, M]; n_valid: int scalar (rows past it are
+    never stepped). A slot whose episode ends (termination, non-finite state, or T steps)
+    writes its row's results and, once at least `refill_min` slots (default slots // 8) are
+    free — or none is running, or the queue's rest fits — takes the next queued rows: a fresh
+    `env.reset` from the row's key and a fresh policy carry, its own step counter from 0. The
+    rollout semantics are `rollout`'s, row by row. Returns (returns [Q], lengths [Q],
+    nonfinite [Q], loop steps).
+    """
+    Q, T, _ = masks.shape
+    B = int(slots)
+    refill_min = max(1, B // 8) if refill_min is None else int(refill_min)
+    n_valid = jnp.asarray(n_valid, jnp.int32)
+
+    def fresh(row):
+        """Start-of-episode slot state for rows `row` [B] (clipped into the queue)."""
+        r = jnp.clip(row, 0, Q - 1)
+        return (jax.vmap(env.reset)(reset_keys[r]), policy.init_carry(params, B),
+                jnp.zeros((B, env.action_size), jnp.float32), jnp.zeros((B,), jnp.float32),
+                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), jnp.float32),
+                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
+
+    # The loop starts with every slot empty and fills them in its first step, so env.reset
+    # appears once in the program (compile time); empty slots hold zeros and are never read.
+    slots0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                          jax.eval_shape(fresh, jnp.zeros((B,), jnp.int32)))
+    row0 = jnp.full((B,), -1, jnp.int32)
+    out0 = (jnp.zeros((Q,), jnp.float32), jnp.zeros((Q,), jnp.int32), jnp.zeros((Q,), bool))
+    c0 = (slots0, row0, jnp.zeros((B,), bool), jnp.int32(0), out0, jnp.int32(0))
+
+    def refill(c):
+        slots_c, row, active, nxt, out, it = c
+        free = ~active
+        new_row = nxt + jnp.cumsum(free.astype(jnp.int32)) - 1
+        take = free & (new_row < n_valid)
+        n_take = jnp.sum(take.astype(jnp.int32))
+        go = (n_take > 0) & ((n_take >= refill_min) | ~jnp.any(active)
+                             | (nxt + n_take >= n_valid))
+
+        def load(args):
+            slots_c, row, active, nxt = args
+            new_row_c = jnp.where(take, new_row, row)
+            slots_c = _where_rows(take, fresh(new_row_c), slots_c)
+            return slots_c, new_row_c, active | take, nxt + n_take
+
+        slots_c, row, active, nxt = jax.lax.cond(go, load, lambda a: a, (slots_c, row, active, nxt))
+        return slots_c, row, active, nxt, out, it
+
+    def body(c):
+        slots_c, row, active, nxt, out, it = refill(c)
+        state, pcarry, prev_a, prev_r, t, ret, length, bad = slots_c
+        r = jnp.clip(row, 0, Q - 1)
+        mask_t = masks[r, jnp.minimum(t, T - 1)]
+        action, pcarry, nstate, finite = _act_and_step(
+            env, policy, params, state, pcarry, prev_a, prev_r, mask_t, policy_keys[r], t,
+            masked_value)
+        ret = ret + jnp.where(active & finite, nstate.reward, 0.0)
+        length = length + (active & finite).astype(jnp.int32)
+        bad = bad | (active & ~finite)
+        t = t + 1
+        fin = active & ((nstate.done > 0) | ~finite | (t >= T))
+        state = _where_rows(~active | ~finite, state, nstate)
+        prev_r = jnp.where(finite, nstate.reward, 0.0)
+        # Finished rows write their results; indices past the queue are dropped.
+        idx = jnp.where(fin, row, Q)
+        out = (out[0].at[idx].set(ret, mode="drop"), out[1].at[idx].set(length, mode="drop"),
+               out[2].at[idx].set(bad, mode="drop"))
+        return ((state, pcarry, action, prev_r, t, ret, length, bad), row, active & ~fin, nxt,
+                out, it + 1)
+
+    def cond(c):
+        return jnp.any(c[2]) | (c[3] < n_valid)
+
+    *_, out, it = jax.lax.while_loop(cond, body, c0)
+    return out[0], out[1], out[2], it
 
 
 def episode_keys(seeds: Sequence[int], episodes: int):
@@ -195,67 +300,123 @@ def row_inputs(keys, scen, eta, T: int, M: int):
     return reset_k, pol_k, m
 
 
-class _Progress:
-    """Host callback printing each (block, step) once (every device calls it)."""
-
-    def __init__(self, log: Callable):
-        self.log, self.seen, self.t0, self.total, self.blocks = log, set(), 0.0, 0, 0
-        self.lock = threading.Lock()   # devices call back from their own threads
-
-    def reset(self, total: int, blocks: int):
-        self.seen, self.t0, self.total, self.blocks = set(), time.perf_counter(), total, blocks
-
-    def __call__(self, b, t):
-        b, t = int(b), int(t)
-        with self.lock:
-            if (b, t) in self.seen:
-                return
-            self.seen.add((b, t))
-            self.log(f"  block {b + 1}/{self.blocks} (per device)  step {t}/{self.total}  "
-                     f"({time.perf_counter() - self.t0:.1f} s)")
-
-
 _PROGRAMS: dict = {}
 
 
-def _program(env, policy, T, M, block, devices, progress_every, log):
-    """The jitted sweep for one (env, policy, shapes, devices); cached so repeated calls with
-    new params, keys, η or masked value reuse the compiled executable."""
-    cache_key = (id(env), policy, T, M, block, tuple(devices), progress_every)
+def _program(env, policy, T, M, block, queue, devices):
+    """The jitted sweep call for one (env, policy, shapes, devices); cached so repeated calls
+    with new params, keys, η, fills or masked value reuse the compiled executable."""
+    cache_key = (id(env), policy, T, M, block, queue, tuple(devices))
     if cache_key in _PROGRAMS:
         return _PROGRAMS[cache_key]
     mesh = Mesh(np.array(devices), ("batch",))
     rows = NamedSharding(mesh, PartitionSpec("batch"))
     rep = NamedSharding(mesh, PartitionSpec())
-    progress = _Progress(log) if progress_every else None
 
-    def one_block(params, masked_value, fixed, b, keys, scen, eta):
+    def per_shard(params, masked_value, fixed, keys, scen, eta, n_valid):
         reset_k, pol_k, m = row_inputs(keys, scen, eta, T, M)
         m = jnp.where((scen == FIXED)[:, None, None], jnp.broadcast_to(fixed, m.shape), m)
-        cb = None if progress is None else (lambda t: jax.debug.callback(progress, b, t))
-        return rollout(env, policy, params, reset_k, pol_k, m, masked_value=masked_value,
-                       progress=cb, progress_every=progress_every)
-
-    def per_shard(params, masked_value, fixed, keys, scen, eta):
-        # Fixed-size row blocks run one after another: every block has the same shape whatever
-        # the device count, so results do not depend on how the batch was split.
-        nb = keys.shape[0] // block
-        xs = (jnp.arange(nb), keys.reshape(nb, block, -1), scen.reshape(nb, block),
-              eta.reshape(nb, block))
-        out = jax.lax.map(lambda x: one_block(params, masked_value, fixed, *x), xs)
-        return jax.tree.map(lambda a: a.reshape(nb * block), out)
+        ret, length, bad, it = rollout_queue(env, policy, params, reset_k, pol_k, m, n_valid[0],
+                                             slots=block, masked_value=masked_value)
+        return ret, length, bad, it[None]
 
     spec = PartitionSpec("batch")
     # check_vma=False: MJX's solver has lax.cond branches the varying-manual-axes check
     # rejects; rows are independent, so no collective is needed or emitted.
     sharded = jax.shard_map(per_shard, mesh=mesh,
-                            in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(), spec, spec, spec),
-                            out_specs=(spec, spec, spec), check_vma=False)
-    program = jax.jit(sharded, in_shardings=(rep, rep, rep, rows, rows, rows),
-                      out_shardings=(rows, rows, rows))
+                            in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(),
+                                      spec, spec, spec, spec),
+                            out_specs=(spec, spec, spec, spec), check_vma=False)
+    program = jax.jit(sharded, in_shardings=(rep, rep, rep, rows, rows, rows, rows),
+                      out_shardings=(rows, rows, rows, rows))
     # The env rides along so its id() cannot be reused by another env while cached.
-    _PROGRAMS[cache_key] = (program, rows, rep, progress, {}, env)
+    _PROGRAMS[cache_key] = (program, rows, rep, {}, env)
     return _PROGRAMS[cache_key]
+
+
+def _calls(n: int, queue: int, ndev: int):
+    """Row order of each program call: [calls, ndev, queue] indices into the n rows (-1 =
+    empty). Rows are dealt round-robin over the devices so each gets a share of every cell."""
+    per_call = queue * ndev
+    plan = []
+    for c0 in range(0, n, per_call):
+        chunk = np.arange(c0, min(c0 + per_call, n))
+        shards = np.full((ndev, queue), -1, np.int64)
+        for d in range(ndev):
+            mine = chunk[d::ndev]
+            shards[d, :len(mine)] = mine
+        plan.append(shards)
+    return plan
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRows:
+    """The episodes a sweep runs: C cells (scenario, η) × N seeds × P episodes, flattened."""
+
+    shape: tuple               # (S, E, N, P) of the result
+    cells: int                 # C: cells actually run (oracles and "fixed" run one per η row)
+    keys: np.ndarray           # [n, 2] episode keys
+    scen: np.ndarray           # [n] scenario index
+    eta: np.ndarray            # [n] missing ratio
+    fixed: np.ndarray          # [M] the "fixed" scenario's mask (ones if unused)
+    source: dict               # (i, j) of the result -> the cell run for it
+
+    @property
+    def n(self) -> int:
+        return int(self.keys.shape[0])
+
+
+def sweep_rows(env_name: str, cfg: SweepConfig, full_state: bool) -> SweepRows:
+    """The rows of `cfg`'s sweep. An oracle (full_state) sees every factor: its result cannot
+    depend on (scenario, η) (same keys), so one cell (dynamic, η = 0) is run and copied; a
+    fixed scenario's cannot depend on η, so it runs once per scenario row."""
+    M = envs_lib.get_spec(env_name).obs_dim
+    S, E, N, P = cfg.shape
+    if cfg.fixed_mask is not None and len(cfg.fixed_mask) != M:
+        raise ValueError(f"SweepConfig.fixed_mask: {len(cfg.fixed_mask)} entries, but {env_name} "
+                         f"observations have {M} factors")
+    fixed = np.asarray(cfg.fixed_mask if cfg.fixed_mask is not None else np.ones(M), np.float32)
+    scen_ids = np.array([scenario_index(s) for s in cfg.scenarios], np.int32)
+    etas = np.array(cfg.ratios, np.float32)
+    if full_state:
+        cells = [(0, 0)]
+        cell_s, cell_e = np.array([masks_lib.DYNAMIC], np.int32), np.zeros(1, np.float32)  # η = 0
+    else:
+        cells = [(i, j) for i in range(S) for j in range(E) if not (scen_ids[i] == FIXED and j > 0)]
+        cell_s = np.array([scen_ids[i] for i, _ in cells], np.int32)
+        cell_e = np.array([etas[j] for _, j in cells], np.float32)
+    source = {(i, j): 0 if full_state else cells.index((i, 0) if scen_ids[i] == FIXED else (i, j))
+              for i in range(S) for j in range(E)}
+    C = len(cells)
+    keys = np.asarray(episode_keys(cfg.seeds, P))                       # [N, P, 2]
+    n = C * N * P
+    return SweepRows(
+        shape=(S, E, N, P), cells=C,
+        keys=np.ascontiguousarray(np.broadcast_to(keys[None], (C, N, P, 2)).reshape(n, 2)),
+        scen=np.broadcast_to(cell_s[:, None, None], (C, N, P)).reshape(n),
+        eta=np.broadcast_to(cell_e[:, None, None], (C, N, P)).reshape(n),
+        fixed=fixed, source=source)
+
+
+def sweep_result(env_name: str, cfg: SweepConfig, rows: SweepRows, T: int, ret, length, bad,
+                 timings: dict, physics: dict) -> SweepResult:
+    """Per-row results [n] -> the SweepResult ([S, E, N, P] arrays, scores, means, s.e.)."""
+    S, E, N, P = rows.shape
+
+    def unflat(a):
+        a = np.asarray(a).reshape(rows.cells, N, P)
+        return np.stack([np.stack([a[rows.source[i, j]] for j in range(E)]) for i in range(S)])
+
+    returns = unflat(ret).astype(np.float64)
+    lengths = unflat(length).astype(np.int64)
+    nonfinite = unflat(bad).astype(bool)
+    scores = np.asarray(envs_lib.normalized_score(env_name, returns), np.float64)
+    count = N * P
+    mean = scores.reshape(S, E, count).mean(-1)
+    se = (scores.reshape(S, E, count).std(-1, ddof=1) / math.sqrt(count)) if count > 1 \
+        else np.zeros((S, E))
+    return SweepResult(env_name, cfg, T, returns, lengths, nonfinite, scores, mean, se, timings,
+                       physics)
 
 
 def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = None, *,
@@ -274,82 +435,60 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     env = env if env is not None else envs_lib.make_env(env_name, physics)
     T = int(cfg.episode_length or spec.episode_length)
     M = spec.obs_dim
-    S, E, N, P = cfg.shape
     devices = list(devices if devices is not None else jax.devices())
+    ndev, block, queue = len(devices), int(cfg.block_rows), int(cfg.queue_rows)
+    rows_ = sweep_rows(env_name, cfg, full_state)
+    n = rows_.n
+    plan = _calls(n, queue, ndev)
 
-    if cfg.fixed_mask is not None and len(cfg.fixed_mask) != M:
-        raise ValueError(f"SweepConfig.fixed_mask: {len(cfg.fixed_mask)} entries, but {env_name} "
-                         f"observations have {M} factors")
-    fixed = np.asarray(cfg.fixed_mask if cfg.fixed_mask is not None else np.ones(M), np.float32)
-    scen_ids = np.array([scenario_index(s) for s in cfg.scenarios], np.int32)
-    etas = np.array(cfg.ratios, np.float32)
-    # Cells actually run: the oracle's result cannot depend on (scenario, η) and a fixed
-    # scenario's on η (same keys), so those run once and are copied (see `source` below).
-    if full_state:
-        cells = [(0, 0)]
-        cell_s, cell_e = np.array([masks_lib.DYNAMIC], np.int32), np.zeros(1, np.float32)  # η = 0
-    else:
-        cells = [(i, j) for i in range(S) for j in range(E) if not (scen_ids[i] == FIXED and j > 0)]
-        cell_s = np.array([scen_ids[i] for i, _ in cells], np.int32)
-        cell_e = np.array([etas[j] for _, j in cells], np.float32)
-    source = {(i, j): 0 if full_state else cells.index((i, 0) if scen_ids[i] == FIXED else (i, j))
-              for i in range(S) for j in range(E)}
-    C = len(cells)
-    keys = np.asarray(episode_keys(cfg.seeds, P))                       # [N, P, 2]
-    grid_k = np.broadcast_to(keys[None], (C, N, P, 2))
-    grid_s = np.broadcast_to(cell_s[:, None, None], (C, N, P))
-    grid_e = np.broadcast_to(cell_e[:, None, None], (C, N, P))
-    n = C * N * P
-    # The block size depends on the sweep only, never on the device count (bitwise-identical
-    # results on 1 or N devices); rows are padded to whole blocks on every device.
-    block = min(int(cfg.block_rows), n)
-    pad = (-n) % (block * len(devices))
-    flat = [a.reshape((n,) + a.shape[3:]) for a in (grid_k, grid_s, grid_e)]
-    # Padding rows repeat row 0 (valid keys); they are dropped after the run.
-    flat = [np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) if pad else a for a in flat]
+    program, rows, rep, compiled_cache, _ = _program(env, policy, T, M, block, queue, devices)
+    shared = (jax.device_put(params, rep), jax.device_put(jnp.float32(cfg.masked_value), rep),
+              jax.device_put(rows_.fixed, rep))
 
-    program, rows, rep, progress, compiled_cache, _ = _program(
-        env, policy, T, M, block, devices, int(cfg.progress_every), log)
-    args = (jax.device_put(params, rep), jax.device_put(jnp.float32(cfg.masked_value), rep),
-            jax.device_put(fixed, rep), *(jax.device_put(a, rows) for a in flat))
-    sig = str(jax.tree.map(lambda a: (a.shape, str(a.dtype)), args))
-    log(f"[eval] {env_name}: {n} episodes{f' + {pad} padding' if pad else ''} x {T} steps, "
-        f"{len(devices)} device(s), blocks of {block}{', full state' if full_state else ''}")
+    def call_args(shards):
+        idx = np.where(shards >= 0, shards, 0).reshape(-1)     # empty entries: any valid key
+        n_valid = (shards >= 0).sum(1).astype(np.int32)
+        return (*shared, *(jax.device_put(a[idx], rows) for a in (rows_.keys, rows_.scen, rows_.eta)),
+                jax.device_put(n_valid, rows))
+
+    first = call_args(plan[0])
+    sig = str(jax.tree.map(lambda a: (a.shape, str(a.dtype)), first))
+    log(f"[eval] {env_name}: {n} episodes x ≤{T} steps, {ndev} device(s) x {block} slots, "
+        f"{len(plan)} call(s) of ≤{queue} episodes per device{', full state' if full_state else ''}")
     t0 = time.perf_counter()
     if sig not in compiled_cache:
         log("[eval] compiling sweep program ...")
-        compiled_cache[sig] = program.lower(*args).compile()
+        compiled_cache[sig] = program.lower(*first).compile()
         log(f"[eval] compiled in {time.perf_counter() - t0:.1f} s")
     compiled = compiled_cache[sig]
     t_compile = time.perf_counter() - t0
-    log("[eval] running ...")
-    if progress is not None:
-        progress.reset(T, (n + pad) // (block * len(devices)))
+    ret, length, bad = (np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, bool))
+    loop_steps = 0
     t0 = time.perf_counter()
-    ret, length, bad = jax.block_until_ready(compiled(*args))
+    for c, shards in enumerate(plan):
+        args = first if c == 0 else call_args(shards)
+        r, l_, b, it = jax.block_until_ready(compiled(*args))
+        flat_idx = shards.reshape(-1)
+        ok = flat_idx >= 0
+        ret[flat_idx[ok]] = np.asarray(r)[ok]
+        length[flat_idx[ok]] = np.asarray(l_)[ok]
+        bad[flat_idx[ok]] = np.asarray(b)[ok]
+        loop_steps += int(np.asarray(it).max())
+        if len(plan) > 1:
+            log(f"  call {c + 1}/{len(plan)} done ({time.perf_counter() - t0:.1f} s)")
     t_run = time.perf_counter() - t0
-    env_steps = (n + pad) * T
-    log(f"[eval] ran in {t_run:.1f} s ({env_steps / t_run:,.0f} env-steps/s over "
-        f"{env_steps:,} env-steps, padding and steps after done included)")
-
-    def unflat(a):
-        a = np.asarray(a)[:n].reshape(C, N, P)
-        return np.stack([np.stack([a[source[i, j]] for j in range(E)]) for i in range(S)])
-
-    returns = unflat(ret).astype(np.float64)
-    lengths = unflat(length).astype(np.int64)
-    nonfinite = unflat(bad).astype(bool)
-    scores = np.asarray(envs_lib.normalized_score(env_name, returns), np.float64)
-    count = N * P
-    mean = scores.reshape(S, E, count).mean(-1)
-    se = (scores.reshape(S, E, count).std(-1, ddof=1) / math.sqrt(count)) if count > 1 \
-        else np.zeros((S, E))
-    timings = {"compile_s": t_compile, "run_s": t_run, "env_steps": int(env_steps),
-               "env_steps_per_s": env_steps / t_run, "devices": len(devices),
-               "batch": int(n + pad), "block_rows": int(block), "full_state": bool(full_state)}
+    env_steps = int(length.sum())
+    slot_steps = loop_steps * block * ndev
+    log(f"[eval] ran in {t_run:.1f} s: {env_steps / t_run:,.0f} env-steps/s, {n / t_run:,.1f} "
+        f"episodes/s ({env_steps:,} env-steps; slots busy {env_steps / max(slot_steps, 1):.0%})")
+    timings = {"compile_s": t_compile, "run_s": t_run, "env_steps": env_steps,
+               "env_steps_per_s": env_steps / t_run, "episodes": int(n),
+               "episodes_per_s": n / t_run, "slot_steps": int(slot_steps),
+               "slot_use": env_steps / max(slot_steps, 1), "devices": ndev, "calls": len(plan),
+               "block_rows": block, "queue_rows": queue, "full_state": bool(full_state),
+               "backend": "mjx"}
     try:
         physics = envs_lib.physics_of(env).as_dict()
     except AttributeError:   # not an MJX env (e.g. a test double)
         physics = {}
-    return SweepResult(env_name, cfg, T, returns, lengths, nonfinite, scores, mean, se, timings,
-                       physics)
+    return sweep_result(env_name, cfg, rows_, T, ret, length, bad, timings, physics)

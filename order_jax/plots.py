@@ -1,9 +1,16 @@
 """Figures 4/5 of the paper: normalised score vs missing ratio η, one line per method, shaded
 standard error, one panel per scenario (dynamic missing, factor reduction).
 
+  method_label(method) -> str   the name a reader knows ("IQL_FA (last value)", "ORDER", ...)
   sweep_figure(curves, path, env, title=None) -> path
-      curves: {method: {"ratios": [E], "scenarios": [S], "score_mean": [S][E], "score_se": [S][E]}}
-      (the per-method entries of eval.py's JSON, or SweepResult.to_dict()).
+      curves: {label: {"ratios": [E], "scenarios": [S], "score_mean": [S][E], "score_se": [S][E],
+               "full_state": bool (optional)}} (eval.py's per-method entries / SweepResult.to_dict()).
+
+A full-state curve (an oracle, measured at η = 0 only) is drawn once per panel as a
+horizontal dotted line with its band, not as a curve over η. A curve equal to one drawn
+before it in the same panel (e.g. IQL_FA = IQL_FZ under factor reduction, where a missing
+factor is never observed and "last value" is 0 too) is drawn dashed, with hollow markers,
+shifted a little along η, so both stay visible.
 """
 
 from __future__ import annotations
@@ -15,6 +22,19 @@ import numpy as np
 from order_jax import atomic
 
 _TITLES = {"dynamic": "dynamic missing", "reduction": "factor reduction"}
+METHOD_LABELS = {
+    "order": "ORDER",
+    "oracle": "oracle (full state)",
+    "iql_fz": "IQL_FZ (zero)",
+    "iql_fa": "IQL_FA (last value)",
+    "iql_oracle": "IQL oracle (full state)",
+    "iql_r": "IQL_R (recurrent)",
+}
+_MARKERS = "osD^vP*X"
+
+
+def method_label(method: str) -> str:
+    return METHOD_LABELS.get(method, method)
 
 
 def sweep_figure(curves: dict, path, env: str, title: str | None = None) -> Path:
@@ -25,24 +45,38 @@ def sweep_figure(curves: dict, path, env: str, title: str | None = None) -> Path
 
     if not curves:
         raise ValueError("sweep_figure: no curves to draw")
-    scenarios = list(next(iter(curves.values()))["scenarios"])
+    partial = [c for c in curves.values() if not c.get("full_state")]
+    scenarios = list((partial or list(curves.values()))[0]["scenarios"])
     fig, axes = plt.subplots(1, len(scenarios), figsize=(5.2 * len(scenarios), 4.0), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, scen in enumerate(scenarios):
         ax = axes[0, j]
-        for method, c in curves.items():
+        drawn = []                       # (mean array) of the curves drawn in this panel
+        for k, (label, c) in enumerate(curves.items()):
+            color = colors[k % len(colors)]
+            x = np.asarray(c["ratios"], float)
+            if c.get("full_state"):
+                m0, se0 = float(np.asarray(c["score_mean"])[0][0]), float(np.asarray(c["score_se"])[0][0])
+                ax.axhline(m0, color=color, ls=":", lw=1.5, label=f"{label}, η = 0")
+                ax.axhspan(m0 - se0, m0 + se0, color=color, alpha=0.12, lw=0)
+                continue
             if scen not in c["scenarios"]:
                 continue
             i = list(c["scenarios"]).index(scen)
-            x = np.asarray(c["ratios"], float)
             m = np.asarray(c["score_mean"], float)[i]
             se = np.asarray(c["score_se"], float)[i]
-            line, = ax.plot(x, m, marker="o", ms=3, label=method)
-            ax.fill_between(x, m - se, m + se, color=line.get_color(), alpha=0.2, lw=0)
+            same = sum(1 for d in drawn if d.shape == m.shape and np.allclose(d, m, rtol=0, atol=1e-9))
+            drawn.append(m)
+            dx = 0.008 * same * (x.max() - x.min() if x.size > 1 else 1.0)
+            style = dict(ls="--", mfc="none", ms=5) if same else dict(ls="-", ms=3)
+            ax.plot(x + dx, m, marker=_MARKERS[k % len(_MARKERS)], color=color,
+                    label=label + (" (same as a curve above)" if same else ""), **style)
+            ax.fill_between(x + dx, m - se, m + se, color=color, alpha=0.15 if same else 0.2, lw=0)
         ax.set_title(f"{env}: {_TITLES.get(scen, scen)}")
         ax.set_xlabel("missing ratio η")
         ax.set_ylabel("normalised score")
         ax.grid(alpha=0.3)
-    axes[0, -1].legend(loc="best", fontsize=8)
+        ax.legend(loc="best", fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

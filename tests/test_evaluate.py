@@ -169,7 +169,7 @@ def test_sweep_applies_each_rows_scenario_and_ratio(toy_sweep):
 def test_eta_zero_equals_the_unmasked_evaluation(toy_sweep):
     res, env, frac, cfg = toy_sweep
     full = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None, full_state=True)
-    assert full.timings["batch"] < res.timings["batch"]     # oracle runs one cell only
+    assert full.timings["episodes"] < res.timings["episodes"]     # oracle runs one cell only
     np.testing.assert_array_equal(res.returns[:, 0], full.returns[:, 0])
     np.testing.assert_array_equal(full.returns, np.broadcast_to(full.returns[:1, :1], full.returns.shape))
 
@@ -216,7 +216,7 @@ def test_fixed_scenario_shows_exactly_the_fixed_mask_at_every_step(toy_sweep):
     np.testing.assert_allclose(extra, r1.lengths[1] * 1.0)
     # The fixed scenario's η columns share one run (same keys, same mask): 2 + 1 cells, not 4.
     cells = 3 * cfg.seeds.__len__() * cfg.episodes
-    assert res.timings["batch"] == cells + (-cells) % (cells * len(jax.devices()))
+    assert res.timings["episodes"] == cells
     # An oracle is shown everything even when the first scenario is the fixed one.
     full = evaluate.evaluate("hopper", frac, None, dataclasses.replace(cfg, scenarios=("fixed", "dynamic")),
                              env=env, log=None, full_state=True)

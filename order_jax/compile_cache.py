@@ -1,0 +1,41 @@
+"""JAX's persistent compilation cache for the evaluator: on by default, in a user cache dir.
+
+A sweep program of MJX hopper takes tens of seconds to compile; with the cache a later run
+with the same shapes (any run directory, any η, seeds or params of the same shapes) reads it
+back instead. Default location `$XDG_CACHE_HOME/order-jax/jax` (`~/.cache/order-jax/jax`);
+the environment variable ORDER_JAX_COMPILE_CACHE moves it (a directory) or turns it off
+("off"); eval.py's --compile-cache does the same for one run.
+
+  default_dir() -> Path | None
+  enable(path) -> Path | None       path None or "off": leaves the cache off
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+ENV_VAR = "ORDER_JAX_COMPILE_CACHE"
+OFF = "off"
+
+
+def default_dir() -> Path | None:
+    value = os.environ.get(ENV_VAR)
+    if value is not None:
+        return None if value.strip().lower() == OFF else Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "order-jax" / "jax"
+
+
+def enable(path) -> Path | None:
+    """Points JAX's persistent cache at `path` (created); programs compiling in under a
+    second are not stored. Returns the directory, or None when off."""
+    if path is None or str(path).strip().lower() == OFF:
+        return None
+    import jax
+
+    path = Path(path).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
