@@ -65,9 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host-devices", type=int, default=None,
                    help="CPU devices to shard episodes over (default: number of CPU cores; "
                         "sets XLA_FLAGS --xla_force_host_platform_device_count)")
-    p.add_argument("--block-rows", type=int, default=256,
-                   help="episodes stepped together per block (results do not depend on the "
-                        "device count, only on this; default 256)")
+    p.add_argument("--block-rows", type=int, default=None,
+                   help="episodes stepped side by side per device (the slots; a finished "
+                        "episode's slot takes the next one). Results depend on this, not on the "
+                        "device count or the sweep's size (default 64)")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="JAX's persistent compilation cache: a later run with the same sweep "
                         "shapes skips compiling (default: $ORDER_JAX_COMPILE_CACHE, else "
@@ -111,7 +112,7 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error(f"--max-steps: must be >= 1, got {a.max_steps}")
     if a.host_devices is not None and a.host_devices < 1:
         p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
-    if a.block_rows < 1:
+    if a.block_rows is not None and a.block_rows < 1:
         p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
     if not Path(a.run_dir).is_dir():
         p.error(f"RUN_DIR: {a.run_dir} is not a directory")
@@ -205,7 +206,8 @@ def main(argv=None) -> int:
         return 2
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
-                               episode_length=a.max_steps, block_rows=a.block_rows,
+                               episode_length=a.max_steps,
+                               **({} if a.block_rows is None else {"block_rows": a.block_rows}),
                                fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "

@@ -88,7 +88,7 @@ def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
     r1 = _eval(run_dir, *common, "--out", tmp_path / "one" / "hopper.json", devices=1)
     assert r1.returncode == 0, r1.stderr[-3000:]
 
-    assert "compiling sweep program" in r2.stdout and "step 25/25" in r2.stdout   # progress
+    assert "compiling sweep program" in r2.stdout and "env-steps/s" in r2.stdout   # progress
     assert "hopper — dynamic" in r2.stdout and "hopper — reduction" in r2.stdout  # the table
     two = json.loads((tmp_path / "two" / "hopper.json").read_text())
     one = json.loads((tmp_path / "one" / "hopper.json").read_text())

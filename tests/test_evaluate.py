@@ -262,3 +262,114 @@ def test_scanned_rollout_equals_stepping_hopper_one_step_at_a_time():
     np.testing.assert_allclose(np.asarray(ret), want_ret, rtol=1e-4, atol=1e-4)
     assert not np.asarray(bad).any()
     assert (first < T).any(), "horizon too short to see a termination"
+
+
+# ------------------------------------------------ the slot-refilling queue (toy env)
+
+
+class _CountingPolicy(NamedTuple):
+    """Reads its carry (steps since reset), the observation, the mask and r_{t-1}: a slot that
+    kept a previous episode's carry or reward, or saw another row's mask, changes the return."""
+
+    uses_reward: bool = True
+
+    def init_carry(self, params, batch_size):
+        return jnp.zeros((batch_size,), jnp.float32)
+
+    def act(self, params, carry, obs, mask, prev_action, key, prev_reward):
+        a0 = 0.25 * carry + 0.01 * jnp.sum(jnp.where(mask > 0, obs, 0.0), -1) + 1e-3 * prev_reward
+        return jnp.stack([a0, prev_action[:, 0], jax.vmap(jax.random.uniform)(key)], -1), carry + 1.0
+
+
+def test_queue_with_few_slots_equals_every_row_side_by_side():
+    env, policy = ToyEnv(), _CountingPolicy()
+    Q, T = 37, 15
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(4), 3)
+    reset_keys, pol_keys = jax.random.split(k1, Q), jax.random.split(k2, Q)
+    m = masks.sample_masks(k3, "dynamic", 0.4, Q, T, M)
+    want = jax.jit(lambda: evaluate.rollout(env, policy, None, reset_keys, pol_keys, m))()
+    for slots, n_valid, refill_min in ((5, Q, None), (8, 30, 1), (8, 30, 3), (64, Q, None)):
+        ret, length, bad, it = jax.jit(lambda n: evaluate.rollout_queue(
+            env, policy, None, reset_keys, pol_keys, m, n, slots=slots, refill_min=refill_min))(n_valid)
+        np.testing.assert_array_equal(np.asarray(ret)[:n_valid], np.asarray(want[0])[:n_valid])
+        np.testing.assert_array_equal(np.asarray(length)[:n_valid], np.asarray(want[1])[:n_valid])
+        assert not np.asarray(bad).any()
+        assert (np.asarray(length)[n_valid:] == 0).all()          # never stepped
+        # work stops with the episodes: at most ~ total length / slots + one episode of tail
+        lengths = np.asarray(want[1])[:n_valid]
+        assert int(it) <= lengths.sum() / min(slots, n_valid) + lengths.max() + 1
+        assert int(it) >= lengths.max()
+
+
+def test_rollout_stops_when_every_row_is_done():
+    env = ToyEnv()
+    ret, length, *_ = _toy_rollout(env, _constant_policy(0.5), T=200)
+    assert length.max() < 12                    # horizons are < 12; T = 200 was not stepped
+    B = 4
+    counter = []
+    pol = policies.Policy(lambda p, b: (), lambda p, c, o, mk, pa, k: (
+        jax.debug.callback(lambda: counter.append(1)) or jnp.zeros((o.shape[0], A)), c))
+    k = jax.random.split(jax.random.PRNGKey(0), B)
+    jax.block_until_ready(jax.jit(lambda: evaluate.rollout(env, pol, None, k, k, jnp.ones((B, 200, M))))())
+    horizons = np.asarray(jax.vmap(env.reset)(k).horizon)
+    assert len(counter) == horizons.max()      # one policy call per step until the last row ends
+
+
+def test_one_cell_alone_equals_the_cell_inside_a_larger_sweep_toy(toy_sweep):
+    res, env, frac, cfg = toy_sweep                 # 2 scenarios x 3 η x 2 seeds x 20 episodes
+    one = evaluate.evaluate("hopper", frac, None, dataclasses.replace(
+        cfg, scenarios=("reduction",), ratios=(0.8,), seeds=(1,), episodes=20), env=env, log=None)
+    assert (one.returns[0, 0, 0] == res.returns[1, 2, 1]).all()
+    assert (one.lengths[0, 0, 0] == res.lengths[1, 2, 1]).all()
+
+
+def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
+    from order_jax import sweep_programs
+
+    cfg = iql.IQLConfig(hidden=(16, 16))
+    actor = iql.init(jax.random.PRNGKey(1), cfg, M, A).actor.params
+    shared = sweep_programs.runtime_fill_policy(cfg, M)
+    assert shared is sweep_programs.runtime_fill_policy(cfg, M)        # one program per kind
+    B, T = 5, 6
+    obs = jax.random.normal(jax.random.PRNGKey(2), (T, B, M))
+    mk = masks.sample_masks(jax.random.PRNGKey(3), "dynamic", 0.5, B, T, M).swapaxes(0, 1)
+    for fill, code in sweep_programs.FILL_CODES.items():
+        ref = policies.iql_raw_policy(cfg, fill, M)
+        params = {"actor": actor, "fill": jnp.int32(code)}
+        c_ref, c_sh = ref.init_carry(actor, B), shared.init_carry(params, B)
+        last = np.zeros((B, M))                                          # numpy last-value fill
+        for t in range(T):
+            o = jnp.where(mk[t] > 0, obs[t], jnp.nan)                    # masked slots poisoned
+            a_ref, c_ref = ref.act(actor, c_ref, o, mk[t], None, None)
+            a_sh, c_sh = shared.act(params, c_sh, o, mk[t], None, None)
+            np.testing.assert_array_equal(np.asarray(a_sh), np.asarray(a_ref))
+            last = np.where(np.asarray(mk[t]) > 0, np.asarray(obs[t]), last)
+            x = last if fill == "last" else np.where(np.asarray(mk[t]) > 0, np.asarray(obs[t]), 0.0)
+            np.testing.assert_allclose(np.asarray(a_sh), np.asarray(iql.act(cfg, actor, jnp.asarray(x, jnp.float32))),
+                                       rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
+    """The real physics (float32 rounding is where shapes would show): one (seed, episode,
+    scenario, η) cell evaluated alone and inside a larger sweep — several program calls, other
+    cells in the neighbouring slots — gives == returns."""
+    from order_jax import sweep_programs
+
+    env = envs.make_env("hopper")
+    cfg = iql.IQLConfig(hidden=(16, 16))
+    actor = iql.init(jax.random.PRNGKey(3), cfg, M, A).actor.params
+    policy = sweep_programs.runtime_fill_policy(cfg, M)
+    params = {"actor": actor, "fill": jnp.int32(sweep_programs.FILL_CODES["last"])}
+    shapes = dict(episode_length=60, block_rows=8, queue_rows=16)
+    big = evaluate.SweepConfig(scenarios=("dynamic", "reduction"), ratios=(0.0, 0.5, 0.9),
+                               seeds=(0, 1), episodes=5, **shapes)
+    small = evaluate.SweepConfig(scenarios=("reduction",), ratios=(0.5,), seeds=(1,), episodes=3,
+                                 **shapes)
+    rb = evaluate.evaluate("hopper", policy, params, big, env=env, log=None)
+    rs = evaluate.evaluate("hopper", policy, params, small, env=env, log=None)
+    assert rb.timings["calls"] > 1 and rs.timings["calls"] == 1
+    assert rb.timings["compile_s"] > rs.timings["compile_s"]      # the same program, reused
+    assert (rs.returns[0, 0, 0] == rb.returns[1, 1, 1, :3]).all()
+    assert (rs.lengths[0, 0, 0] == rb.lengths[1, 1, 1, :3]).all()
+    assert len(np.unique(rb.returns)) > 10 and (rb.lengths < 60).any()
