@@ -110,3 +110,11 @@ def test_unknown_env_error():
         assert name in msg
     with pytest.raises(ValueError, match="known environments"):
         envs.make_env("humanoid")
+
+
+def test_benchmark_env_without_termination():
+    env = envs.make_env("hopper", terminate=False)
+    assert env.unwrapped._terminate_when_unhealthy is False
+    assert envs.physics_of(env) == envs.get_spec("hopper").physics
+    with pytest.raises(ValueError, match="halfcheetah"):
+        envs.make_env("halfcheetah", terminate=False)

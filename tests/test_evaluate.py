@@ -373,3 +373,16 @@ def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
     assert (rs.returns[0, 0, 0] == rb.returns[1, 1, 1, :3]).all()
     assert (rs.lengths[0, 0, 0] == rb.lengths[1, 1, 1, :3]).all()
     assert len(np.unique(rb.returns)) > 10 and (rb.lengths < 60).any()
+
+
+def test_compile_cache_directory_and_switch(monkeypatch, tmp_path):
+    from order_jax import compile_cache
+
+    monkeypatch.delenv(compile_cache.ENV_VAR, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compile_cache.default_dir() == tmp_path / "xdg" / "order-jax" / "jax"
+    monkeypatch.setenv(compile_cache.ENV_VAR, str(tmp_path / "elsewhere"))
+    assert compile_cache.default_dir() == tmp_path / "elsewhere"
+    monkeypatch.setenv(compile_cache.ENV_VAR, "OFF")
+    assert compile_cache.default_dir() is None
+    assert compile_cache.enable(None) is None and compile_cache.enable("off") is None
