@@ -8,9 +8,10 @@
 
 Loads RUN_DIR/policies/<method>/ (order_jax.policy_io), runs every method's whole sweep —
 scenarios × η × seeds × episodes — with one jitted program per policy kind over all host
-devices (order_jax.evaluate), prints a table of normalised score ± standard error (methods × η
-per scenario; oracles, measured at η = 0 only, once), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv
-(one row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
+devices (order_jax.evaluate; --backend native: order_jax.native_eval), prints a table of
+normalised score ± standard error (methods × η per scenario; oracles, measured at η = 0 only,
+once), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv (one
+row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
 Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md.
 """
 
@@ -178,9 +179,8 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
 
     import jax  # noqa: E402 — XLA_FLAGS must be set first
-    from order_jax import envs, evaluate, native_eval, plots, policy_io
-
-    from order_jax import compile_cache, sweep_programs
+    from order_jax import (compile_cache, envs, evaluate, native_eval, plots, policy_io,
+                           sweep_programs)
 
     cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
                                      else compile_cache.default_dir())
@@ -203,6 +203,10 @@ def main(argv=None) -> int:
     if a.fixed_mask is not None and len(a.fixed_mask) != spec.obs_dim:
         print(f"eval.py: error: --fixed-mask: {len(a.fixed_mask)} entries, but {env_name} has "
               f"{spec.obs_dim} factors", file=sys.stderr)
+        return 2
+    if a.backend == "native" and env_name not in native_eval.SUPPORTED:
+        print(f"eval.py: error: --backend native: env {env_name!r} not supported; supported: "
+              f"{', '.join(native_eval.SUPPORTED)}", file=sys.stderr)
         return 2
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,

@@ -1,8 +1,8 @@
 """The evaluation sweep on MuJoCo's own C batch (`mujoco.batch`, float64), MJX's CPU peer.
 
 `eval.py --backend native` runs the same sweep as `order_jax.evaluate` — the same rows
-(`evaluate.sweep_rows`), the same start states (MJX's `env.reset` from each row's key, copied
-into the native batch), the same masks and policy keys (`evaluate.row_inputs`) and the same
+(`evaluate.sweep_rows`), the same start states (those MJX's `env.reset` draws from each row's
+key, `start_states`, copied into the native batch), the same masks and policy keys (`evaluate.row_inputs`) and the same
 `Policy` objects (one jitted policy call per control step for every episode still running) —
 but steps the physics with `mujoco.batch.Batch` on C threads, in float64, only the episodes
 still running. The observation, reward and termination are brax's (hopper, walker2d: torso
@@ -42,6 +42,22 @@ def native_model(env):
     m.opt.iterations = phys.iterations
     m.opt.ls_iterations = phys.ls_iterations
     return m
+
+
+def start_states(env, reset_keys):
+    """(qpos [B, nq], qvel [B, nv]) float32 that brax's hopper / walker2d `env.reset` draws for
+    each key (uniform noise of ±reset_noise_scale around init_q, and for qvel), computed
+    without MJX's forward pass (nothing of MJX to compile); tests check it against env.reset."""
+    u = env.unwrapped
+    lo, hi = -u._reset_noise_scale, u._reset_noise_scale
+    nq, nv = u.sys.q_size(), u.sys.qd_size()
+
+    def one(key):
+        _, k1, k2 = jax.random.split(key, 3)
+        return (u.sys.init_q + jax.random.uniform(k1, (nq,), minval=lo, maxval=hi),
+                jax.random.uniform(k2, (nv,), minval=lo, maxval=hi))
+
+    return jax.jit(jax.vmap(one))(reset_keys)
 
 
 class _Task:
@@ -107,8 +123,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: ev.SweepConfig | None =
         rows.keys, rows.scen, rows.eta)
     masks = jnp.where(jnp.asarray(rows.scen == ev.FIXED)[:, None, None],
                       jnp.broadcast_to(jnp.asarray(rows.fixed), masks.shape), masks)
-    start = jax.jit(jax.vmap(env.reset))(reset_k).pipeline_state
-    qpos0, qvel0 = np.asarray(start.qpos, np.float64), np.asarray(start.qvel, np.float64)
+    qpos0, qvel0 = (np.asarray(x, np.float64) for x in start_states(env, reset_k))
     step = _step_fn(policy, T)
     m = native_model(env)
     b = mjbatch.Batch(m, n, nthread=nthread or os.cpu_count() or 1, persistent=True)

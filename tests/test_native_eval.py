@@ -33,6 +33,9 @@ def test_one_native_step_is_brax_env_step(hopper):
     env = hopper
     task = native_eval._Task(env)
     state = jax.jit(env.reset)(jax.random.PRNGKey(5))
+    q, qd = native_eval.start_states(env, jax.random.PRNGKey(5)[None])     # no MJX forward
+    np.testing.assert_array_equal(np.asarray(q[0]), np.asarray(state.pipeline_state.qpos))
+    np.testing.assert_array_equal(np.asarray(qd[0]), np.asarray(state.pipeline_state.qvel))
     action = jnp.array([0.3, -0.5, 0.8], jnp.float32)
     nxt = jax.jit(env.step)(state, action)
     m = native_eval.native_model(env)
