@@ -70,11 +70,13 @@ def gaussian_log_prob(mean, log_std, x):
     return jnp.sum(-0.5 * z * z - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
 
 
-def gru_scan(cell: nn.GRUCell, params, carry, xs, resets=None):
+def gru_scan(cell: nn.GRUCell, params, carry, xs, resets=None, unroll: int = 1):
     """Runs a GRU cell over time axis 1 of xs [B, T, F]; returns (final carry, outputs [B, T, H]).
 
     `resets` [B, T] (1 at an episode's first step) zeroes the carry before that step, so one
-    window can hold the end of one episode and the start of the next.
+    window can hold the end of one episode and the start of the next. `unroll`: steps per loop
+    iteration (lax.scan's unroll); on a CPU a short scan of small matmuls is dominated by the
+    loop's per-iteration cost, which unrolling removes.
     """
     xs_t = jnp.swapaxes(xs, 0, 1)
     resets_t = None if resets is None else jnp.swapaxes(resets, 0, 1)
@@ -89,5 +91,5 @@ def gru_scan(cell: nn.GRUCell, params, carry, xs, resets=None):
         return h, y
 
     inputs = xs_t if resets_t is None else (xs_t, resets_t)
-    carry, ys = jax.lax.scan(step, carry, inputs)
+    carry, ys = jax.lax.scan(step, carry, inputs, unroll=unroll)
     return carry, jnp.swapaxes(ys, 0, 1)

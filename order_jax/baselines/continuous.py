@@ -9,8 +9,14 @@ Loss = mean squared reconstruction error (over batch and factors) + kl_weight ·
 (summed over D, averaged over batch and factors). Params: {'norm': {'mean','std'} [M],
 'enc': stacked MLP params (leading axis M), 'dec': decoder params}.
 
-The representation the decision head reads (`represent`) is the per-factor posterior means,
-flattened: [..., M·D].
+The representation the decision head reads (`represent`, `head_features`) is chosen by
+VAEConfig.head_input, mirroring ORDER's head (vq.standardized_codes):
+  "standardized" (default) the per-factor posterior means standardised per factor and
+                 dimension by their mean and std over the training observations — a fixed
+                 affine map fitted once after phase 1 (`with_latent_stats`, stored as
+                 params["rep_norm"]), as ORDER's head reads its codes standardised per factor;
+  "latents"      the raw posterior means, flattened [..., M·D];
+  "decoded"      the decoder's reconstruction of the state [..., M] (as VQConfig "decoded").
 
 Phase 3, the Gaussian proxy core (`gaussian_*`, shared with raw_proxy.py): the structure of
 proxy.py (its `ProxyConfig`, `init`, `_Nets`, head reshaping, `make_sampler`, `optimizer` and
@@ -42,6 +48,7 @@ from order_jax.data import dataset
 from order_jax.nets import MLP, gru_scan
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+HEAD_INPUTS = ("standardized", "latents", "decoded")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -57,8 +64,11 @@ class VAEConfig:
     lr: float = 1e-3
     batch_size: int = 1024
     steps: int = 20_000
+    head_input: str = "standardized"    # or "latents" / "decoded" (see the module docstring)
 
     def __post_init__(self):
+        if self.head_input not in HEAD_INPUTS:
+            raise ValueError(f"VAEConfig.head_input: expected one of {HEAD_INPUTS}, got {self.head_input!r}")
         object.__setattr__(self, "enc_hidden", tuple(self.enc_hidden))
         object.__setattr__(self, "dec_hidden", tuple(self.dec_hidden))
         if self.latent_dim < 1:
@@ -115,9 +125,37 @@ def encode_mean(params, cfg: VAEConfig, obs):
     return encode(params, cfg, obs)[0]
 
 
+def latent_stats(params, cfg: VAEConfig, obs):
+    """{"mean", "std"} [M, D] of the posterior means over observations obs [N, M] (std >= 1e-6)."""
+    mu = encode_mean(params, cfg, jnp.asarray(obs, jnp.float32))
+    return {"mean": mu.mean(0), "std": jnp.maximum(mu.std(0), 1e-6)}
+
+
+def with_latent_stats(params, cfg: VAEConfig, obs):
+    """The trained VAE's params with params["rep_norm"] = latent_stats on the training data:
+    the fixed affine map the "standardized" head input applies."""
+    return {**params, "rep_norm": latent_stats(params, cfg, obs)}
+
+
+def head_features(params, cfg: VAEConfig, z):
+    """What the decision head reads for per-factor representations z [..., M, D]."""
+    if cfg.head_input == "latents":
+        return vq.flatten(z)
+    if cfg.head_input == "decoded":
+        return decode(params, cfg, z)
+    if "rep_norm" not in params:
+        raise ValueError('VAEConfig.head_input "standardized" needs params["rep_norm"] '
+                         "(continuous.with_latent_stats after phase 1)")
+    return vq.flatten((z - params["rep_norm"]["mean"]) / params["rep_norm"]["std"])
+
+
+def head_dim(cfg: VAEConfig, num_factors: int) -> int:
+    return num_factors if cfg.head_input == "decoded" else num_factors * cfg.latent_dim
+
+
 def represent(params, cfg: VAEConfig, obs):
-    """z = Φ(s) for the decision head: flattened posterior means [..., M·D]."""
-    return vq.flatten(encode_mean(params, cfg, obs))
+    """z = Φ(s) as the decision head reads it (`head_features` of the posterior means)."""
+    return head_features(params, cfg, encode_mean(params, cfg, obs))
 
 
 def decode(params, cfg: VAEConfig, z):
@@ -341,7 +379,7 @@ def proxy_step(params, cfg: proxy.ProxyConfig, vae_params, vae_cfg: VAEConfig, c
 def policy(vae_cfg: VAEConfig, proxy_cfg: proxy.ProxyConfig, iql_cfg: iql.IQLConfig) -> Policy:
     """a(t) = h(flatten(Φ̃_cont(τ))); params {"vae", "proxy", "actor"}; carry = GRU state [B, hidden].
 
-    The IQL actor must have been trained on `represent(vae_params, vae_cfg, obs)` [N, M·D]."""
+    The IQL actor must have been trained on `represent(vae_params, vae_cfg, obs)`."""
 
     def init_carry(params, batch_size):
         return proxy.init_carry(proxy_cfg, batch_size)
@@ -349,6 +387,6 @@ def policy(vae_cfg: VAEConfig, proxy_cfg: proxy.ProxyConfig, iql_cfg: iql.IQLCon
     def act(params, carry, obs, mask, prev_action, key):
         reps, carry = proxy_step(params["proxy"], proxy_cfg, params["vae"], vae_cfg, carry, obs,
                                  mask, prev_action)
-        return iql.act(iql_cfg, params["actor"], vq.flatten(reps)), carry
+        return iql.act(iql_cfg, params["actor"], head_features(params["vae"], vae_cfg, reps)), carry
 
     return Policy(init_carry, act)

@@ -66,6 +66,7 @@ class RecurrentIQLConfig:
     eta_range: tuple = (0.1, 0.9)     # as the proxy encoder's training masks
     fixed_mask: tuple | None = None   # [M] of 0/1: train on this one observation function
     prev_reward: bool = True          # feed r_{t−1} (Ni et al.'s (o_t, a_{t−1}, r_{t−1}) inputs)
+    unroll: int = 8                   # GRU steps per scan iteration (speed only, see nets.gru_scan)
 
     def __post_init__(self):
         for name in ("embed", "hidden", "eta_range"):
@@ -73,6 +74,8 @@ class RecurrentIQLConfig:
         if self.fixed_mask is not None:
             object.__setattr__(self, "fixed_mask",
                                masks_lib.as_fixed_mask(self.fixed_mask, "RecurrentIQLConfig.fixed_mask"))
+        if self.unroll < 1:
+            raise ValueError(f"RecurrentIQLConfig: unroll must be >= 1, got {self.unroll}")
         if self.window < 1 or self.batch_size < 1:
             raise ValueError(f"RecurrentIQLConfig: window and batch_size must be >= 1, got "
                              f"{self.window}, {self.batch_size}")
@@ -204,8 +207,19 @@ def features(enc_params, cfg: RecurrentIQLConfig, x, resets=None):
     embed = MLP(tuple(cfg.embed), activate_final=True)
     gru = nn.GRUCell(features=cfg.gru_hidden)
     e = embed.apply(enc_params["embed"], x)
-    _, hs = gru_scan(gru, enc_params["gru"], jnp.zeros((x.shape[0], cfg.gru_hidden), e.dtype), e, resets)
+    _, hs = gru_scan(gru, enc_params["gru"], jnp.zeros((x.shape[0], cfg.gru_hidden), e.dtype), e,
+                     resets, unroll=cfg.unroll)
     return hs
+
+
+def stacked_features(enc_params_list, cfg: RecurrentIQLConfig, x, resets=None):
+    """features() of several encoders of one shape over the same inputs, as one scan
+    (vmapped over the stacked parameters): [n, B, T, H]. The update runs its four encoders
+    in two such scans instead of five scans one after the other, which on a CPU costs
+    about one scan each."""
+    enc = [{"embed": p["embed"], "gru": p["gru"]} for p in enc_params_list]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *enc)
+    return jax.vmap(lambda p: features(p, cfg, x, resets))(stacked)
 
 
 def _masks(cfg: RecurrentIQLConfig, key, step, B: int, T: int, M: int):
@@ -219,7 +233,12 @@ def _wmean(x, w):
 
 
 def update(cfg: RecurrentIQLConfig, state: RecurrentIQLState, windows, key):
-    """One IQL_R update on a window batch (order as iql.update: V, actor, Q, Polyak)."""
+    """One IQL_R update on a window batch (order as iql.update: V, actor, Q, Polyak).
+
+    Two GRU scans: (target critic, value) for the value step, then (actor, critic, new value)
+    for the actor and critic steps. The target's and the new value's features are constants
+    there (stop_gradient), and the actor and critic losses touch disjoint parameters, so the
+    gradient of their sum is each network's own IQL gradient."""
     obs = _field(windows, "observations")
     B, T, M = obs.shape
     actions = _field(windows, "actions")
@@ -227,46 +246,39 @@ def update(cfg: RecurrentIQLConfig, state: RecurrentIQLState, windows, key):
     actor_opt, critic_opt, value_opt = _optimizers(cfg)
     mask = _masks(cfg, key, state.step, B, T + 1, M)
     x, resets = sequence_inputs(state.norm, cfg, windows, mask)
-    x_t, resets_t = x[:, :T], resets[:, :T]
     valid = _field(windows, "valid")
     starts = _field(windows, "starts")
     # A transition whose next step starts a new episode inside the window has no h_{t+1} of its
     # own in this scan: it is left out of the TD loss (sample_windows never builds such windows).
     next_new = jnp.concatenate([starts[:, 1:], jnp.zeros_like(starts[:, :1])], axis=1)
     td_w = valid * (1.0 - next_new)
-
-    h_target = features(state.target_critic, cfg, x_t, resets_t)
-    tq1, tq2 = nets.critic.apply(state.target_critic["head"], h_target, actions)
-    target_q = jnp.minimum(tq1, tq2)
-
-    def value_all(p):
-        return nets.value.apply(p["head"], features(p, cfg, x, resets))     # [B, T+1]
+    const = lambda tree: jax.tree.map(jax.lax.stop_gradient, tree)  # noqa: E731
 
     def value_loss(p):
-        v = value_all(p)[:, :T]
-        return _wmean(iql.expectile_loss(target_q - v, cfg.expectile), valid), v
+        h_target, h_value = stacked_features([const(state.target_critic), p], cfg, x, resets)
+        tq1, tq2 = nets.critic.apply(state.target_critic["head"], h_target[:, :T], actions)
+        target_q = jax.lax.stop_gradient(jnp.minimum(tq1, tq2))
+        v = nets.value.apply(p["head"], h_value)[:, :T]
+        return _wmean(iql.expectile_loss(target_q - v, cfg.expectile), valid), (v, target_q)
 
-    (v_loss, v), v_grads = jax.value_and_grad(value_loss, has_aux=True)(state.value.params)
+    (v_loss, (v, target_q)), v_grads = jax.value_and_grad(value_loss, has_aux=True)(state.value.params)
     new_value = training.apply_gradients(state.value, v_grads, value_opt)
+    rewards, dones = _field(windows, "rewards"), _field(windows, "dones")
 
-    v_new = value_all(new_value.params)
-    weights = jnp.minimum(jnp.exp(cfg.beta * (target_q - v_new[:, :T])), cfg.exp_adv_max)
+    def actor_critic_loss(pa, pc):
+        h_actor, h_critic, h_value = stacked_features([pa, pc, const(new_value.params)], cfg, x, resets)
+        v_new = jax.lax.stop_gradient(nets.value.apply(new_value.params["head"], h_value))  # [B, T+1]
+        weights = jnp.minimum(jnp.exp(cfg.beta * (target_q - v_new[:, :T])), cfg.exp_adv_max)
+        mean, log_std = nets.actor.apply(pa["head"], h_actor[:, :T])
+        a_loss = -_wmean(weights * gaussian_log_prob(mean, log_std, actions), valid)
+        td_target = rewards + cfg.discount * (1.0 - dones) * v_new[:, 1:]
+        q1, q2 = nets.critic.apply(pc["head"], h_critic[:, :T], actions)
+        q_loss = _wmean((q1 - td_target) ** 2 + (q2 - td_target) ** 2, td_w)
+        return a_loss + q_loss, (a_loss, q_loss, q1, weights)
 
-    def actor_loss(p):
-        mean, log_std = nets.actor.apply(p["head"], features(p, cfg, x_t, resets_t))
-        return -_wmean(weights * gaussian_log_prob(mean, log_std, actions), valid)
-
-    a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    (_, (a_loss, q_loss, q1, weights)), (a_grads, q_grads) = jax.value_and_grad(
+        actor_critic_loss, argnums=(0, 1), has_aux=True)(state.actor.params, state.critic.params)
     new_actor = training.apply_gradients(state.actor, a_grads, actor_opt)
-
-    td_target = (_field(windows, "rewards")
-                 + cfg.discount * (1.0 - _field(windows, "dones")) * v_new[:, 1:])
-
-    def critic_loss(p):
-        q1, q2 = nets.critic.apply(p["head"], features(p, cfg, x_t, resets_t), actions)
-        return _wmean((q1 - td_target) ** 2 + (q2 - td_target) ** 2, td_w), q1
-
-    (q_loss, q1), q_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
     new_critic = training.apply_gradients(state.critic, q_grads, critic_opt)
     new_target = optax.incremental_update(new_critic.params, state.target_critic, cfg.tau)
 

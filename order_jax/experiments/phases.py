@@ -7,6 +7,8 @@ Methods (saved with `policy_io.save_policy` under RUN_DIR/policies/<method>/, pe
 seed in `pipeline.seed_run_dirs(RUN_DIR, seeds)` exactly as the pipeline saves ORDER):
 
   iql_r        recurrent IQL (baselines.recurrent_iql) on masked windows (training masks)
+  iql_r_norew  iql_r without the previous reward among its inputs (RecurrentIQLConfig.prev_reward
+               False): in brax's hopper r_{t−1} reveals the x-velocity, a masked factor
   iql_r_fixed  the same, trained on one fixed observation function (`fixed_mask`, drawn once
                from ExperimentConfig.fixed_seed at ratio fixed_ratio, recorded in the spec)
   continuous   VAE phase 1 -> IQL head on the VAE posterior means -> Gaussian proxy
@@ -43,10 +45,12 @@ from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.proxy import ProxyConfig
 
-METHODS = ("iql_r", "iql_r_fixed", "continuous", "raw_proxy")
-# Phase names, in key order (their index + 100 is folded into the seed key).
-PHASES = ("iql_r", "iql_r_fixed", "vae", "cont_head", "cont_proxy", "raw_proxy")
-_NEEDS = {"iql_r": ("iql_r",), "iql_r_fixed": ("iql_r_fixed",),
+METHODS = ("iql_r", "iql_r_norew", "iql_r_fixed", "continuous", "raw_proxy")
+# Phase names, in key order (their index + 100 is folded into the seed key; new phases go last
+# so the older phases keep their keys).
+PHASES = ("iql_r", "iql_r_fixed", "vae", "cont_head", "cont_proxy", "raw_proxy", "iql_r_norew")
+RECURRENT = ("iql_r", "iql_r_norew", "iql_r_fixed")
+_NEEDS = {"iql_r": ("iql_r",), "iql_r_norew": ("iql_r_norew",), "iql_r_fixed": ("iql_r_fixed",),
           "continuous": ("vae", "cont_head", "cont_proxy"), "raw_proxy": ("raw_proxy",)}
 
 
@@ -75,7 +79,8 @@ class ExperimentConfig:
                                  f"multiple of the chunk ({self.chunk_of(name)})")
 
     def phase_steps(self) -> dict[str, int]:
-        return {"iql_r": self.iql_r.steps, "iql_r_fixed": self.iql_r.steps, "vae": self.vae.steps,
+        return {"iql_r": self.iql_r.steps, "iql_r_norew": self.iql_r.steps,
+                "iql_r_fixed": self.iql_r.steps, "vae": self.vae.steps,
                 "cont_head": self.cont_head.steps, "cont_proxy": self.cont_proxy.steps,
                 "raw_proxy": self.raw_proxy.steps}
 
@@ -87,9 +92,9 @@ class ExperimentConfig:
 
 
 def preset(name: str, **overrides) -> ExperimentConfig:
-    """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; IQL_R measured at
-    2–16 updates/s here, so it gets 2k updates of a narrower GRU), paper (the baselines'
-    reference sizes and the paper's step counts)."""
+    """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; every head, IQL_R
+    included, gets the decision head's 20k updates of 256 transitions), paper (the baselines'
+    reference sizes and the paper's step counts: 1M updates, as the head)."""
     if name == "tiny":
         cfg = ExperimentConfig(
             iql_r=R.RecurrentIQLConfig(gru_hidden=16, embed=(16,), hidden=(32, 32), batch_size=4,
@@ -101,7 +106,10 @@ def preset(name: str, **overrides) -> ExperimentConfig:
             chunk=20, preset="tiny")
     elif name == "quick":
         cfg = ExperimentConfig(
-            iql_r=R.RecurrentIQLConfig(gru_hidden=64, embed=(64,), batch_size=32, window=32, steps=2000),
+            # The head's budget: 20k updates of 256 transitions each (8 windows x 32 steps; the
+            # head's IQL batch is 256 transitions), a GRU as wide as the proxy encoder's (128).
+            iql_r=R.RecurrentIQLConfig(gru_hidden=128, embed=(128,), batch_size=8, window=32,
+                                       steps=20_000),
             vae=C.VAEConfig(batch_size=512, steps=3000),
             cont_head=iql.IQLConfig(steps=20_000),
             cont_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
@@ -180,6 +188,17 @@ def _raw_actors(train_cfg: TrainConfig, run_dir: Path):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *actors), iql_cfg
 
 
+def _earlier_summary(run_dir: Path, exp_cfg: ExperimentConfig) -> dict:
+    """The summary an earlier train_extras call left in run_dir with this same config, else {}."""
+    summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
+    try:
+        if json.loads(conf.read_text()) == exp_cfg.to_dict():
+            return json.loads(summ.read_text())
+    except (OSError, json.JSONDecodeError):
+        pass
+    return {}
+
+
 def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, methods=METHODS,
                  log: Callable[[str], None] = print) -> dict:
     """Trains `methods` on train_cfg's dataset and seeds; saves their policies beside the
@@ -197,6 +216,9 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     seeds = jnp.asarray(train_cfg.seeds, jnp.uint32)
     S = len(train_cfg.seeds)
     log_path = run_dir / "experiments.jsonl"
+    earlier = _earlier_summary(run_dir, exp_cfg)
+    if earlier.get("seeds") != list(train_cfg.seeds):
+        earlier = {}
     atomic.write_json(run_dir / "experiments_config.json", exp_cfg.to_dict())
     wall, states, final = {}, {}, {}
     # Inits are jitted whole: Flax/optax init op by op under vmap is slow on a loaded CPU.
@@ -215,10 +237,11 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
 
     # IQL_R: random training masks, and one fixed observation function.
     rcfgs = {"iql_r": dataclasses.replace(exp_cfg.iql_r, fixed_mask=None),
+             "iql_r_norew": dataclasses.replace(exp_cfg.iql_r, fixed_mask=None, prev_reward=False),
              "iql_r_fixed": dataclasses.replace(
                  exp_cfg.iql_r, fixed_mask=fixed_mask(M, exp_cfg.fixed_ratio, exp_cfg.fixed_seed))}
     mean, std = obs.mean(0), obs.std(0)
-    for name in ("iql_r", "iql_r_fixed"):
+    for name in RECURRENT:
         if name not in methods:
             continue
         rc = rcfgs[name]
@@ -232,10 +255,12 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
             _init_keys(_keys(seeds, "vae")))
         # vq.make_sampler reads only batch_size: uniform rows of the observations.
         vae = run("vae", C.make_update(vc), vq.make_sampler(vc), None, init, obs).params
+        vae = jax.jit(jax.vmap(lambda p: C.with_latent_stats(p, vc, obs)))(vae)
+        states["vae"] = states["vae"]._replace(params=vae)      # saved with the fitted map
         rep = jax.jit(jax.vmap(lambda p, x: C.represent(p, vc, x), in_axes=(0, None)))
         batch = pipeline.to_batch(data)
         head_data = batch._replace(observations=rep(vae, obs), next_observations=rep(vae, data.next_observations))
-        init = jax.jit(jax.vmap(lambda k: iql.init(k, hc, M * vc.latent_dim, A)))(_init_keys(_keys(seeds, "cont_head")))
+        init = jax.jit(jax.vmap(lambda k: iql.init(k, hc, C.head_dim(vc, M), A)))(_init_keys(_keys(seeds, "cont_head")))
         run("cont_head", lambda s, b, k: iql.update(hc, s, b, k),
             lambda k, d: iql.sample_batch(k, d, hc.batch_size), pipeline.HEAD_AXES, init, head_data)
         episodes = ds.make_episodes(data, min_len=1)
@@ -267,7 +292,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         j = 0 if seed == -1 else i
         take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[j], tree)  # noqa: E731
         meta = {**common, "train_seed": int(train_cfg.seeds[j]), "experiment_preset": exp_cfg.preset}
-        for name in ("iql_r", "iql_r_fixed"):
+        for name in RECURRENT:
             if name in states:
                 extra = {"fixed_mask": list(rcfgs[name].fixed_mask)} if rcfgs[name].fixed_mask else {}
                 policy_io.save_policy(out, name, "iql_r", R.policy_params(take(states[name])),
@@ -283,8 +308,48 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
                       "actor": take(raw_actor)}
             policy_io.save_policy(out, "raw_proxy", "raw_proxy", params, {
                 **meta, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}})
+    # Methods trained earlier into this run dir with the same config stay listed, so methods
+    # can be trained by separate calls (one per method) and reproduce still reuses them all.
+    done = set(methods) | set(earlier.get("methods", ()))
     summary = {"run_dir": str(run_dir), "dataset": path, "seeds": list(train_cfg.seeds),
-               "methods": list(methods), "wall_seconds": wall, "final_metrics": final}
+               "methods": [m for m in METHODS if m in done],
+               "wall_seconds": {**earlier.get("wall_seconds", {}), **wall},
+               "final_metrics": {**earlier.get("final_metrics", {}), **final}}
     atomic.write_json(run_dir / "experiments_summary.json", summary)
     return summary
 
+
+
+def main(argv=None) -> int:
+    """python -m order_jax.experiments.phases RUN_DIR --methods iql_r[,...] [--preset quick]
+    [--seeds 0,1,2] [--env hopper] [--dataset FILE]: trains extra methods into a run directory
+    (one call per method can run beside another; reproduce then reuses them all)."""
+    import argparse
+
+    from order_jax import config
+
+    p = argparse.ArgumentParser(prog="python -m order_jax.experiments.phases", description=main.__doc__)
+    p.add_argument("run_dir")
+    p.add_argument("--methods", required=True, help=f"comma list of {', '.join(METHODS)}")
+    p.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)} (default quick)")
+    p.add_argument("--seeds", default="0,1,2", help="comma list of training seeds (default 0,1,2)")
+    p.add_argument("--env", default="hopper")
+    p.add_argument("--dataset", default="default")
+    a = p.parse_args(argv)
+    methods = tuple(m for m in a.methods.split(",") if m)
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        p.error(f"--methods: unknown method(s) {bad}; expected some of {', '.join(METHODS)}")
+    if a.preset not in PRESETS:
+        p.error(f"--preset: expected one of {', '.join(PRESETS)}, got {a.preset!r}")
+    try:
+        seeds = tuple(int(s) for s in a.seeds.split(",") if s)
+    except ValueError:
+        p.error(f"--seeds: expected a comma list of integers, got {a.seeds!r}")
+    cfg = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds)
+    train_extras(cfg, preset(a.preset), a.run_dir, methods=methods, log=lambda m: print(m, flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -45,9 +45,9 @@ from pathlib import Path
 
 from order_jax import atomic
 
-FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_fixed")
+FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_norew", "iql_r_fixed")
 FIG6BC_METHODS = ("order", "continuous", "raw_proxy")
-EXTRA_METHODS = ("iql_r", "iql_r_fixed", "continuous", "raw_proxy")
+EXTRA_METHODS = ("iql_r", "iql_r_norew", "iql_r_fixed", "continuous", "raw_proxy")
 PIPELINE_METHODS = ("oracle", "order", "iql_fz", "iql_fa")
 DEFAULT_K = (5, 10, 20, 40, 80)
 
