@@ -45,10 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory holding policies/<method>/")
     p.add_argument("--env", default=None, help="environment (default: the one the policies name)")
+    from order_jax.evaluate import SCENARIOS   # the names come from order_jax.masks
+
     p.add_argument("--scenarios", type=_names, default=["dynamic", "reduction"],
-                   help="comma list of dynamic (each factor missing each step w.p. η) and/or "
-                        "reduction (each factor missing for the whole episode w.p. η) and/or "
-                        "fixed (the one mask of --fixed-mask at every step; η is then only a label)")
+                   help=f"comma list of {', '.join(SCENARIOS)}: dynamic (each factor missing "
+                        "each step w.p. η), reduction (each factor missing for the whole episode "
+                        "w.p. η), official (the authors' code: each step int(d·η)+1 factor indices "
+                        "drawn with replacement are masked), fixed (the one mask of --fixed-mask "
+                        "at every step; η is then only a label) (default dynamic,reduction)")
     p.add_argument("--fixed-mask", type=_floats, default=None, metavar="M0,M1,...",
                    help="the 'fixed' scenario's observation function: one 0/1 per factor, 1 = observed")
     p.add_argument("--ratios", type=_floats, default=[round(0.1 * i, 1) for i in range(10)],
@@ -81,9 +85,11 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
 
     if a.env is not None and a.env not in envs.ENV_SPECS:
         p.error(f"--env: unknown environment {a.env!r}; known: {', '.join(sorted(envs.ENV_SPECS))}")
+    from order_jax.evaluate import SCENARIOS
+
     for s in a.scenarios:
-        if s not in ("dynamic", "reduction", "fixed"):
-            p.error(f"--scenarios: unknown scenario {s!r}; expected dynamic, reduction and/or fixed")
+        if s not in SCENARIOS:
+            p.error(f"--scenarios: unknown scenario {s!r}; expected some of {', '.join(SCENARIOS)}")
     if ("fixed" in a.scenarios) != (a.fixed_mask is not None):
         p.error("--fixed-mask: give it exactly when --scenarios includes fixed")
     if a.fixed_mask is not None:

@@ -44,8 +44,8 @@ from order_jax.policies import Policy
 DEFAULT_RATIOS = tuple(round(0.1 * i, 1) for i in range(10))
 # "fixed": one observation function for every step of every episode (SweepConfig.fixed_mask),
 # e.g. the one IQL_R-fixed was trained on; its η column is only a label.
-SCENARIOS = masks_lib.SCENARIOS + ("fixed",)
-FIXED = len(masks_lib.SCENARIOS)
+SCENARIOS = masks_lib.EVAL_SCENARIOS + ("fixed",)
+FIXED = len(masks_lib.EVAL_SCENARIOS)
 
 
 def scenario_index(name) -> int:

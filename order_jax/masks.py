@@ -5,7 +5,11 @@ observed and 0 where it is missing; time is the second-to-last axis, factors the
 
 * dynamic missing (scenario M1, index 0): each factor at each step is missing with prob. η;
 * factor reduction (scenario M2, index 1): each factor is missing for the whole trajectory
-  with prob. η.
+  with prob. η;
+* official (index 2, evaluation only): the per-step scheme of the authors' released code
+  (its `random_step` observation type): at every step n = min(int(d·η) + 1, d) factor indices
+  are drawn uniformly *with replacement* and masked, so between 1 and n distinct factors are
+  missing — and one is missing even at η = 0. See docs/EVAL.md.
 
 `training_masks` is the sampler used to train the proxy encoder: it alternates the two
 scenarios from one update step to the next and draws η per trajectory from a range.
@@ -16,8 +20,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-SCENARIOS = ("dynamic", "reduction")
-DYNAMIC, REDUCTION = 0, 1
+SCENARIOS = ("dynamic", "reduction")            # the paper's two, used in training
+EVAL_SCENARIOS = SCENARIOS + ("official",)       # every scenario sample_masks can draw
+DYNAMIC, REDUCTION, OFFICIAL = 0, 1, 2
+# int(d·η) is taken of the decimal η: d·η is computed in float32 here, so a product that is an
+# integer in exact arithmetic (d = 10, η = 0.7) could land just below it; the tolerance
+# rounds it up. No product d·η of hopper's, walker2d's or halfcheetah's d with η on a 0.1
+# grid lies within it of an integer otherwise.
+_INT_TOL = 1e-4
 
 
 def check_ratio(eta, name: str = "eta") -> None:
@@ -32,11 +42,11 @@ def check_ratio(eta, name: str = "eta") -> None:
 
 
 def scenario_index(scenario) -> int:
-    """Maps 'dynamic' / 'reduction' (or 0 / 1) to the scenario index."""
+    """Maps 'dynamic' / 'reduction' / 'official' (or 0 / 1 / 2) to the scenario index."""
     if isinstance(scenario, str):
-        if scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {scenario!r}; expected one of {SCENARIOS}")
-        return SCENARIOS.index(scenario)
+        if scenario not in EVAL_SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; expected one of {EVAL_SCENARIOS}")
+        return EVAL_SCENARIOS.index(scenario)
     return scenario
 
 
@@ -62,16 +72,34 @@ def factor_reduction(key, eta, T: int, M: int):
     return jnp.broadcast_to(keep, (T, M))
 
 
+def official_count(eta, M: int):
+    """n = min(int(M·η) + 1, M): how many indices the official scheme draws per step."""
+    return jnp.minimum(jnp.floor(M * jnp.asarray(eta, jnp.float32) + _INT_TOL).astype(jnp.int32) + 1, M)
+
+
+def official_missing(key, eta, T: int, M: int):
+    """[T, M] mask of the official code's per-step scheme: each step, official_count(η, M)
+    indices uniform on 0..M−1 with replacement are masked. The draws are M indices per step of
+    which the first n count, so for one key a larger η masks a superset (nested across η)."""
+    check_ratio(eta)
+    draws = jax.random.randint(key, (T, M), 0, M)                          # [T, M draws]
+    used = jnp.arange(M) < official_count(eta, M)                          # [M draws]
+    hit = (draws[:, :, None] == jnp.arange(M)) & used[None, :, None]       # [T, draw, factor]
+    return (~jnp.any(hit, axis=1)).astype(jnp.float32)
+
+
 def _one_mask(key, scenario, eta, T: int, M: int):
-    # Both draws are cheap, so computing both and selecting keeps `scenario` traceable.
+    # Every draw is cheap, so computing all and selecting keeps `scenario` traceable. The
+    # official scheme's key is folded from the row key, so the other two keep their draws.
     k_dyn, k_red = jax.random.split(key)
     dyn = dynamic_missing(k_dyn, eta, T, M)
     red = factor_reduction(k_red, eta, T, M)
-    return jnp.where(scenario == REDUCTION, red, dyn)
+    off = official_missing(jax.random.fold_in(key, OFFICIAL), eta, T, M)
+    return jnp.where(scenario == REDUCTION, red, jnp.where(scenario == OFFICIAL, off, dyn))
 
 
 def sample_masks(key, scenario, eta, B: int, T: int, M: int):
-    """[B, T, M] masks; `scenario` is 0/1 or a name, `eta` a scalar or a [B] array."""
+    """[B, T, M] masks; `scenario` is 0/1/2 or a name, `eta` a scalar or a [B] array."""
     check_ratio(eta)
     scenario = jnp.asarray(scenario_index(scenario), jnp.int32)
     eta = jnp.broadcast_to(jnp.asarray(eta, jnp.float32), (B,))

@@ -3,6 +3,7 @@ loss, the recurrent carry resets at episode starts, the Gaussian proxy losses ma
 closed form on masked entries only, NaN in masked slots never reaches an action, and every
 Policy runs jitted and through the evaluator's rollout on a toy environment."""
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -243,6 +244,32 @@ def test_vae_kl_closed_form():
     np.testing.assert_allclose(continuous.kl_to_standard_normal(jnp.zeros(3), jnp.zeros(3)), 0.0)
 
 
+def test_continuous_head_inputs_match_a_numpy_standardisation_of_the_posterior_means():
+    """"standardized" = (μ − mean) / std per factor and latent dimension, mean/std over the
+    training observations (numpy); "latents" = the flattened μ; "decoded" = the decoding."""
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (200, M)) * 3.0 + 1.0)
+    vae = continuous.init_from_data(jax.random.PRNGKey(1), VCFG, obs)
+    mu = np.asarray(continuous.encode_mean(vae, VCFG, obs))                   # [N, M, D]
+    # numpy: per (factor, dim) moments over the N training observations
+    ref = ((mu - mu.mean(0)) / mu.std(0)).reshape(len(obs), -1)
+    with pytest.raises(ValueError, match="rep_norm"):
+        continuous.represent(vae, VCFG, obs)
+    fitted = continuous.with_latent_stats(vae, VCFG, obs)
+    got = np.asarray(continuous.represent(fitted, VCFG, obs))
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(got.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(got.std(0), 1.0, rtol=1e-3)
+    latents = dataclasses.replace(VCFG, head_input="latents")
+    np.testing.assert_allclose(np.asarray(continuous.represent(fitted, latents, obs)),
+                               mu.reshape(len(obs), -1), rtol=1e-6)
+    decoded = dataclasses.replace(VCFG, head_input="decoded")
+    np.testing.assert_allclose(np.asarray(continuous.represent(fitted, decoded, obs)),
+                               np.asarray(continuous.decode(fitted, VCFG, jnp.asarray(mu))), rtol=1e-5)
+    assert continuous.head_dim(decoded, M) == M and continuous.head_dim(VCFG, M) == M * VCFG.latent_dim
+    with pytest.raises(ValueError, match="head_input"):
+        continuous.VAEConfig(head_input="codes")
+
+
 # ------------------------------------------------------------------------------------------
 # Continuous / raw: training
 
@@ -255,7 +282,7 @@ def test_vae_and_continuous_proxy_train():
     vstate, vm = continuous.make_train(vcfg, data.observations)(vstate, jax.random.PRNGKey(2), 300)
     assert float(vm["vae/loss"][-30:].mean()) < 0.5 * float(vm["vae/loss"][:30].mean())
     assert float(vm["vae/recon_at_mean"][-30:].mean()) < 0.2      # the means keep the state
-    vae = vstate.params
+    vae = continuous.with_latent_stats(vstate.params, vcfg, data.observations)
     assert continuous.represent(vae, vcfg, data.observations[:7]).shape == (7, M * 2)
 
     pstate = training.create(continuous.proxy_init(jax.random.PRNGKey(3), PCFG, vae, vcfg, A),
@@ -300,6 +327,7 @@ def _build_policies(M=M, A=A):
     """(name, policy, params) with random tiny networks for every baseline."""
     icfg, vcfg, pcfg, rcfg = ICFG, VCFG, PCFG, RCFG
     vae = continuous.init(jax.random.PRNGKey(0), vcfg, M)
+    vae = continuous.with_latent_stats(vae, vcfg, jax.random.normal(jax.random.PRNGKey(6), (64, M)))
     enc = raw_proxy.encoder_params(jnp.ones(M), 2 * jnp.ones(M))
     return [
         ("iql_r", R.policy(rcfg, A), R.policy_params(R.init(jax.random.PRNGKey(1), rcfg, M, A))),

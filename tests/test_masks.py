@@ -96,3 +96,55 @@ def test_fills_never_leak_masked_values():
     mask = jnp.array([[1.0, 0.0], [0.0, 1.0]])
     np.testing.assert_array_equal(masks.fill_zeros(obs, mask), [[1.0, 0.0], [0.0, 4.0]])
     np.testing.assert_array_equal(masks.fill_last(obs, mask), [[1.0, 0.0], [1.0, 4.0]])
+
+
+def _official_numpy(rng, eta, T, M):
+    """The authors' per-step scheme as a numpy loop: each step, min(int(M*eta) + 1, M) indices
+    drawn with replacement are masked (their evaluation code, `random_step`)."""
+    mask = np.ones((T, M), np.float32)
+    n = min(int(M * eta) + 1, M)
+    for t in range(T):
+        for i in rng.integers(0, M, size=n):
+            mask[t, i] = 0.0
+    return mask
+
+
+@pytest.mark.parametrize("M", [11, 17])
+def test_official_count_is_int_d_eta_plus_one_capped(M):
+    etas = [round(0.1 * i, 1) for i in range(11)]
+    got = [int(masks.official_count(e, M)) for e in etas]
+    assert got == [min(int(M * e) + 1, M) for e in etas]
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.3, 0.7])
+def test_official_mask_statistics_match_a_numpy_loop_of_the_definition(eta):
+    M, T, B = 11, 50, 80
+    m = np.asarray(masks.sample_masks(jax.random.PRNGKey(5), "official", eta, B, T, M))
+    ref = np.stack([_official_numpy(np.random.default_rng(i), eta, T, M) for i in range(B)])
+    hidden, hidden_ref = (M - m.sum(-1)).ravel(), (M - ref.sum(-1)).ravel()   # distinct masked per step
+    n = min(int(M * eta) + 1, M)
+    assert hidden.min() >= 1 and hidden.max() <= n            # with replacement: 1..n distinct
+    # distribution of the number of distinct masked factors per step (4000 steps each)
+    for k in range(1, n + 1):
+        assert abs(np.mean(hidden == k) - np.mean(hidden_ref == k)) < 0.04, k
+    # per-factor masked probability: 1 - (1 - 1/M)^n, uniform over factors
+    p = 1.0 - (1.0 - 1.0 / M) ** n
+    np.testing.assert_allclose(1.0 - m.mean((0, 1)), p, atol=0.05)
+    # a new draw every step: consecutive steps differ
+    assert np.mean(np.any(m[:, 1:] != m[:, :-1], axis=-1)) > 0.5
+    if eta == 0.0:
+        assert np.all(hidden == 1)                            # one factor missing even at η = 0
+
+
+def test_official_masks_are_nested_across_eta_for_one_key():
+    k, M, T = jax.random.PRNGKey(9), 11, 40
+    prev = np.ones((T, M))
+    for eta in [0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0]:
+        m = np.asarray(masks.sample_masks(k, "official", eta, 1, T, M)[0])
+        assert np.all(m <= prev), eta                          # observed at η ⇒ observed below η
+        prev = m
+    # the other scenarios' draws are unchanged by the official one's existence: same key, same
+    # dynamic mask as a direct draw with the first half of the row key
+    k_dyn, _ = jax.random.split(jax.random.split(k, 1)[0])
+    np.testing.assert_array_equal(np.asarray(masks.sample_masks(k, "dynamic", 0.4, 1, T, M)[0]),
+                                  np.asarray(masks.dynamic_missing(k_dyn, 0.4, T, M)))
