@@ -230,3 +230,47 @@ def test_default_block_rows_leave_no_padding(ratios, episodes, devices):
     block = reproduce.default_block_rows(ratios, episodes, devices)
     assert n % (block * devices) == 0 and block * devices == n   # one block per device, no padding
     assert reproduce.default_block_rows(10, 10, 2) == 100                   # the earlier fixed default
+
+
+def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupted_numbers(tmp_path):
+    """_run_phase with checkpoints: a run killed after chunk 3 of 5 (checkpoint every 2) and
+    resumed ends in the uninterrupted run's state and logs each chunk once. The toy chunk adds
+    a key-dependent draw, so a chunk re-run with the wrong key would change the state."""
+    def chunk_fn(state, data, keys):
+        draw = jax.vmap(lambda k: jax.random.uniform(k))(keys)                  # [S]
+        return {"x": state["x"] * 2.0 + draw}, {"toy/m": jnp.stack([draw, draw], 1)}
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
+    init = {"x": jnp.zeros(2)}
+    ident = {"config": "toy", "seeds": [0, 1]}
+    run = lambda d, fn, ck: phases._run_phase("toy", fn, init, None, keys, 50, 10, d / "experiments.jsonl",  # noqa: E731
+                                              lambda *_: None, 2, ident, ck)
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    full = run(tmp_path / "a", chunk_fn, 2)
+
+    calls = []
+
+    def killed(state, data, ks):
+        if len(calls) == 3:
+            raise KeyboardInterrupt          # the kill, during chunk 3
+        calls.append(1)
+        return chunk_fn(state, data, ks)
+
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b", killed, 2)
+    meta = json.loads((tmp_path / "b" / "checkpoints" / "extras-toy.json").read_text())
+    assert meta["chunks"] == 2
+    resumed = run(tmp_path / "b", chunk_fn, 2)
+    np.testing.assert_array_equal(np.asarray(resumed["x"]), np.asarray(full["x"]))
+    rows = [json.loads(x) for x in (tmp_path / "b" / "experiments.jsonl").read_text().splitlines()]
+    assert [r["chunk"] for r in rows] == [0, 1, 2, 3, 4]
+    # another config's checkpoint is not resumed from: all 5 chunks run again
+    runs = []
+
+    def counted(state, data, ks):
+        runs.append(1)
+        return chunk_fn(state, data, ks)
+
+    phases._run_phase("toy", counted, init, None, keys, 50, 10, tmp_path / "b" / "experiments.jsonl",
+                      lambda *_: None, 2, {"config": "other", "seeds": [0, 1]}, 2)
+    assert len(runs) == 5

@@ -66,11 +66,13 @@ class ExperimentConfig:
     fixed_ratio: float = 0.5        # share of factors hidden by the fixed observation function
     fixed_seed: int = 0
     chunk: int = 1000               # updates per jitted call (per phase: min(chunk, steps))
+    checkpoint_every: int = 0       # chunks between resumable checkpoints (0: none)
     preset: str = "custom"
 
     def __post_init__(self):
-        if self.chunk < 1:
-            raise ValueError(f"ExperimentConfig.chunk must be >= 1, got {self.chunk}")
+        if self.chunk < 1 or self.checkpoint_every < 0:
+            raise ValueError(f"ExperimentConfig: chunk must be >= 1 and checkpoint_every >= 0, got "
+                             f"{self.chunk}, {self.checkpoint_every}")
         if not 0.0 <= self.fixed_ratio < 1.0:
             raise ValueError(f"ExperimentConfig.fixed_ratio must be in [0, 1), got {self.fixed_ratio}")
         for name, steps in self.phase_steps().items():
@@ -89,6 +91,12 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def identity(self) -> dict:
+        """to_dict without checkpoint_every (how often one saves does not change the numbers)."""
+        d = self.to_dict()
+        d.pop("checkpoint_every")
+        return d
 
 
 def preset(name: str, **overrides) -> ExperimentConfig:
@@ -114,7 +122,7 @@ def preset(name: str, **overrides) -> ExperimentConfig:
             cont_head=iql.IQLConfig(steps=20_000),
             cont_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
             raw_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
-            chunk=500, preset="quick")
+            chunk=500, checkpoint_every=4, preset="quick")
     elif name == "paper":
         cfg = ExperimentConfig(
             iql_r=R.RecurrentIQLConfig(steps=1_000_000),
@@ -144,9 +152,59 @@ def fixed_mask(num_factors: int, ratio: float, seed: int) -> tuple:
 # ----------------------------------------------------------------------------- the loop
 
 
+def _checkpoint_path(log_path: Path, name: str) -> Path:
+    return log_path.parent / "checkpoints" / f"extras-{name}.msgpack"
+
+
+def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
+    """(state, chunks done) from the phase's checkpoint when it was written by the same
+    config and seeds (`ident`), else (state, 0); log rows of chunks after it are dropped, so a
+    resumed phase logs each chunk once."""
+    from flax import serialization
+
+    path = _checkpoint_path(log_path, name)
+    meta_path = path.with_suffix(".json")
+    if not (path.exists() and meta_path.exists()):
+        return state, 0
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError:
+        return state, 0
+    if meta.get("ident") != ident:
+        log(f"[{name}] checkpoint {path} is from another config or seeds; starting over")
+        return state, 0
+    state = serialization.from_bytes(state, path.read_bytes())
+    done = int(meta["chunks"])
+    if log_path.exists():
+        keep = [x for x in log_path.read_text().splitlines()
+                if x.strip() and not (json.loads(x)["phase"] == name and json.loads(x)["chunk"] >= done)]
+        atomic.write_text(log_path, "".join(k + "\n" for k in keep))
+    log(f"[{name}] resumed from {path} after {done} chunks")
+    return state, done
+
+
+def _save_checkpoint(name: str, state, chunks: int, log_path: Path, ident: dict) -> None:
+    """The phase's vmapped state after `chunks` chunks (msgpack, then its meta; both atomic:
+    the meta names the chunks of a state already on disk)."""
+    from flax import serialization
+
+    path = _checkpoint_path(log_path, name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_bytes(path, serialization.to_bytes(jax.device_get(state)))
+    atomic.write_json(path.with_suffix(".json"), {"ident": ident, "chunks": chunks})
+
+
 def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chunk: int,
-               log_path: Path, log: Callable, n_seeds: int):
-    for c in range(total // chunk):
+               log_path: Path, log: Callable, n_seeds: int, ident: dict | None = None,
+               checkpoint_every: int = 0):
+    """`total // chunk` chunks; with `checkpoint_every` > 0 the state is saved every that many
+    chunks and a later call with the same `ident` resumes after the last save (chunk c always
+    runs with fold_in(key, c), so a resumed phase repeats the uninterrupted one's numbers)."""
+    start = 0
+    if checkpoint_every:
+        state, start = _resume_point(name, state, log_path, ident, log)
+    n_chunks = total // chunk
+    for c in range(start, n_chunks):
         t0 = time.time()
         state, metrics = chunk_fn(state, data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
         means = pipeline._chunk_means(metrics)
@@ -160,7 +218,9 @@ def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chu
         with open(log_path, "a") as f:
             f.write(json.dumps(row, sort_keys=True) + "\n")
         log(f"[{name}] step {step}/{total}  {pipeline._fmt(means)}  ({row['steps_per_s']:.0f} "
-            f"steps/s{', compile included' if c == 0 else ''})")
+            f"steps/s{', compile included' if c == start else ''})")
+        if checkpoint_every and ((c + 1) % checkpoint_every == 0 or c + 1 == n_chunks):
+            _save_checkpoint(name, state, c + 1, log_path, ident)
     return state
 
 
@@ -227,8 +287,10 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         t0 = time.time()
         n = exp_cfg.chunk_of(phase)
         chunk_fn = pipeline._vmapped_chunk(update, sample, n, data_axes)
+        ident = {"config": exp_cfg.identity(), "seeds": list(train_cfg.seeds), "dataset": path}
         state = _run_phase(phase, chunk_fn, init_state, phase_data, _keys(seeds, phase),
-                           exp_cfg.phase_steps()[phase], n, log_path, log, S)
+                           exp_cfg.phase_steps()[phase], n, log_path, log, S, ident,
+                           exp_cfg.checkpoint_every)
         wall[phase] = time.time() - t0
         rows = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
         final[phase] = [r for r in rows if r["phase"] == phase][-1]["metrics"]
