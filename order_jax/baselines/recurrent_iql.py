@@ -66,7 +66,7 @@ class RecurrentIQLConfig:
     eta_range: tuple = (0.1, 0.9)     # as the proxy encoder's training masks
     fixed_mask: tuple | None = None   # [M] of 0/1: train on this one observation function
     prev_reward: bool = True          # feed r_{t−1} (Ni et al.'s (o_t, a_{t−1}, r_{t−1}) inputs)
-    unroll: int = 8                   # GRU steps per scan iteration (speed only, see nets.gru_scan)
+    unroll: int = 1                   # GRU steps per scan iteration (speed only, see nets.gru_scan)
 
     def __post_init__(self):
         for name in ("embed", "hidden", "eta_range"):
