@@ -752,7 +752,53 @@ def arrays_keys():
     return ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 
 
+def train_main(argv: Sequence[str]) -> int:
+    """`collect train`: the SAC behaviour-policy run (order_jax.data.sac), resumable."""
+    from order_jax.data import sac
+
+    p = argparse.ArgumentParser(
+        prog="python -m order_jax.data.collect train",
+        description="Train (or resume) a SAC behaviour-policy run in the MJX env; checkpoints, "
+                    "replay data and the learning curve (progress.jsonl) go to --run-dir.")
+    p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
+    p.add_argument("--run-dir", required=True, help="run directory (created or resumed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None,
+                   help="total env steps of the run (default per env, see docs/DATASETS.md)")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop this call once the run has reached this many env steps")
+    a = p.parse_args(argv)
+    from order_jax.envs import get_spec
+
+    try:
+        get_spec(a.env)
+        settings = sac.default_sac_settings(a.env)
+        if a.steps is not None:
+            settings = dataclasses.replace(settings, total_steps=a.steps)
+    except ValueError as e:
+        p.error(str(e))
+    _compile_cache(os.path.join(os.path.dirname(os.path.abspath(a.run_dir)), "jax-cache"))
+    try:
+        sac.train_sac(a.env, a.run_dir, settings, a.seed, stop_after=a.stop_after,
+                      log=lambda s: print(s, flush=True))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _compile_cache(path: str) -> None:
+    """A persistent XLA cache: a resumed run skips its minutes-long compile."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 5)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train":
+        return train_main(argv[1:])
     p = argparse.ArgumentParser(
         prog="python -m order_jax.data.collect",
         description="Train a brax PPO behaviour policy in MJX (resumable) and record a "
