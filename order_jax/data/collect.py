@@ -53,7 +53,7 @@ import numpy as np
 
 from order_jax import atomic
 
-LEVELS = ("random", "medium", "medium-replay", "medium-expert")
+LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 COLLECT_VERSION = 1
 _CKPT_RE = re.compile(r"step_(\d{10})\.msgpack$")
 
@@ -615,27 +615,169 @@ def default_run_dir(env: str, seed: int) -> str:
     return os.path.join(root, "behaviour", f"{env}-ppo-seed{seed}")
 
 
-def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | None = None,
+#: D4RL's sizes (transitions) per level; medium-replay of a SAC run is its whole replay up to
+#: the medium checkpoint (None).
+D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000,
+              "medium-expert": 2_000_000, "medium-replay": None}
+
+
+def run_trainer(run_dir: str) -> str:
+    """'sac' or 'ppo' (the first runs' config.json has no trainer field) of a run directory."""
+    cpath = os.path.join(run_dir, "config.json")
+    if not os.path.exists(cpath):
+        return "ppo"
+    with open(cpath) as f:
+        return json.load(f).get("trainer", "ppo")
+
+
+def _level_policies(level: str, medium: dict, best: dict, replay: Sequence[dict]):
+    """The checkpoints a level records, in order."""
+    return {"medium": [medium], "expert": [best], "medium-expert": [medium, best],
+            "medium-replay": list(replay)}[level]
+
+
+def _split(level: str, transitions: int, k: int) -> list[int]:
+    """Transitions per policy: medium-expert half and half, replay equal shares."""
+    if level == "medium-expert":
+        return [transitions // 2, transitions - transitions // 2]
+    return [transitions // k + (1 if i < transitions % k else 0) for i in range(k)]
+
+
+def _policy_source(env: str, level: str, *, run_dir, policies, seed, settings, no_train,
+                   medium_fraction, medium_return, medium_step, log) -> dict:
+    """Where a level's behaviour comes from: a folder of shipped policies, a SAC run, or a
+    PPO run (trained/resumed here unless no_train). Returns {act, use: [{step, eval_return,
+    params, role}], cache_key, collection, run_dir, trainer, settings}."""
+    from order_jax.envs import get_spec
+
+    spec = get_spec(env)
+    if policies is not None:
+        from order_jax.data import behaviour
+
+        if level == "medium-replay":
+            raise ValueError("--level medium-replay needs --run-dir (the training run's "
+                             "replay data), not --policies")
+        roles = {"medium": ["medium"], "expert": ["expert"],
+                 "medium-expert": ["medium", "expert"]}[level]
+        loaded = [behaviour.load_behaviour(env, r, policies) for r in roles]
+        kinds = {p.info.get("trainer", "ppo") for p in loaded}
+        if len(kinds) != 1 or len({json.dumps(p.info.get(next(iter(kinds))), sort_keys=True)
+                                   for p in loaded}) != 1:
+            raise ValueError(f"{policies}: the {' and '.join(roles)} policies of {env} come "
+                             "from different trainers/settings; record them separately")
+        trainer = kinds.pop()
+        use = [{"role": r, "step": p.info["step"], "params": p.params,
+                "eval_return": p.info.get("eval_return", p.info.get("ppo_eval_return"))}
+               for r, p in zip(roles, loaded)]
+        hidden = tuple(loaded[0].info[trainer]["hidden"])
+        return {"act": loaded[0].act, "use": use, "cache_key": (trainer, hidden, "file"),
+                "trainer": trainer, "run_dir": None, "settings": loaded[0].info[trainer],
+                "collection": {"policies": {r: {k: p.info.get(k) for k in
+                                                ("step", "seed", "trainer")}
+                                            for r, p in zip(roles, loaded)},
+                               "policy_dir": os.path.abspath(policies)}}
+    run_dir = run_dir or default_run_dir(env, seed)
+    trainer = run_trainer(run_dir)
+    if trainer == "sac":
+        from order_jax.data import sac
+
+        with open(os.path.join(run_dir, "config.json")) as f:
+            cfg = json.load(f)
+        s = sac.SACSettings.from_dict(cfg["sac"])
+        ckpts = list_checkpoints(run_dir)
+        if not ckpts:
+            raise ValueError(f"{run_dir}: no checkpoints to use (train with `collect train`)")
+        load = lambda c: sac.load_actor(c["path"], spec.obs_dim, spec.act_dim, s)  # noqa: E731
+        act, cache_key, settings_d = sac.make_act(s, spec.act_dim), ("sac", s.hidden), \
+            s.as_dict()
+        wall = ckpts[-1]["wall_s"]
+        finished = os.path.exists(os.path.join(run_dir, "DONE"))
+    else:
+        settings = settings or default_ppo_settings(env)
+        if no_train:
+            ckpts = list_checkpoints(run_dir)
+            if not ckpts:
+                raise ValueError(f"{run_dir}: no checkpoints to use (--no-train)")
+        else:
+            ckpts = train_behaviour(env, run_dir, settings, seed, log)
+        load = lambda c: load_params(c["path"], env, settings)[:2]  # noqa: E731  no value net
+        act, settings_d = make_policy(env, settings), settings.as_dict()
+        cache_key = ("ppo", settings.hidden, settings.normalize_observations)
+        wall = ckpts[-1]["wall_s"] if ckpts else None
+        finished = os.path.exists(os.path.join(run_dir, "DONE"))
+    chosen = choose_checkpoints(ckpts, level if level != "expert" else "medium",
+                                medium_fraction, medium_return, medium_step)
+    roles = {"medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"],
+             "medium-replay": ["replay"] * len(chosen["replay"])}[level]
+    use = [{"role": r, "step": c["step"], "eval_return": c["eval_return"], "params": load(c)}
+           for r, c in zip(roles, _level_policies(level, chosen["medium"], chosen["best"],
+                                                  chosen["replay"]))]
+    collection = {
+        "behaviour_run_dir": os.path.abspath(run_dir), "trainer": trainer, trainer: settings_d,
+        "best_checkpoint": {k: chosen["best"][k] for k in ("step", "eval_return")},
+        "medium_checkpoint": {k: chosen["medium"][k] for k in ("step", "eval_return")},
+        "medium_rule": (f"step {medium_step}" if medium_step is not None else
+                        f"eval return closest to {medium_return}" if medium_return
+                        is not None else f"eval return closest to {medium_fraction:.4g} x "
+                                         "best eval return"),
+        "train_wall_s": wall, "run_finished": finished, "run_last_step": ckpts[-1]["step"],
+    }
+    return {"act": act, "use": use, "cache_key": cache_key, "collection": collection,
+            "trainer": trainer, "run_dir": run_dir, "settings": settings_d,
+            "chosen": chosen}
+
+
+def _export(env: str, src: dict, folder: str, seed: int, log) -> None:
+    """Writes the medium and best checkpoints of a run as `<env>-medium` / `<env>-expert`."""
+    from order_jax.data import behaviour, sac
+    from order_jax.envs import get_spec
+
+    spec = get_spec(env)
+    trainer, settings_d = src["trainer"], src["settings"]
+    for role, c in (("medium", src["chosen"]["medium"]), ("expert", src["chosen"]["best"])):
+        p = os.path.join(folder, f"{env}-{role}.msgpack")
+        info = {"env": env, "role": role, "trainer": trainer, trainer: settings_d,
+                "physics": spec.physics.as_dict(), "seed": seed, "step": c["step"],
+                "eval_return": c["eval_return"],
+                "eval_episodes": (settings_d.get("eval_episodes") if trainer == "sac"
+                                  else settings_d.get("num_eval_envs"))}
+        if trainer == "sac":
+            s = sac.SACSettings.from_dict(settings_d)
+            behaviour.export_sac_policy(p, sac.load_actor(c["path"], spec.obs_dim,
+                                                          spec.act_dim, s), info)
+        else:
+            info["ppo_eval_return"] = c["eval_return"]
+            save_policy(p, load_params(c["path"], env, PPOSettings.from_dict(settings_d)), info)
+        log(f"[collect] exported {p} ({os.path.getsize(p) / 1e6:.2f} MB)")
+
+
+def collect(env: str, level: str, transitions: int | None, out: str, *,
+            run_dir: str | None = None, policies: str | None = None,
             seed: int = 0, num_envs: int = 64, settings: PPOSettings | None = None,
             medium_fraction: float = 1 / 3, medium_return: float | None = None,
             medium_step: int | None = None, export_policies: str | None = None,
             no_train: bool = False, command: str | None = None,
             log: Callable[[str], None] = print) -> dict:
-    """Trains/resumes the behaviour run if the level needs it, records, writes `out`.
-    no_train: use the checkpoints already in run_dir, even of an unfinished run.
+    """Records a level's dataset and writes `out`. The behaviour comes from `policies` (a
+    folder of `<env>-medium` / `<env>-expert` policy files, e.g. the shipped ones), or from
+    the run in `run_dir`: a SAC run (`collect train`) as it stands, or a PPO run trained /
+    resumed first unless no_train. transitions None: D4RL's size (D4RL_SIZES).
     Returns the metadata written."""
     import jax
 
     from order_jax.data.formats import write_dataset
-    from order_jax.envs import get_spec, make_env, normalized_score
+    from order_jax.envs import get_spec, normalized_score
 
     spec = get_spec(env)
     if level not in LEVELS:
         raise ValueError(f"unknown level {level!r}; expected one of {', '.join(LEVELS)}")
-    if transitions < 2:
+    if run_dir is not None and policies is not None:
+        raise ValueError("give --run-dir or --policies, not both")
+    if transitions is None and level != "medium-replay":
+        transitions = D4RL_SIZES[level]
+    if transitions is not None and transitions < 2:
         raise ValueError(f"--transitions must be >= 2, got {transitions}")
     t_start = time.time()
-    settings = settings or default_ppo_settings(env)
     env_obj = None  # loaded by record() unless a compiled recorder is cached
     key = jax.random.PRNGKey(seed)
     meta: dict[str, Any] = {
@@ -651,79 +793,65 @@ def collect(env: str, level: str, transitions: int, out: str, *, run_dir: str | 
                   "stochastic_policy": level != "random",
                   "stream_end": "last transition of each parallel env stream marked "
                                 "timeouts=1 (truncated by the end of recording)"}
-    train_wall = None
     if level == "random":
         arrays, stats = record(env, random_policy(env), [None], transitions, key, num_envs,
                                env_obj, log, cache_key="random")
         parts = [{"policy": "uniform random actions in [-1, 1]", **stats[0]}]
     else:
-        run_dir = run_dir or default_run_dir(env, seed)
-        t0 = time.time()
-        if no_train:
-            ckpts = list_checkpoints(run_dir)
-            if not ckpts:
-                raise ValueError(f"{run_dir}: no checkpoints to use (--no-train)")
+        src = _policy_source(env, level, run_dir=run_dir, policies=policies, seed=seed,
+                             settings=settings, no_train=no_train,
+                             medium_fraction=medium_fraction, medium_return=medium_return,
+                             medium_step=medium_step, log=log)
+        use = src["use"]
+        if level == "medium-replay" and src["trainer"] == "sac":
+            from order_jax.data import sac
+
+            if transitions is not None:
+                raise ValueError("--transitions: a SAC run's medium-replay is its whole replay "
+                                 "up to the medium checkpoint; leave --transitions out")
+            upto = src["chosen"]["medium"]["step"]
+            arrays = sac.read_replay(src["run_dir"], upto)
+            arrays["terminals"] = arrays["terminals"].astype(bool)
+            arrays["timeouts"] = arrays["timeouts"].astype(bool)
+            if not arrays["terminals"][-1]:
+                arrays["timeouts"][-1] = True  # the episode running at the medium checkpoint
+            parts = [{"replay_steps": [0, upto], "n": int(upto)}]
+            collection["replay_note"] = ("the SAC run's own replay data (MJX transitions) from "
+                                         f"env step 0 to the medium checkpoint ({upto})")
         else:
-            ckpts = train_behaviour(env, run_dir, settings, seed, log)
-        train_wall = ckpts[-1]["wall_s"] if ckpts else None
-        chosen = choose_checkpoints(ckpts, level, medium_fraction, medium_return, medium_step)
-        if level == "medium":
-            use = [chosen["medium"]]
-            ns = [transitions]
-        elif level == "medium-expert":
-            use = [chosen["medium"], chosen["best"]]
-            ns = [transitions // 2, transitions - transitions // 2]
-        else:  # medium-replay
-            use = chosen["replay"]
-            k = len(use)
-            ns = [transitions // k + (1 if i < transitions % k else 0) for i in range(k)]
-        act = make_policy(env, settings)
-        params = [load_params(c["path"], env, settings)[:2] for c in use]  # no value net
-        parts_arrays, stats = [], []
-        # equal n per policy keeps one compiled recorder; record max(ns) and trim
-        arr_all, st_all = record(env, act, params, max(ns), key, num_envs, env_obj, log,
-                                 cache_key=("ppo", settings.hidden,
-                                            settings.normalize_observations))
-        off = 0
-        for n, s in zip(ns, st_all):
-            part = {k: v[off:off + n].copy() for k, v in arr_all.items()}
-            if not part["terminals"][-1]:
-                part["timeouts"][-1] = True
-            parts_arrays.append(part)
-            off += max(ns)
-        arrays = {k: np.concatenate([p[k] for p in parts_arrays]) for k in arrays_keys()}
-        parts = []
-        for c, n, p in zip(use, ns, parts_arrays):
-            r, _ = episode_returns(p["rewards"], p["terminals"], p["timeouts"],
-                                   spec.episode_length)
-            parts.append({"checkpoint_step": c["step"], "ppo_eval_return": c["eval_return"],
-                          "n": n, "episodes": int(len(r)),
-                          "mean_return": float(np.mean(r)) if len(r) else float("nan")})
-        collection.update({
-            "behaviour_run_dir": os.path.abspath(run_dir),
-            "ppo": settings.as_dict(),
-            "best_checkpoint": {k: chosen["best"][k] for k in ("step", "eval_return")},
-            "medium_checkpoint": {k: chosen["medium"][k] for k in ("step", "eval_return")},
-            "medium_rule": (f"step {medium_step}" if medium_step is not None else
-                            f"eval return closest to {medium_return}" if medium_return
-                            is not None else f"eval return closest to {medium_fraction:.4g} x "
-                                             "best eval return"),
-            "ppo_train_wall_s": train_wall,
-            "ppo_run_finished": os.path.exists(os.path.join(run_dir, "DONE")),
-            "ppo_last_step": ckpts[-1]["step"],
-        })
-        if level == "medium-replay":
-            collection["replay_note"] = (
-                "brax PPO does not expose its rollouts: the successive checkpoints from step 0 "
-                "to the medium one were re-recorded, an equal share each")
+            if transitions is None:
+                raise ValueError("--transitions is needed for a PPO run's medium-replay "
+                                 "(re-recorded checkpoints)")
+            ns = _split(level, transitions, len(use))
+            # equal n per policy keeps one compiled recorder; record max(ns) and trim
+            arr_all, _ = record(env, src["act"], [u["params"] for u in use], max(ns), key,
+                                num_envs, env_obj, log, cache_key=src["cache_key"])
+            parts_arrays, off = [], 0
+            for n in ns:
+                part = {k: v[off:off + n].copy() for k, v in arr_all.items()}
+                if not part["terminals"][-1]:
+                    part["timeouts"][-1] = True
+                parts_arrays.append(part)
+                off += max(ns)
+            arrays = {k: np.concatenate([p[k] for p in parts_arrays]) for k in arrays_keys()}
+            parts = []
+            for u, n, p in zip(use, ns, parts_arrays):
+                r, _ = episode_returns(p["rewards"], p["terminals"], p["timeouts"],
+                                       spec.episode_length)
+                parts.append({"role": u["role"], "checkpoint_step": u["step"],
+                              "eval_return": u["eval_return"], "n": n,
+                              "episodes": int(len(r)),
+                              "mean_return": float(np.mean(r)) if len(r) else float("nan")})
+            if level == "medium-replay":
+                collection["replay_note"] = (
+                    "brax PPO does not expose its rollouts: the successive checkpoints from "
+                    "step 0 to the medium one were re-recorded, an equal share each")
+        collection.update(src["collection"])
         if export_policies:
-            for name, c in (("medium", chosen["medium"]), ("expert", chosen["best"])):
-                p = os.path.join(export_policies, f"{env}-{name}.msgpack")
-                save_policy(p, load_params(c["path"], env, settings),
-                            {"env": env, "role": name, "step": c["step"],
-                             "ppo_eval_return": c["eval_return"], "ppo": settings.as_dict(),
-                             "physics": spec.physics.as_dict(), "seed": seed})
-                log(f"[collect] exported {p} ({os.path.getsize(p) / 1e6:.2f} MB)")
+            if src["run_dir"] is None:
+                raise ValueError("--export-policies needs --run-dir (policies are exported "
+                                 "from a training run's checkpoints)")
+            _export(env, src, export_policies, seed, log)
     rets, lens = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"],
                                  spec.episode_length)
     meta["behaviour"] = {
@@ -795,10 +923,53 @@ def _compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 5)
 
 
+def score_main(argv: Sequence[str]) -> int:
+    """`collect score`: rolls a behaviour policy out in the MJX env; the last line printed is
+    `normalised score X ± Y (return R over N episodes)` (Y: standard error)."""
+    import jax
+
+    from order_jax.data import behaviour
+
+    p = argparse.ArgumentParser(
+        prog="python -m order_jax.data.collect score",
+        description="Score a shipped behaviour policy (stochastic, as the datasets are "
+                    "recorded) over full episodes in the MJX env.")
+    p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
+    p.add_argument("--level", required=True, choices=behaviour.ROLES)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policies", default=None,
+                   help="folder of ENV-LEVEL policy files (default: the shipped ones)")
+    p.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    a = p.parse_args(argv)
+    if a.episodes < 2:
+        p.error(f"--episodes must be >= 2 (a standard error needs two), got {a.episodes}")
+    try:
+        pol = behaviour.load_behaviour(a.env, a.level, a.policies)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    info = pol.info
+    print(f"[score] {a.env}-{a.level}: {info.get('trainer', 'ppo')} policy, step "
+          f"{info.get('step')}, seed {info.get('seed')}; {a.episodes} episodes", flush=True)
+    t0 = time.time()
+    rets, lens = behaviour.rollout_returns(a.env, pol, a.episodes, jax.random.PRNGKey(a.seed))
+    summary = behaviour.score_summary(a.env, rets)
+    summary.update(level=a.level, seed=a.seed, mean_length=float(np.mean(lens)),
+                   policy_step=info.get("step"), wall_s=round(time.time() - t0, 1),
+                   returns=[float(r) for r in rets])
+    if a.json:
+        atomic.write_json(a.json, summary, indent=1)
+    print(behaviour.score_line(summary), flush=True)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":
         return train_main(argv[1:])
+    if argv and argv[0] == "score":
+        return score_main(argv[1:])
     p = argparse.ArgumentParser(
         prog="python -m order_jax.data.collect",
         description="Train a brax PPO behaviour policy in MJX (resumable) and record a "
@@ -806,12 +977,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "terminals, timeouts + metadata) in batched, scanned MJX rollouts.")
     p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
     p.add_argument("--level", required=True, choices=LEVELS)
-    p.add_argument("--transitions", type=int, required=True, help="number of transitions N")
+    p.add_argument("--transitions", type=int, default=None,
+                   help="number of transitions N (default D4RL's: 1M, medium-expert 2M; a "
+                        "SAC run's medium-replay is its replay up to the medium checkpoint)")
     p.add_argument("--out", required=True, help="output HDF5 file (written atomically)")
     p.add_argument("--run-dir", default=None,
                    help="behaviour-policy run directory (checkpoints, progress.jsonl); reused "
                         "and resumed across levels. Default ~/.cache/order_jax/behaviour/"
                         "ENV-ppo-seedS (or $ORDER_JAX_CACHE)")
+    p.add_argument("--policies", nargs="?", const="shipped", default=None,
+                   help="record from the policy files ENV-medium / ENV-expert in this folder "
+                        "(no folder: the shipped ones, order_jax/assets/policies)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-envs", type=int, default=64, help="parallel envs while recording")
     p.add_argument("--ppo-steps", type=int, default=None, help="PPO env steps (default per env)")
@@ -837,13 +1013,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     settings = default_ppo_settings(a.env)
     if a.ppo_steps is not None:
         settings = dataclasses.replace(settings, num_timesteps=a.ppo_steps)
-    collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, seed=a.seed,
-            num_envs=a.num_envs, settings=settings, medium_fraction=a.medium_fraction,
-            medium_return=a.medium_return, medium_step=a.medium_step,
-            export_policies=a.export_policies, no_train=a.no_train,
-            command=" ".join(["python -m order_jax.data.collect"] + list(argv or sys.argv[1:])),
-            log=lambda s: print(s, flush=True))
+    policies = a.policies
+    if policies == "shipped":
+        from order_jax.data.behaviour import POLICY_DIR
+
+        policies = POLICY_DIR
+    try:
+        _collect_cli(a, settings, policies, argv)
+    except ValueError as e:  # bad option / file: one line, exit 2, nothing written
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _collect_cli(a, settings, policies, argv) -> None:
+    collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, policies=policies,
+            seed=a.seed, num_envs=a.num_envs, settings=settings,
+            medium_fraction=a.medium_fraction, medium_return=a.medium_return,
+            medium_step=a.medium_step, export_policies=a.export_policies, no_train=a.no_train,
+            command=" ".join(["python -m order_jax.data.collect"] + list(argv)),
+            log=lambda s: print(s, flush=True))
 
 
 def _set_host_devices(argv: Sequence[str]) -> None:

@@ -495,3 +495,102 @@ def read_dataset(
     if fmt == FORMAT_NAME:
         return read_own(path, **kw)
     return read_d4rl(path, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# Minari writer
+
+
+MINARI_VERSION_SPEC = ">=0.4"  # the readers' check: the installed Minari must satisfy it
+
+
+def _minari_box(shape: tuple, low: float, high: float) -> str:
+    """Minari's serialised gymnasium Box (minari.serialization.serialize_space)."""
+    return json.dumps({"type": "Box", "dtype": "float32", "shape": list(shape),
+                       "low": np.full(shape, low, np.float32).tolist(),
+                       "high": np.full(shape, high, np.float32).tolist()})
+
+
+def write_minari(
+    dataset_dir: str | os.PathLike,
+    arrays: Mapping[str, np.ndarray],
+    metadata: Mapping[str, Any],
+    *,
+    dataset_id: str,
+    overwrite: bool = False,
+    action_bounds: tuple[float, float] = (-1.0, 1.0),
+) -> None:
+    """Write D4RL-schema ``arrays`` as a Minari dataset folder: ``data/main_data.hdf5`` with
+    one group ``episode_<i>`` per episode (``observations`` [T+1, M] with the final next
+    observation appended, ``actions`` [T, A], ``rewards``, ``terminations``, ``truncations``
+    [T]; attributes ``id``, ``total_steps``) and ``data/metadata.json`` with the keys Minari's
+    reader needs (``dataset_id``, ``total_episodes``, ``total_steps``, ``data_format``,
+    ``observation_space``, ``action_space``, ``minari_version``) plus ours under
+    ``order_jax``.
+
+    Episodes end at ``terminals | timeouts``; the last transition must end one (a dataset cut
+    mid-episode has no final observation Minari can store). Inside an episode
+    ``next_observations[t]`` must equal ``observations[t + 1]``, which Minari's layout assumes.
+    The folder is built beside ``dataset_dir`` and moved into place whole.
+    """
+    import shutil
+    import tempfile
+
+    dataset_dir = os.path.abspath(os.fspath(dataset_dir))
+    validate_arrays(arrays, dataset_dir)
+    if "next_observations" not in arrays:
+        raise DatasetError(dataset_dir, "next_observations", "an array (Minari stores each "
+                           "episode's final observation)")
+    obs = np.asarray(arrays["observations"], np.float32)
+    nobs = np.asarray(arrays["next_observations"], np.float32)
+    ends = np.logical_or(np.asarray(arrays["terminals"], bool), np.asarray(arrays["timeouts"], bool))
+    n = obs.shape[0]
+    if n == 0 or not ends[-1]:
+        raise DatasetError(dataset_dir, "terminals/timeouts", "the last transition to end an "
+                           "episode (terminal or timeout)", "an episode cut mid-way")
+    inside = ~ends[:-1]
+    if not np.array_equal(nobs[:-1][inside], obs[1:][inside]):
+        bad = int(np.flatnonzero(inside & np.any(nobs[:-1] != obs[1:], axis=1))[0])
+        raise DatasetError(dataset_dir, "next_observations", "next_observations[t] == "
+                           "observations[t + 1] inside an episode", f"a mismatch at t={bad}")
+    if os.path.exists(dataset_dir) and not overwrite:
+        raise DatasetError(dataset_dir, "<folder>", "a folder that does not exist yet (or "
+                           "overwrite=True)", "it exists")
+    stops = np.flatnonzero(ends) + 1
+    starts = np.concatenate([[0], stops[:-1]])
+    parent = os.path.dirname(dataset_dir)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(dataset_dir)}.")
+    try:
+        os.makedirs(os.path.join(tmp, "data"))
+        with h5py.File(os.path.join(tmp, _MINARI_FILE), "w", track_order=True) as f:
+            for i, (a, b) in enumerate(zip(starts, stops)):
+                g = f.create_group(f"episode_{i}")
+                g.attrs["id"] = i
+                g.attrs["total_steps"] = int(b - a)
+                g.create_dataset("observations", data=np.concatenate([obs[a:b], nobs[b - 1:b]]))
+                g.create_dataset("actions", data=np.asarray(arrays["actions"][a:b], np.float32))
+                g.create_dataset("rewards", data=np.asarray(arrays["rewards"][a:b], np.float32))
+                g.create_dataset("terminations", data=np.asarray(arrays["terminals"][a:b], bool))
+                g.create_dataset("truncations", data=np.asarray(arrays["timeouts"][a:b], bool))
+        meta = {
+            "dataset_id": dataset_id, "total_episodes": int(len(starts)), "total_steps": int(n),
+            "data_format": "hdf5", "minari_version": MINARI_VERSION_SPEC,
+            "observation_space": _minari_box((obs.shape[1],), -np.inf, np.inf),
+            "action_space": _minari_box((np.asarray(arrays["actions"]).shape[1],),
+                                        *action_bounds),
+            "algorithm_name": str(metadata.get("level", "")), "author": ["order-jax"],
+            "order_jax": _jsonable(dict(metadata)),
+        }
+        atomic.write_text(os.path.join(tmp, "data", "metadata.json"), json.dumps(meta))
+        old = None
+        if os.path.exists(dataset_dir):
+            old = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(dataset_dir)}.old.")
+            os.rmdir(old)
+            os.replace(dataset_dir, old)
+        os.replace(tmp, dataset_dir)
+        if old is not None:
+            shutil.rmtree(old)
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
