@@ -162,3 +162,113 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="known environments"):
         collect.collect("ant", "random", 100, str(tmp_path / "x.hdf5"))
     assert not (tmp_path / "x.hdf5").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# behaviour policies as files, and `collect score`
+
+_SCORE_RE = r"normalised score (-?[\d.]+) ± ([\d.]+) \(return (-?[\d.]+) over (\d+) episodes\)"
+
+
+def test_score_line_matches_numpy():
+    import re
+
+    from order_jax.data import behaviour
+
+    returns = [3100.0, 2950.5, 3300.25, 120.0]
+    line = behaviour.score_line(behaviour.score_summary("hopper", returns))
+    m = re.fullmatch(_SCORE_RE, line)
+    assert m, line
+    # D4RL's hopper reference returns (random -20.272305, expert 3234.3), written out here
+    norm = [100 * (r + 20.272305) / (3234.3 + 20.272305) for r in returns]
+    mean = sum(norm) / 4
+    se = (sum((x - mean) ** 2 for x in norm) / 3) ** 0.5 / 2
+    assert float(m.group(1)) == pytest.approx(round(mean, 1))
+    assert float(m.group(2)) == pytest.approx(round(se, 1))
+    assert float(m.group(3)) == pytest.approx(round(sum(returns) / 4, 1))
+    assert m.group(4) == "4"
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        behaviour.score_summary("hopper", [1.0])
+
+
+def test_shipped_policy_files_name_what_they_hold():
+    from order_jax.data import behaviour
+
+    for name in sorted(os.listdir(behaviour.POLICY_DIR)):
+        if not name.endswith(".json"):
+            continue
+        env, role = name[:-5].split("-", 1)
+        with open(os.path.join(behaviour.POLICY_DIR, name)) as f:
+            info = __import__("json").load(f)
+        assert info["env"] == env and info["role"] == role
+        for k in ("seed", "step", "physics"):
+            assert k in info, (name, k)
+        trainer = info.get("trainer", "ppo")
+        assert trainer in info, (name, "training settings")
+        assert "eval_return" in info or "ppo_eval_return" in info
+        assert os.path.exists(os.path.join(behaviour.POLICY_DIR, name[:-5] + ".msgpack"))
+
+
+def test_policy_file_with_wrong_env_refused(tmp_path):
+    import json
+    import shutil
+
+    from order_jax.data import behaviour
+
+    src = behaviour.policy_path("hopper", "medium")
+    shutil.copy(src, tmp_path / "walker2d-medium.msgpack")
+    with open(os.path.splitext(src)[0] + ".json") as f:
+        info = json.load(f)
+    (tmp_path / "walker2d-medium.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="field 'env'"):
+        behaviour.load_behaviour("walker2d", "medium", str(tmp_path))
+    with pytest.raises(ValueError, match="no behaviour policy"):
+        behaviour.load_behaviour("walker2d", "expert", str(tmp_path))
+
+
+@pytest.mark.slow  # two MJX rollout compiles
+def test_rollout_returns_match_a_plain_loop():
+    import jax
+    import jax.numpy as jnp
+
+    from order_jax.data import behaviour
+    from order_jax.envs import make_env
+
+    pol = behaviour.load_behaviour("hopper", "medium")
+    key = jax.random.PRNGKey(7)
+    rets, lens = behaviour.rollout_returns("hopper", pol, 2, key, episode_length=40)
+    # independent loop: one env at a time, Python steps, the evaluator's key schedule
+    env = make_env("hopper")
+    step, reset = jax.jit(env.step), jax.jit(env.reset)
+    act = jax.jit(pol.act)
+    for i, k in enumerate(jax.random.split(key, 2)):
+        k0, k = jax.random.split(k)
+        s = reset(k0)
+        total, n = 0.0, 0
+        for _ in range(40):
+            k, ka = jax.random.split(k)
+            s = step(s, jnp.clip(act(pol.params, s.obs, ka), -1.0, 1.0))
+            total += float(s.reward)
+            n += 1
+            if float(s.done) > 0:
+                break
+        assert lens[i] == n
+        assert rets[i] == pytest.approx(total, rel=1e-3, abs=1e-2)
+
+
+@pytest.mark.slow  # a 1000-step MJX rollout compile
+def test_score_cli_last_line(tmp_path, capsys):
+    import json
+    import re
+
+    out = tmp_path / "score.json"
+    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--episodes", "2",
+                         "--json", str(out)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    m = re.fullmatch(_SCORE_RE, last)
+    assert m, last
+    rets = np.array(json.load(open(out))["returns"])
+    assert m.group(4) == "2"
+    assert float(m.group(3)) == pytest.approx(round(rets.mean(), 1))
+    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--policies",
+                         str(tmp_path)]) == 2

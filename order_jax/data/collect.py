@@ -756,9 +756,10 @@ def collect(env: str, level: str, transitions: int | None, out: str, *,
             seed: int = 0, num_envs: int = 64, settings: PPOSettings | None = None,
             medium_fraction: float = 1 / 3, medium_return: float | None = None,
             medium_step: int | None = None, export_policies: str | None = None,
-            no_train: bool = False, command: str | None = None,
+            no_train: bool = False, command: str | None = None, minari: str | None = None,
             log: Callable[[str], None] = print) -> dict:
-    """Records a level's dataset and writes `out`. The behaviour comes from `policies` (a
+    """Records a level's dataset and writes `out` (and, with `minari`, the same data as a
+    Minari dataset folder there). The behaviour comes from `policies` (a
     folder of `<env>-medium` / `<env>-expert` policy files, e.g. the shipped ones), or from
     the run in `run_dir`: a SAC run (`collect train`) as it stands, or a PPO run trained /
     resumed first unless no_train. transitions None: D4RL's size (D4RL_SIZES).
@@ -869,6 +870,11 @@ def collect(env: str, level: str, transitions: int | None, out: str, *,
     collection["wall_s"] = round(time.time() - t_start, 1)
     meta["collection"] = collection
     write_dataset(out, arrays, meta)
+    if minari:
+        from order_jax.data.formats import write_minari
+
+        write_minari(minari, arrays, meta, dataset_id=f"{env}-{level}-v0", overwrite=True)
+        log(f"[collect] wrote Minari dataset {minari}")
     log(f"[collect] wrote {out}: {collection['transitions']} transitions, behaviour return "
         f"{meta['behaviour']['mean_return']:.1f} (normalised "
         f"{meta['behaviour']['normalized_score']:.1f}) over {len(rets)} episodes, "
@@ -988,6 +994,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--policies", nargs="?", const="shipped", default=None,
                    help="record from the policy files ENV-medium / ENV-expert in this folder "
                         "(no folder: the shipped ones, order_jax/assets/policies)")
+    p.add_argument("--minari", default=None,
+                   help="also write the dataset as a Minari folder here (data/main_data.hdf5 "
+                        "+ data/metadata.json; replaced if it exists)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-envs", type=int, default=64, help="parallel envs while recording")
     p.add_argument("--ppo-steps", type=int, default=None, help="PPO env steps (default per env)")
@@ -1031,6 +1040,7 @@ def _collect_cli(a, settings, policies, argv) -> None:
             seed=a.seed, num_envs=a.num_envs, settings=settings,
             medium_fraction=a.medium_fraction, medium_return=a.medium_return,
             medium_step=a.medium_step, export_policies=a.export_policies, no_train=a.no_train,
+            minari=a.minari,
             command=" ".join(["python -m order_jax.data.collect"] + list(argv)),
             log=lambda s: print(s, flush=True))
 

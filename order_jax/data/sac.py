@@ -506,6 +506,10 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
                           "".join(json.dumps(r) + "\n" for r in kept))
     progress = kept
     wall0 = progress[-1]["wall_s"] if progress else 0.0
+    # process CPU seconds (all threads, compiles included): on a shared machine the fair
+    # measure of what the run costs, where wall time mostly measures the other jobs
+    cpu0 = progress[-1].get("cpu_s", 0.0) if progress else 0.0
+    c0 = time.process_time()
     end = settings.total_steps if stop_after is None else min(stop_after, settings.total_steps)
     if step0 >= end:
         return progress
@@ -540,7 +544,8 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
         rec = {"step": step, "eval_return": float(np.mean(rets)),
                "eval_return_std": float(np.std(rets)), "eval_length": float(np.mean(lens)),
                "normalized": score(float(np.mean(rets))),
-               "wall_s": round(wall0 + time.time() - t0, 1), **m}
+               "wall_s": round(wall0 + time.time() - t0, 1),
+               "cpu_s": round(cpu0 + time.process_time() - c0, 1), **m}
         with open(os.path.join(run_dir, "progress.jsonl"), "a") as f:
             f.write(json.dumps(rec) + "\n")
             f.flush()
@@ -550,7 +555,8 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
         progress.append(rec)
         log(f"[sac] {env} step {step:>8d}  eval return {rec['eval_return']:8.1f} ± "
             f"{rec['eval_return_std']:6.1f} (normalised {rec['normalized']:5.1f})  alpha "
-            f"{m['alpha']:.3f}  critic loss {m['critic_loss']:.3g}  wall {rec['wall_s']:.0f} s")
+            f"{m['alpha']:.3f}  critic loss {m['critic_loss']:.3g}  wall {rec['wall_s']:.0f} s  "
+            f"cpu {rec['cpu_s']:.0f} s")
     if step >= settings.total_steps:
         atomic.write_bytes(os.path.join(run_dir, "DONE"), b"")
     return progress
