@@ -929,6 +929,21 @@ def _compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 5)
 
 
+def git_revision() -> str | None:
+    """The checkout's commit (with '+dirty' for uncommitted changes), None outside git."""
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return rev + ("+dirty" if dirty.strip() else "")
+
+
 def score_main(argv: Sequence[str]) -> int:
     """`collect score`: rolls a behaviour policy out in the MJX env; the last line printed is
     `normalised score X ± Y (return R over N episodes)` (Y: standard error)."""
@@ -963,7 +978,8 @@ def score_main(argv: Sequence[str]) -> int:
     summary = behaviour.score_summary(a.env, rets)
     summary.update(level=a.level, seed=a.seed, mean_length=float(np.mean(lens)),
                    policy_step=info.get("step"), wall_s=round(time.time() - t0, 1),
-                   returns=[float(r) for r in rets])
+                   command=" ".join(["python -m order_jax.data.collect score"] + list(argv)),
+                   git_revision=git_revision(), returns=[float(r) for r in rets])
     if a.json:
         atomic.write_json(a.json, summary, indent=1)
     print(behaviour.score_line(summary), flush=True)
