@@ -900,21 +900,35 @@ def train_main(argv: Sequence[str]) -> int:
     p.add_argument("--steps", type=int, default=None,
                    help="total env steps of the run (default per env, see docs/DATASETS.md)")
     p.add_argument("--stop-after", type=int, default=None,
-                   help="stop this call once the run has reached this many env steps")
+                   help="stop this call once the run has reached this many env steps (SAC)")
+    p.add_argument("--trainer", choices=("sac", "ppo"), default="sac",
+                   help="sac (default) or brax PPO (the project's PPO settings)")
+    p.add_argument("--ppo-evals", type=int, default=None,
+                   help="PPO: evaluations + checkpoints over the run (default 41)")
     a = p.parse_args(argv)
     from order_jax.envs import get_spec
 
     try:
         get_spec(a.env)
-        settings = sac.default_sac_settings(a.env)
-        if a.steps is not None:
-            settings = dataclasses.replace(settings, total_steps=a.steps)
+        if a.trainer == "sac":
+            settings = sac.default_sac_settings(a.env)
+            if a.steps is not None:
+                settings = dataclasses.replace(settings, total_steps=a.steps)
+        else:
+            settings = default_ppo_settings(a.env)
+            if a.steps is not None:
+                settings = dataclasses.replace(settings, num_timesteps=a.steps)
+            if a.ppo_evals is not None:
+                settings = dataclasses.replace(settings, num_evals=a.ppo_evals)
     except ValueError as e:
         p.error(str(e))
     _compile_cache(os.path.join(os.path.dirname(os.path.abspath(a.run_dir)), "jax-cache"))
+    log = lambda s: print(s, flush=True)  # noqa: E731
     try:
-        sac.train_sac(a.env, a.run_dir, settings, a.seed, stop_after=a.stop_after,
-                      log=lambda s: print(s, flush=True))
+        if a.trainer == "sac":
+            sac.train_sac(a.env, a.run_dir, settings, a.seed, stop_after=a.stop_after, log=log)
+        else:
+            train_behaviour(a.env, a.run_dir, settings, a.seed, log)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
