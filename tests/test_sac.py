@@ -113,3 +113,52 @@ def test_other_run_refused(tmp_path):
         assert "config.json" in str(e) and "different run" in str(e)
     else:
         raise AssertionError("a run dir of another seed was accepted")
+
+
+_KILL_SCRIPT = '''
+import sys
+sys.path.insert(0, {repo!r})
+sys.path.insert(0, {tests!r})
+import test_sac as t
+from order_jax.data import sac
+st = t._settings(total_steps=4000, learning_starts=100, buffer_size=1500, eval_every=250)
+sac.train_sac("bandit", sys.argv[1], st, seed=2, env_obj=t._Bandit(episode_done=False),
+              obs_dim=2, act_dim=2, log=lambda s: None)
+'''
+
+
+@pytest.mark.slow  # three subprocess compiles
+def test_kill_9_then_resume_gives_same_bytes(tmp_path):
+    """SIGKILL a run part way (wherever it happens to be: mid-update, mid-write), resume it,
+    and compare with an uninterrupted run: the same final state, checkpoints and curve."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    script = tmp_path / "run.py"
+    script.write_text(_KILL_SCRIPT.format(repo=os.path.dirname(here), tests=here))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    subprocess.run([sys.executable, str(script), a], check=True, env=env)
+    proc = subprocess.Popen([sys.executable, str(script), b], env=env)
+    prog = os.path.join(b, "progress.jsonl")
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.exists(prog) and len(open(prog).read().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = len(open(prog).read().splitlines())
+    assert not os.path.exists(os.path.join(b, "DONE")) and n_before < 16
+    subprocess.run([sys.executable, str(script), b], check=True, env=env)
+    for name in ("state.npz", "ckpt/step_0000004000.msgpack", "replay/chunk_0000003750.npz"):
+        with open(os.path.join(a, name), "rb") as fa, open(os.path.join(b, name), "rb") as fb:
+            assert fa.read() == fb.read(), name
+    pa = [json.loads(x) for x in open(os.path.join(a, "progress.jsonl"))]
+    pb = [json.loads(x) for x in open(prog)]
+    assert [p["step"] for p in pb] == list(range(250, 4001, 250))
+    assert [p["eval_return"] for p in pa] == [p["eval_return"] for p in pb]

@@ -905,9 +905,17 @@ def train_main(argv: Sequence[str]) -> int:
                    help="sac (default) or brax PPO (the project's PPO settings)")
     p.add_argument("--ppo-evals", type=int, default=None,
                    help="PPO: evaluations + checkpoints over the run (default 41)")
+    p.add_argument("--time-updates", type=int, default=None, metavar="N",
+                   help="only time N SAC gradient steps (no run) and print JSON lines")
     a = p.parse_args(argv)
     from order_jax.envs import get_spec
 
+    if a.time_updates is not None:
+        spec = get_spec(a.env)
+        for rec in sac.time_updates(spec.obs_dim, spec.act_dim, sac.default_sac_settings(a.env),
+                                    a.time_updates):
+            print(json.dumps({"env": a.env, "git_revision": git_revision(), **rec}), flush=True)
+        return 0
     try:
         get_spec(a.env)
         if a.trainer == "sac":

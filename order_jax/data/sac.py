@@ -333,6 +333,53 @@ def make_chunk(env_obj, settings: SACSettings, act_dim: int, n_iters: int):
     return jax.jit(chunk, donate_argnums=0)
 
 
+def time_updates(obs_dim: int, act_dim: int, settings: SACSettings, n: int = 500,
+                 repeats: int = 2) -> list[dict]:
+    """CPU and wall cost of SAC gradient steps alone (a fixed random batch, n updates in one
+    scanned program, compile excluded): the part of a SAC run that dominates its cost."""
+    import jax
+    import jax.numpy as jnp
+
+    from order_jax.nets import TwinQ
+
+    key = jax.random.PRNGKey(0)
+    k1, k2, k3 = jax.random.split(key, 3)
+    actor = _actor_module(settings, act_dim)
+    critic_p = TwinQ(tuple(settings.hidden)).init(k2, jnp.zeros((1, obs_dim)),
+                                                  jnp.zeros((1, act_dim)))
+    actor_p = actor.init(k1, jnp.zeros((1, obs_dim)))
+    opt = _optimizer(settings)
+    log_alpha = jnp.float32(0.0)
+    state = {"actor": actor_p, "critic": critic_p, "target": critic_p, "log_alpha": log_alpha,
+             "opt_actor": opt.init(actor_p), "opt_critic": opt.init(critic_p),
+             "opt_alpha": opt.init(log_alpha)}
+    rng = np.random.default_rng(0)
+    b = settings.batch_size
+    batch = {"observations": rng.normal(size=(b, obs_dim)).astype(np.float32),
+             "next_observations": rng.normal(size=(b, obs_dim)).astype(np.float32),
+             "actions": rng.uniform(-1, 1, (b, act_dim)).astype(np.float32),
+             "rewards": rng.normal(size=b).astype(np.float32),
+             "terminals": np.zeros(b, np.float32)}
+    update = make_update(settings, act_dim)
+
+    @jax.jit
+    def many(state, key):
+        return jax.lax.scan(lambda s, k: (update(s, batch, k)[0], None), state,
+                            jax.random.split(key, n))[0]
+
+    jax.block_until_ready(many(state, k3))  # compile
+    out = []
+    for i in range(repeats):
+        t, c = time.time(), time.process_time()
+        jax.block_until_ready(many(state, jax.random.fold_in(k3, i)))
+        w, cp = time.time() - t, time.process_time() - c
+        out.append({"updates": n, "batch_size": b, "hidden": list(settings.hidden),
+                    "obs_dim": obs_dim, "act_dim": act_dim, "wall_s": round(w, 3),
+                    "cpu_s": round(cp, 3), "cpu_ms_per_update": round(1000 * cp / n, 3),
+                    "wall_ms_per_update": round(1000 * w / n, 3)})
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # files
 
