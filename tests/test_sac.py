@@ -103,7 +103,7 @@ def test_resume_gives_same_bytes(tmp_path):
 
 
 @pytest.mark.slow  # compiles a SAC chunk (tens of seconds on 2 cores)
-def test_other_run_refused(tmp_path):
+def test_other_run_refused_and_extension(tmp_path):
     st = _settings(total_steps=500)
     kw = dict(env_obj=_Bandit(), obs_dim=2, act_dim=2, log=lambda s: None)
     sac.train_sac("bandit", str(tmp_path), st, seed=0, **kw)
@@ -113,6 +113,10 @@ def test_other_run_refused(tmp_path):
         assert "config.json" in str(e) and "different run" in str(e)
     else:
         raise AssertionError("a run dir of another seed was accepted")
+    # a finished run is extended by asking for more steps (the one setting that may change)
+    assert os.path.exists(tmp_path / "DONE")
+    prog = sac.train_sac("bandit", str(tmp_path), _settings(total_steps=1000), seed=0, **kw)
+    assert [p["step"] for p in prog] == [500, 1000] and os.path.exists(tmp_path / "DONE")
 
 
 _KILL_SCRIPT = '''

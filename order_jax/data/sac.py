@@ -528,9 +528,15 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
     if os.path.exists(cpath):
         with open(cpath) as f:
             old = json.load(f)
-        if old != cfg:
+        # the run's length may change (a run is extended by asking for more steps)
+        if {**old, "sac": {**old.get("sac", {}), "total_steps": None}} != \
+                {**cfg, "sac": {**cfg["sac"], "total_steps": None}}:
             raise ValueError(f"{cpath}: run directory holds a different run ({old}); expected "
                              f"{cfg}. Use another --run-dir.")
+        if old["sac"]["total_steps"] != settings.total_steps:
+            atomic.write_json(cpath, cfg, indent=1)
+            if os.path.exists(os.path.join(run_dir, "DONE")):
+                os.unlink(os.path.join(run_dir, "DONE"))
     else:
         atomic.write_json(cpath, cfg, indent=1)
 
