@@ -272,3 +272,105 @@ def test_score_cli_last_line(tmp_path, capsys):
     assert float(m.group(3)) == pytest.approx(round(rets.mean(), 1))
     assert collect.main(["score", "--env", "hopper", "--level", "medium", "--policies",
                          str(tmp_path)]) == 2
+
+
+def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800.0)):
+    """A SAC run directory as `collect train` leaves it (config, actor checkpoints, curve,
+    replay files), with untrained hopper-sized actors and a synthetic replay."""
+    import json
+
+    import jax
+
+    from order_jax.data import sac
+    from order_jax.envs import get_spec
+
+    spec = get_spec("hopper")
+    st = sac.SACSettings(total_steps=3000, eval_every=1000)
+    os.makedirs(os.path.join(run_dir, "ckpt"))
+    os.makedirs(os.path.join(run_dir, "replay"))
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(sac.run_config("hopper", 0, st, spec.physics.as_dict()), f)
+    rng = np.random.default_rng(0)
+    lines = []
+    for i, (s, r) in enumerate(zip(steps, returns)):
+        params = sac._actor_module(st, spec.act_dim).init(jax.random.PRNGKey(i),
+                                                           np.zeros((1, spec.obs_dim)))
+        with open(os.path.join(run_dir, "ckpt", f"step_{s:010d}.msgpack"), "wb") as f:
+            f.write(sac.actor_to_bytes(params))
+        lines.append(json.dumps({"step": s, "eval_return": r, "wall_s": 1.0 * s}))
+        n = 1000
+        term = rng.random(n) < 0.01
+        chunk = {"observations": rng.normal(size=(n, 11)).astype(np.float32),
+                 "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                 "rewards": rng.normal(size=n).astype(np.float32),
+                 "next_observations": rng.normal(size=(n, 11)).astype(np.float32),
+                 "terminals": term, "timeouts": np.zeros(n, bool)}
+        np.savez(os.path.join(run_dir, "replay", f"chunk_{s - 1000:010d}.npz"), **chunk)
+    with open(os.path.join(run_dir, "progress.jsonl"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return st
+
+
+def test_medium_replay_of_a_sac_run_is_its_replay(tmp_path):
+    run = str(tmp_path / "run")
+    _fake_sac_run(run)
+    out = tmp_path / "mr.hdf5"
+    # best 2800 -> medium = the checkpoint nearest 2800 / 3 = 933: step 2000
+    meta = collect.collect("hopper", "medium-replay", None, str(out), run_dir=run,
+                           log=lambda s: None)
+    arrays, m = read_dataset(str(out), env="hopper")
+    ref = {k: [] for k in arrays}
+    for name in ("chunk_0000000000.npz", "chunk_0000001000.npz"):  # steps [0, 2000)
+        with np.load(os.path.join(run, "replay", name)) as z:
+            for k in ref:
+                ref[k].append(z[k])
+    for k, v in ref.items():
+        v = np.concatenate(v)
+        if k == "timeouts":
+            v = v.copy()
+            v[-1] = not ref["terminals"][-1][-1]  # the episode running at the checkpoint
+        np.testing.assert_array_equal(arrays[k], v, err_msg=k)
+    assert m["collection"]["medium_checkpoint"] == {"step": 2000, "eval_return": 900.0}
+    assert m["collection"]["trainer"] == "sac" and meta["collection"]["transitions"] == 2000
+    with pytest.raises(ValueError, match="leave --transitions out"):
+        collect.collect("hopper", "medium-replay", 500, str(tmp_path / "x.hdf5"), run_dir=run,
+                        log=lambda s: None)
+    with pytest.raises(ValueError, match="needs --run-dir"):
+        collect.collect("hopper", "medium-replay", None, str(tmp_path / "x.hdf5"),
+                        policies=str(tmp_path), log=lambda s: None)
+    assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_export_of_a_sac_run_loads_back(tmp_path):
+    from order_jax.data import behaviour
+
+    run = str(tmp_path / "run")
+    _fake_sac_run(run)
+    src = collect._policy_source("hopper", "medium", run_dir=run, policies=None, seed=0,
+                                 settings=None, no_train=True, medium_fraction=1 / 3,
+                                 medium_return=None, medium_step=None, log=lambda s: None)
+    collect._export("hopper", src, str(tmp_path / "pol"), 0, lambda s: None)
+    pol = behaviour.load_behaviour("hopper", "expert", str(tmp_path / "pol"))
+    assert pol.info["trainer"] == "sac" and pol.info["step"] == 3000
+    assert pol.info["eval_return"] == 2800.0 and pol.info["sac"]["batch_size"] == 256
+    with open(os.path.join(run, "ckpt", "step_0000003000.msgpack"), "rb") as a, \
+            open(tmp_path / "pol" / "hopper-expert.msgpack", "rb") as b:
+        assert a.read() == b.read()
+    med = behaviour.load_behaviour("hopper", "medium", str(tmp_path / "pol"))
+    assert med.info["step"] == 2000
+
+
+@pytest.mark.slow  # one recorder compile
+def test_expert_level_from_shipped_policies(tmp_path):
+    out = tmp_path / "he.hdf5"
+    collect.collect("hopper", "expert", 400, str(out), policies=os.path.join(ASSETS, "policies"),
+                    num_envs=4, log=lambda s: None)
+    arrays, m = read_dataset(str(out), env="hopper")
+    assert arrays["rewards"].shape == (400,)
+    assert m["collection"]["policies"]["expert"]["step"] == 2457600
+    rets, _ = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+                                      arrays["timeouts"], 1000)
+    if len(rets):
+        np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
+    # an expert hopper stays up: its 100-step streams hold (almost) no falls
+    assert arrays["terminals"].sum() <= 1
