@@ -52,6 +52,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from order_jax import atomic
+from order_jax.data.serial import JSONSettings, restore_like
 
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 COLLECT_VERSION = 1
@@ -73,7 +74,7 @@ def _patch_jax():
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOSettings:
+class PPOSettings(JSONSettings):
     """brax PPO settings (DESIGN.md: ~11k env-steps/s on MJX hopper, 2 host devices)."""
 
     num_timesteps: int = 3_000_000
@@ -91,16 +92,6 @@ class PPOSettings:
     num_eval_envs: int = 32
     episode_length: int = 1000
 
-    def as_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PPOSettings":
-        d = dict(d)
-        d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
 
 
 def default_ppo_settings(env: str) -> PPOSettings:
@@ -175,15 +166,8 @@ def load_params(path: str, env: str, settings: PPOSettings):
     with_value = len(raw) == 3
     template = _param_template(env, settings, with_value)
     try:
-        params = serialization.from_bytes(template, data)
-        import jax
-
-        shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(
-            lambda a, b: np.shape(a) == np.shape(b), template, params))
-        if not shapes_ok:
-            raise ValueError("array shapes differ from the networks'")
-        return params
-    except (ValueError, KeyError, TypeError) as e:  # wrong env / sizes: name file + expectation
+        return restore_like(template, data)
+    except ValueError as e:  # wrong env / sizes: name file + expectation
         raise ValueError(f"{path}: not a PPO checkpoint for env {env!r} with hidden "
                          f"{settings.hidden}: {e}") from e
 

@@ -48,6 +48,7 @@ from typing import Any, Callable
 import numpy as np
 
 from order_jax import atomic
+from order_jax.data.serial import JSONSettings, restore_like
 
 TRAINER = "sac"
 _REPLAY_RE = re.compile(r"chunk_(\d{10})\.npz$")
@@ -56,7 +57,7 @@ REPLAY_KEYS = ("observations", "actions", "rewards", "next_observations", "termi
 
 
 @dataclasses.dataclass(frozen=True)
-class SACSettings:
+class SACSettings(JSONSettings):
     """SB3 SAC defaults (RL Zoo MuJoCo hyper-parameters); steps per env in docs/DATASETS.md."""
 
     total_steps: int = 3_000_000
@@ -83,16 +84,6 @@ class SACSettings:
             raise ValueError(f"SACSettings.total_steps ({self.total_steps}) must be a "
                              f"multiple of eval_every ({self.eval_every})")
 
-    def as_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SACSettings":
-        d = dict(d)
-        d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
 
 
 def default_sac_settings(env: str) -> SACSettings:
@@ -417,22 +408,16 @@ def load_actor(path: str, obs_dim: int, act_dim: int, settings: SACSettings):
     """Actor params from a checkpoint or a shipped policy file (shapes checked)."""
     import jax
     import jax.numpy as jnp
-    from flax import serialization
 
     template = _actor_module(settings, act_dim).init(jax.random.PRNGKey(0),
                                                      jnp.zeros((1, obs_dim)))
     with open(path, "rb") as f:
         data = f.read()
     try:
-        params = serialization.from_bytes(template, data)
-        same = jax.tree_util.tree_all(jax.tree_util.tree_map(
-            lambda a, b: np.shape(a) == np.shape(b), template, params))
-        if not same:
-            raise ValueError("array shapes differ from the networks'")
-    except (ValueError, KeyError, TypeError) as e:
+        return restore_like(template, data)
+    except ValueError as e:
         raise ValueError(f"{path}: not a SAC actor for obs_dim {obs_dim}, act_dim {act_dim}, "
                          f"hidden {settings.hidden}: {e}") from e
-    return params
 
 
 def list_replay(run_dir: str) -> list[tuple[int, str]]:
