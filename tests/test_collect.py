@@ -374,3 +374,16 @@ def test_expert_level_from_shipped_policies(tmp_path):
         np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
     # an expert hopper stays up: its 100-step streams hold (almost) no falls
     assert arrays["terminals"].sum() <= 1
+
+
+def test_stats_cli_on_the_embedded_dataset(tmp_path):
+    import json
+
+    out = tmp_path / "stats.json"
+    assert collect.main(["stats", EMBEDDED, "--json", str(out)]) == 0
+    row = json.load(open(out))["datasets"][0]
+    _, meta = read_dataset(EMBEDDED)
+    assert row["transitions"] == 180000 and row["level"] == "medium"
+    assert row["episodes_complete"] == meta["behaviour"]["episodes_complete"]
+    assert row["mean_return"] == pytest.approx(meta["behaviour"]["mean_return"], rel=1e-9)
+    assert collect.main(["stats", str(tmp_path / "missing.hdf5")]) == 2

@@ -992,8 +992,57 @@ def score_main(argv: Sequence[str]) -> int:
     return 0
 
 
+def dataset_stats(path: str) -> dict:
+    """One dataset's row for docs/DATASETS.md, recomputed from its arrays (returns over
+    complete episodes) plus what its metadata says about how it was made."""
+    from order_jax.data.formats import read_dataset
+    from order_jax.envs import get_spec, normalized_score
+
+    arrays, meta = read_dataset(path)
+    env = meta.get("env")
+    spec = get_spec(env)
+    rets, lens = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"],
+                                 spec.episode_length)
+    col = meta.get("collection", {})
+    return {"file": os.path.basename(path), "env": env, "level": meta.get("level"),
+            "transitions": int(arrays["rewards"].shape[0]),
+            "episodes_complete": int(len(rets)),
+            "episodes": int(np.sum(arrays["terminals"] | arrays["timeouts"])),
+            "mean_return": float(np.mean(rets)) if len(rets) else None,
+            "stderr_return": float(np.std(rets, ddof=1) / np.sqrt(len(rets)))
+            if len(rets) > 1 else None,
+            "normalized": float(normalized_score(env, np.mean(rets))) if len(rets) else None,
+            "mean_length": float(np.mean(lens)) if len(lens) else None,
+            "recording_wall_s": col.get("wall_s"), "policies": col.get("policies"),
+            "size_mb": round(os.path.getsize(path) / 1e6, 1), "command": meta.get("command"),
+            "parts": meta.get("behaviour", {}).get("parts")}
+
+
+def stats_main(argv: Sequence[str]) -> int:
+    """`collect stats FILE... [--json OUT]`: the datasets' statistics as JSON."""
+    p = argparse.ArgumentParser(prog="python -m order_jax.data.collect stats",
+                                description="Statistics of recorded datasets (JSON).")
+    p.add_argument("files", nargs="+")
+    p.add_argument("--json", default=None, help="write them here (else print)")
+    a = p.parse_args(argv)
+    try:
+        rows = [dataset_stats(f) for f in a.files]
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = {"command": " ".join(["python -m order_jax.data.collect stats"] + list(argv)),
+           "git_revision": git_revision(), "datasets": rows}
+    if a.json:
+        atomic.write_json(a.json, out, indent=1)
+    else:
+        print(json.dumps(out, indent=1))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "stats":
+        return stats_main(argv[1:])
     if argv and argv[0] == "train":
         return train_main(argv[1:])
     if argv and argv[0] == "score":
