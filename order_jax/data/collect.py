@@ -1,6 +1,14 @@
-"""Behaviour policies (brax PPO in MJX) and D4RL-style dataset recording in batched MJX rollouts.
+"""Behaviour data: brax PPO runs in MJX, D4RL-style recording in batched MJX rollouts, the CLI.
 
-CLI:  python -m order_jax.data.collect --env hopper --level medium --transitions N --out FILE
+CLI (python -m order_jax.data.collect ...):
+  --env E --level L --out FILE [--transitions N] [--policies [DIR] | --run-dir DIR] [--minari D]
+                                record a level (random, medium, medium-replay, medium-expert,
+                                expert; D4RL's sizes by default) from policy files or a run.
+  train --env E --run-dir DIR [--trainer sac|ppo] [--steps N]   a resumable behaviour run
+                                (SAC: order_jax.data.sac).
+  score --env E --level medium|expert [--episodes N]   the shipped policy's normalised score
+                                (last line: `normalised score X ± Y (return R over N episodes)`).
+  stats FILE... [--json OUT]    datasets' statistics.
 
 Holds:
   PPOSettings, default_ppo_settings(env)   the PPO settings measured to work here (DESIGN.md).
@@ -15,7 +23,8 @@ Holds:
                                             next_observations, terminals, timeouts).
   episode_returns(rewards, terminals, timeouts, complete_only=True)
   make_evaluator / evaluate_policy          returns of full episodes (done-masked scan).
-  collect(env, level, transitions, out, ...)  the whole thing; used by the CLI.
+  collect(env, level, transitions, out, ...)  the whole thing; used by the CLI (policies
+                                            from files (behaviour.py), a SAC run or a PPO run).
 
 Design notes:
   * brax 0.14.2's trainers call `jax.device_put_replicated`, which jax 0.10.2 no longer exports;
@@ -24,7 +33,7 @@ Design notes:
   * The CLI asks XLA for 2 host devices (before jax initialises its backend): PPO pmaps over
     them, recording shards its env batch over them with `jax.shard_map`. Each env carries its
     own key, so the recorded data do not depend on the number of devices.
-  * brax PPO does not expose its rollouts, so `medium-replay` is made by re-recording every
+  * brax PPO does not expose its rollouts, so a PPO run's `medium-replay` is made by re-recording every
     checkpoint from the start of training up to the medium one, an equal share each (the
     checkpoints are equally spaced in env steps, so each stage of training gets the share of
     data its replay buffer would have held).
@@ -91,7 +100,6 @@ class PPOSettings(JSONSettings):
     hidden: tuple[int, ...] = (256, 256)
     num_eval_envs: int = 32
     episode_length: int = 1000
-
 
 
 def default_ppo_settings(env: str) -> PPOSettings:
@@ -879,7 +887,7 @@ def train_main(argv: Sequence[str]) -> int:
         description="Train (or resume) a SAC behaviour-policy run in the MJX env; checkpoints, "
                     "replay data and the learning curve (progress.jsonl) go to --run-dir.")
     p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
-    p.add_argument("--run-dir", required=True, help="run directory (created or resumed)")
+    p.add_argument("--run-dir", default=None, help="run directory (created or resumed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None,
                    help="total env steps of the run (default per env, see docs/DATASETS.md)")
@@ -898,8 +906,12 @@ def train_main(argv: Sequence[str]) -> int:
         spec = get_spec(a.env)
         for rec in sac.time_updates(spec.obs_dim, spec.act_dim, sac.default_sac_settings(a.env),
                                     a.time_updates):
-            print(json.dumps({"env": a.env, "git_revision": git_revision(), **rec}), flush=True)
+            print(json.dumps({"env": a.env, "command": " ".join(
+                ["python -m order_jax.data.collect train"] + list(argv)),
+                "git_revision": git_revision(), **rec}), flush=True)
         return 0
+    if a.run_dir is None:
+        p.error("--run-dir is required")
     try:
         get_spec(a.env)
         if a.trainer == "sac":
@@ -1049,7 +1061,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return score_main(argv[1:])
     p = argparse.ArgumentParser(
         prog="python -m order_jax.data.collect",
-        description="Train a brax PPO behaviour policy in MJX (resumable) and record a "
+        description="Record a D4RL-style dataset from behaviour-policy files or a training "
+                    "run (a SAC run, or a brax PPO run trained / resumed first) as a "
                     "D4RL-style dataset (observations, actions, rewards, next_observations, "
                     "terminals, timeouts + metadata) in batched, scanned MJX rollouts.")
     p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
@@ -1099,21 +1112,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         policies = POLICY_DIR
     try:
-        _collect_cli(a, settings, policies, argv)
+        collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, policies=policies,
+                seed=a.seed, num_envs=a.num_envs, settings=settings,
+                medium_fraction=a.medium_fraction, medium_return=a.medium_return,
+                medium_step=a.medium_step, export_policies=a.export_policies,
+                no_train=a.no_train, minari=a.minari,
+                command=" ".join(["python -m order_jax.data.collect"] + list(argv)),
+                log=lambda s: print(s, flush=True))
     except ValueError as e:  # bad option / file: one line, exit 2, nothing written
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
-
-
-def _collect_cli(a, settings, policies, argv) -> None:
-    collect(a.env, a.level, a.transitions, a.out, run_dir=a.run_dir, policies=policies,
-            seed=a.seed, num_envs=a.num_envs, settings=settings,
-            medium_fraction=a.medium_fraction, medium_return=a.medium_return,
-            medium_step=a.medium_step, export_policies=a.export_policies, no_train=a.no_train,
-            minari=a.minari,
-            command=" ".join(["python -m order_jax.data.collect"] + list(argv)),
-            log=lambda s: print(s, flush=True))
 
 
 def _set_host_devices(argv: Sequence[str]) -> None:
