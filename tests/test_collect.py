@@ -162,3 +162,228 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="known environments"):
         collect.collect("ant", "random", 100, str(tmp_path / "x.hdf5"))
     assert not (tmp_path / "x.hdf5").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# behaviour policies as files, and `collect score`
+
+_SCORE_RE = r"normalised score (-?[\d.]+) ± ([\d.]+) \(return (-?[\d.]+) over (\d+) episodes\)"
+
+
+def test_score_line_matches_numpy():
+    import re
+
+    from order_jax.data import behaviour
+
+    returns = [3100.0, 2950.5, 3300.25, 120.0]
+    line = behaviour.score_line(behaviour.score_summary("hopper", returns))
+    m = re.fullmatch(_SCORE_RE, line)
+    assert m, line
+    # D4RL's hopper reference returns (random -20.272305, expert 3234.3), written out here
+    norm = [100 * (r + 20.272305) / (3234.3 + 20.272305) for r in returns]
+    mean = sum(norm) / 4
+    se = (sum((x - mean) ** 2 for x in norm) / 3) ** 0.5 / 2
+    assert float(m.group(1)) == pytest.approx(round(mean, 1))
+    assert float(m.group(2)) == pytest.approx(round(se, 1))
+    assert float(m.group(3)) == pytest.approx(round(sum(returns) / 4, 1))
+    assert m.group(4) == "4"
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        behaviour.score_summary("hopper", [1.0])
+
+
+def test_shipped_policy_files_name_what_they_hold():
+    from order_jax.data import behaviour
+
+    for name in sorted(os.listdir(behaviour.POLICY_DIR)):
+        if not name.endswith(".json"):
+            continue
+        env, role = name[:-5].split("-", 1)
+        with open(os.path.join(behaviour.POLICY_DIR, name)) as f:
+            info = __import__("json").load(f)
+        assert info["env"] == env and info["role"] == role
+        for k in ("seed", "step", "physics"):
+            assert k in info, (name, k)
+        trainer = info.get("trainer", "ppo")
+        assert trainer in info, (name, "training settings")
+        assert "eval_return" in info or "ppo_eval_return" in info
+        assert os.path.exists(os.path.join(behaviour.POLICY_DIR, name[:-5] + ".msgpack"))
+
+
+def test_policy_file_with_wrong_env_refused(tmp_path):
+    import json
+    import shutil
+
+    from order_jax.data import behaviour
+
+    src = behaviour.policy_path("hopper", "medium")
+    shutil.copy(src, tmp_path / "walker2d-medium.msgpack")
+    with open(os.path.splitext(src)[0] + ".json") as f:
+        info = json.load(f)
+    (tmp_path / "walker2d-medium.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="field 'env'"):
+        behaviour.load_behaviour("walker2d", "medium", str(tmp_path))
+    with pytest.raises(ValueError, match="no behaviour policy"):
+        behaviour.load_behaviour("walker2d", "expert", str(tmp_path))
+
+
+@pytest.mark.slow  # two MJX rollout compiles
+def test_rollout_returns_match_a_plain_loop():
+    import jax
+    import jax.numpy as jnp
+
+    from order_jax.data import behaviour
+    from order_jax.envs import make_env
+
+    pol = behaviour.load_behaviour("hopper", "medium")
+    key = jax.random.PRNGKey(7)
+    rets, lens = behaviour.rollout_returns("hopper", pol, 2, key, episode_length=40)
+    # independent loop: one env at a time, Python steps, the evaluator's key schedule
+    env = make_env("hopper")
+    step, reset = jax.jit(env.step), jax.jit(env.reset)
+    act = jax.jit(pol.act)
+    for i, k in enumerate(jax.random.split(key, 2)):
+        k0, k = jax.random.split(k)
+        s = reset(k0)
+        total, n = 0.0, 0
+        for _ in range(40):
+            k, ka = jax.random.split(k)
+            s = step(s, jnp.clip(act(pol.params, s.obs, ka), -1.0, 1.0))
+            total += float(s.reward)
+            n += 1
+            if float(s.done) > 0:
+                break
+        assert lens[i] == n
+        assert rets[i] == pytest.approx(total, rel=1e-3, abs=1e-2)
+
+
+@pytest.mark.slow  # a 1000-step MJX rollout compile
+def test_score_cli_last_line(tmp_path, capsys):
+    import json
+    import re
+
+    out = tmp_path / "score.json"
+    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--episodes", "2",
+                         "--json", str(out)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    m = re.fullmatch(_SCORE_RE, last)
+    assert m, last
+    rets = np.array(json.load(open(out))["returns"])
+    assert m.group(4) == "2"
+    assert float(m.group(3)) == pytest.approx(round(rets.mean(), 1))
+    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--policies",
+                         str(tmp_path)]) == 2
+
+
+def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800.0)):
+    """A SAC run directory as `collect train` leaves it (config, actor checkpoints, curve,
+    replay files), with untrained hopper-sized actors and a synthetic replay."""
+    import json
+
+    import jax
+
+    from order_jax.data import sac
+    from order_jax.envs import get_spec
+
+    spec = get_spec("hopper")
+    st = sac.SACSettings(total_steps=3000, eval_every=1000)
+    os.makedirs(os.path.join(run_dir, "ckpt"))
+    os.makedirs(os.path.join(run_dir, "replay"))
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(sac.run_config("hopper", 0, st, spec.physics.as_dict()), f)
+    rng = np.random.default_rng(0)
+    lines = []
+    for i, (s, r) in enumerate(zip(steps, returns)):
+        params = sac._actor_module(st, spec.act_dim).init(jax.random.PRNGKey(i),
+                                                           np.zeros((1, spec.obs_dim)))
+        with open(os.path.join(run_dir, "ckpt", f"step_{s:010d}.msgpack"), "wb") as f:
+            f.write(sac.actor_to_bytes(params))
+        lines.append(json.dumps({"step": s, "eval_return": r, "wall_s": 1.0 * s}))
+        n = 1000
+        term = rng.random(n) < 0.01
+        chunk = {"observations": rng.normal(size=(n, 11)).astype(np.float32),
+                 "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                 "rewards": rng.normal(size=n).astype(np.float32),
+                 "next_observations": rng.normal(size=(n, 11)).astype(np.float32),
+                 "terminals": term, "timeouts": np.zeros(n, bool)}
+        np.savez(os.path.join(run_dir, "replay", f"chunk_{s - 1000:010d}.npz"), **chunk)
+    with open(os.path.join(run_dir, "progress.jsonl"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return st
+
+
+def test_medium_replay_of_a_sac_run_is_its_replay(tmp_path):
+    run = str(tmp_path / "run")
+    _fake_sac_run(run)
+    out = tmp_path / "mr.hdf5"
+    # best 2800 -> medium = the checkpoint nearest 2800 / 3 = 933: step 2000
+    meta = collect.collect("hopper", "medium-replay", None, str(out), run_dir=run,
+                           log=lambda s: None)
+    arrays, m = read_dataset(str(out), env="hopper")
+    ref = {k: [] for k in arrays}
+    for name in ("chunk_0000000000.npz", "chunk_0000001000.npz"):  # steps [0, 2000)
+        with np.load(os.path.join(run, "replay", name)) as z:
+            for k in ref:
+                ref[k].append(z[k])
+    for k, v in ref.items():
+        v = np.concatenate(v)
+        if k == "timeouts":
+            v = v.copy()
+            v[-1] = not ref["terminals"][-1][-1]  # the episode running at the checkpoint
+        np.testing.assert_array_equal(arrays[k], v, err_msg=k)
+    assert m["collection"]["medium_checkpoint"] == {"step": 2000, "eval_return": 900.0}
+    assert m["collection"]["trainer"] == "sac" and meta["collection"]["transitions"] == 2000
+    with pytest.raises(ValueError, match="leave --transitions out"):
+        collect.collect("hopper", "medium-replay", 500, str(tmp_path / "x.hdf5"), run_dir=run,
+                        log=lambda s: None)
+    with pytest.raises(ValueError, match="needs --run-dir"):
+        collect.collect("hopper", "medium-replay", None, str(tmp_path / "x.hdf5"),
+                        policies=str(tmp_path), log=lambda s: None)
+    assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_export_of_a_sac_run_loads_back(tmp_path):
+    from order_jax.data import behaviour
+
+    run = str(tmp_path / "run")
+    _fake_sac_run(run)
+    src = collect._policy_source("hopper", "medium", run_dir=run, policies=None, seed=0,
+                                 settings=None, no_train=True, medium_fraction=1 / 3,
+                                 medium_return=None, medium_step=None, log=lambda s: None)
+    collect._export("hopper", src, str(tmp_path / "pol"), 0, lambda s: None)
+    pol = behaviour.load_behaviour("hopper", "expert", str(tmp_path / "pol"))
+    assert pol.info["trainer"] == "sac" and pol.info["step"] == 3000
+    assert pol.info["eval_return"] == 2800.0 and pol.info["sac"]["batch_size"] == 256
+    with open(os.path.join(run, "ckpt", "step_0000003000.msgpack"), "rb") as a, \
+            open(tmp_path / "pol" / "hopper-expert.msgpack", "rb") as b:
+        assert a.read() == b.read()
+    med = behaviour.load_behaviour("hopper", "medium", str(tmp_path / "pol"))
+    assert med.info["step"] == 2000
+
+
+@pytest.mark.slow  # one recorder compile
+def test_expert_level_from_shipped_policies(tmp_path):
+    out = tmp_path / "he.hdf5"
+    collect.collect("hopper", "expert", 400, str(out), policies=os.path.join(ASSETS, "policies"),
+                    num_envs=4, log=lambda s: None)
+    arrays, m = read_dataset(str(out), env="hopper")
+    assert arrays["rewards"].shape == (400,)
+    assert m["collection"]["policies"]["expert"]["step"] == 2457600
+    rets, _ = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+                                      arrays["timeouts"], 1000)
+    if len(rets):
+        np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
+    # an expert hopper stays up: its 100-step streams hold (almost) no falls
+    assert arrays["terminals"].sum() <= 1
+
+
+def test_stats_cli_on_the_embedded_dataset(tmp_path):
+    import json
+
+    out = tmp_path / "stats.json"
+    assert collect.main(["stats", EMBEDDED, "--json", str(out)]) == 0
+    row = json.load(open(out))["datasets"][0]
+    _, meta = read_dataset(EMBEDDED)
+    assert row["transitions"] == 180000 and row["level"] == "medium"
+    assert row["episodes_complete"] == meta["behaviour"]["episodes_complete"]
+    assert row["mean_return"] == pytest.approx(meta["behaviour"]["mean_return"], rel=1e-9)
+    assert collect.main(["stats", str(tmp_path / "missing.hdf5")]) == 2
