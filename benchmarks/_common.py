@@ -10,6 +10,7 @@
 * `measure_peak(sizes)` is this CPU's float32 matmul throughput in jax (the roofline peak);
 * `dense_flops` / `mlp_flops` count matmul FLOPs from layer shapes;
 * `markdown_table` renders rows as a markdown table; `machine_info` says where a run happened;
+* `git_revision()` is the short commit of the checkout a result was measured on;
 * `write_json_atomic` writes a results file atomically (temp file in the same dir + os.replace).
 
 No timing here asserts anything: these helpers only measure and print.
@@ -226,3 +227,15 @@ def write_json_atomic(path: str, obj) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def git_revision() -> str:
+    """Short git commit of this checkout ('unknown' outside git), for result files."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)),
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"

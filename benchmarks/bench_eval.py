@@ -32,7 +32,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -48,7 +47,9 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import _common  # noqa: E402
 from order_jax import atomic, envs, evaluate, iql, policies  # noqa: E402
 
 
@@ -142,14 +143,6 @@ def same_physics_check(env, m, n_frames: int, steps: int = 20):
     return diffs
 
 
-def _rev() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="short episodes, 1 repeat, no physics check")
@@ -220,7 +213,7 @@ def main(argv=None):
     ratio = med["mjx"] / med["batch"]
     if a.out:
         doc = {"command": " ".join(["python", "benchmarks/bench_eval.py"] + list(argv if argv is not None else sys.argv[1:])),
-               "git_revision": _rev(), "cores": N_CORES, "devices": len(devs), "batch": a.batch,
+               "git_revision": _common.git_revision(), "cores": N_CORES, "devices": len(devs), "batch": a.batch,
                "steps": steps, "repeats": repeats, "physics": spec.physics.as_dict(),
                "block_rows": sweep_cfg.block_rows, "compile_s": compile_s,
                "env_steps_per_s": {"mjx_sweep": rates["mjx"], "mujoco_batch": rates["batch"],

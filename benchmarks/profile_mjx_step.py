@@ -100,7 +100,7 @@ def main(argv=None):
     if a.out:
         atomic.write_text(Path(a.out), json.dumps({
             "command": "python benchmarks/profile_mjx_step.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "batch": B, "load_1min": os.getloadavg()[0], "stages": rows, "env_step_cost": info}, indent=1))
+            "git_revision": _common.git_revision(), "batch": B, "load_1min": os.getloadavg()[0], "stages": rows, "env_step_cost": info}, indent=1))
     return 0
 
 
