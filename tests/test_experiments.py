@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import atomic, config, evaluate, iql, pipeline, policy_io
+from order_jax import atomic, config, evaluate, iql, masks, pipeline, policy_io
 from order_jax.experiments import phases, reproduce
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -274,3 +274,36 @@ def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupte
     phases._run_phase("toy", counted, init, None, keys, 50, 10, tmp_path / "b" / "experiments.jsonl",
                       lambda *_: None, 2, {"config": "other", "seeds": [0, 1]}, 2)
     assert len(runs) == 5
+
+
+def test_generated_trajectories_record_the_full_state_the_masked_policy_drives():
+    """alignment.generate against a numpy loop of ToyEnv: the policy acts on the masked state
+    (masked slots 0) and the record holds the full state, the previous action and validity;
+    after the terminal step a row is no longer valid."""
+    from order_jax.baselines import Policy
+    from order_jax.experiments import alignment
+
+    W = np.linspace(-0.5, 0.5, M * A).reshape(M, A)
+    pol = Policy(lambda p, b: jnp.zeros((b,)),
+                 lambda p, c, obs, mask, prev, key: (jnp.tanh(obs @ p), c))
+
+    class Stops(ToyEnv):
+        def step(self, s, action):
+            n = super().step(s, action)
+            return n._replace(done=(n.t >= 4).astype(jnp.float32))
+
+    B, T = 3, 6
+    mask = np.asarray(masks.sample_masks(jax.random.PRNGKey(1), "reduction", 0.5, B, T, M))
+    key = jax.random.PRNGKey(2)
+    for env, last_valid in ((ToyEnv(), T), (Stops(), 4)):
+        tr = jax.jit(lambda p, m, k: alignment.generate(env, pol, p, m, k))(jnp.asarray(W), mask, key)
+        obs0 = np.asarray(jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], B)).obs)
+        o, prev = obs0.copy(), np.zeros((B, A))
+        for t in range(min(T, last_valid)):
+            np.testing.assert_allclose(np.asarray(tr.observations[:, t]), o, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(np.asarray(tr.prev_actions[:, t]), prev, rtol=1e-5, atol=1e-6)
+            a = np.tanh(np.where(mask[:, t] > 0, o, 0.0) @ W)
+            o, prev = 0.9 * o + 0.1 * np.pad(a, ((0, 0), (0, M - A))), a
+        np.testing.assert_array_equal(np.asarray(tr.valid), np.broadcast_to(np.arange(T) < last_valid, (B, T)))
+        np.testing.assert_array_equal(np.asarray(tr.starts)[:, 0], 1.0)
+        assert float(np.asarray(tr.starts)[:, 1:].sum()) == 0.0
