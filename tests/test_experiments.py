@@ -307,3 +307,16 @@ def test_generated_trajectories_record_the_full_state_the_masked_policy_drives()
         np.testing.assert_array_equal(np.asarray(tr.valid), np.broadcast_to(np.arange(T) < last_valid, (B, T)))
         np.testing.assert_array_equal(np.asarray(tr.starts)[:, 0], 1.0)
         assert float(np.asarray(tr.starts)[:, 1:].sum()) == 0.0
+
+
+@pytest.mark.parametrize("name", ["quick", "paper"])
+def test_iql_r_gets_the_decision_heads_update_budget(name):
+    """Equal budget: IQL_R's updates = ORDER's head's at every preset; at the quick preset also
+    the head's transitions per update (windows × steps = the head's IQL batch) and the proxy
+    GRU's width; both IQL_R variants differ only in reading r_{t-1}."""
+    head, exp = config.preset(name).head, phases.preset(name)
+    assert exp.iql_r.steps == head.steps == exp.cont_head.steps
+    if name == "quick":
+        assert exp.iql_r.batch_size * exp.iql_r.window == head.batch_size
+        assert exp.iql_r.gru_hidden == config.preset(name).proxy.hidden
+    assert exp.phase_steps()["iql_r_norew"] == exp.iql_r.steps

@@ -3,12 +3,13 @@
     python -m order_jax.experiments.reproduce --env hopper --seeds 0,1,2
         [--preset quick|paper|tiny] [--out DIR] [--dataset FILE]
         [--codebook-sizes 5,10,20,40,80] [--episodes N] [--ratios 0,0.1,...,0.9]
-        [--max-steps N] [--methods iql_r,iql_r_fixed,continuous,raw_proxy]
+        [--max-steps N] [--methods iql_r,iql_r_norew,iql_r_fixed,continuous,raw_proxy]
         [--block-rows N] [--host-devices N]
 
 What it runs (all training seeds of a run vmapped in one program, see pipeline.py):
   OUT/main     pipeline.train at the preset's codebook size K (ORDER, oracle, IQL_FZ, IQL_FA)
-               + experiments.phases.train_extras (IQL_R, IQL_R fixed, Continuous, Raw States)
+               + experiments.phases.train_extras (IQL_R with and without r_{t-1}, IQL_R fixed,
+               Continuous, Raw States)
   OUT/k<K>     pipeline.train with VQConfig.num_codes = K, for each other K of --codebook-sizes
 Then every method of every training seed goes through evaluate.evaluate on both scenarios
 across the η of --ratios; per training seed the score is the mean over its episodes, and a
@@ -80,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma list of missing ratios η in [0, 1] (default 0,0.1,...,0.9)")
     p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
-                   help="extra methods to train (default iql_r,iql_r_fixed,continuous,raw_proxy)")
+                   help=f"extra methods to train (default {','.join(EXTRA_METHODS)})")
     p.add_argument("--block-rows", type=int, default=None,
                    help="evaluation rows per block (default: one seed's 2 scenarios x ratios x "
                         "episodes split evenly over the devices, so no padding rows; 100 for the "
