@@ -258,8 +258,8 @@ def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupte
 
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path / "b", killed, 2)
-    meta = json.loads((tmp_path / "b" / "checkpoints" / "extras-toy.json").read_text())
-    assert meta["chunks"] == 2
+    assert json.loads((tmp_path / "b" / "checkpoints" / "extras-toy.json").read_text())["ident"] == ident
+    assert len(calls) == 3                   # chunks 0-2 ran; the checkpoint holds chunks 0-1
     resumed = run(tmp_path / "b", chunk_fn, 2)
     np.testing.assert_array_equal(np.asarray(resumed["x"]), np.asarray(full["x"]))
     rows = [json.loads(x) for x in (tmp_path / "b" / "experiments.jsonl").read_text().splitlines()]

@@ -173,8 +173,8 @@ def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
     if meta.get("ident") != ident:
         log(f"[{name}] checkpoint {path} is from another config or seeds; starting over")
         return state, 0
-    state = serialization.from_bytes(state, path.read_bytes())
-    done = int(meta["chunks"])
+    saved = serialization.from_bytes({"chunks": np.int64(0), "state": state}, path.read_bytes())
+    state, done = saved["state"], int(saved["chunks"])
     if log_path.exists():
         keep = [x for x in log_path.read_text().splitlines()
                 if x.strip() and not (json.loads(x)["phase"] == name and json.loads(x)["chunk"] >= done)]
@@ -184,14 +184,16 @@ def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
 
 
 def _save_checkpoint(name: str, state, chunks: int, log_path: Path, ident: dict) -> None:
-    """The phase's vmapped state after `chunks` chunks (msgpack, then its meta; both atomic:
-    the meta names the chunks of a state already on disk)."""
+    """The phase's vmapped state after `chunks` chunks, with that count in the same msgpack
+    (one atomic write, so a kill leaves the state and its count together); the meta file beside
+    it names the config and seeds that wrote it."""
     from flax import serialization
 
     path = _checkpoint_path(log_path, name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_bytes(path, serialization.to_bytes(jax.device_get(state)))
-    atomic.write_json(path.with_suffix(".json"), {"ident": ident, "chunks": chunks})
+    atomic.write_json(path.with_suffix(".json"), {"ident": ident})
+    atomic.write_bytes(path, serialization.to_bytes({"chunks": np.int64(chunks),
+                                                     "state": jax.device_get(state)}))
 
 
 def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chunk: int,
