@@ -5,9 +5,13 @@ scalar s_i) and its own codebook e^i of K codes of dimension D. The factor encod
 set of stacked parameters applied with `vmap` over the factor axis. A shared decoder Σ maps
 the concatenated codes back to the (standardised) state.
 
-Loss (Eq. (3)), averaged over factors:
+Loss (Eq. (3)), averaged over the batch:
     ‖Σ(z_q) − s‖² + ‖sg(z_e) − e‖² + β‖z_e − sg(e)‖²,   β = 0.25,
-with nearest-neighbour quantisation and straight-through gradients.
+with nearest-neighbour quantisation and straight-through gradients. The reconstruction term
+is the squared norm of the M-dimensional state error, i.e. summed over factors, as Eq. (3)
+writes it (`VQConfig.recon="sum"`); the codebook and commitment terms are means over factors
+of the squared norm over the code dimension. `recon="mean"` (the earlier default) averages
+the reconstruction over factors instead, which weighs the two VQ terms M× more.
 
 Params: {'norm': {'mean','std'} [M], 'enc': stacked MLP params (leading axis M),
 'codebook': [M, K, D], 'dec': decoder MLP params, 'usage': [M, K]}. 'norm' (data
@@ -29,6 +33,10 @@ from order_jax import training
 from order_jax.nets import MLP
 
 
+HEAD_INPUTS = ("codes", "standardized", "decoded")
+RECONS = ("sum", "mean")
+
+
 @dataclass(frozen=True)
 class VQConfig:
     num_codes: int = 50          # K per factor (paper code: 50; Fig. 6d: no gain past ~40)
@@ -45,16 +53,25 @@ class VQConfig:
     restart_dead: bool = True
     usage_decay: float = 0.99
     restart_threshold: float = 0.05
-    # What the decision head reads for a code assignment: "codes" = the flattened code
-    # vectors [M*D] (the paper's z); "decoded" = the decoder's reconstruction Σ(z) [M], a
-    # fixed function of the same discrete codes in state units. Nothing bounds where the
-    # codebook drifts over long training (hopper, 200k steps: offsets ≈ 13, |e| up to 94),
-    # and an IQL head on raw code vectors saturated there; the presets use "decoded".
+    # What the decision head reads for a code assignment:
+    #   "codes"         the flattened code vectors [M*D] (the paper's z, Eq. (2));
+    #   "standardized"  the same vectors standardised per factor by the mean and std of that
+    #                   factor's own K codes (`standardized_codes`): a fixed affine map of z,
+    #                   so the head sees O(1) inputs however far the codebook drifted (hopper
+    #                   at 200k VQ steps: offsets ≈ 13, |e| up to 94, where an IQL head on the
+    #                   raw vectors saturated its tanh actor). The presets use it.
+    #   "decoded"       the decoder's reconstruction Σ(z) [M] (an ablation: Σ mixes factors,
+    #                   so the head's view of an observed factor depends on the masked ones).
     head_input: str = "codes"
+    # Eq. (3)'s reconstruction term: "sum" over factors (as written) or "mean" over factors.
+    recon: str = "sum"
 
     def __post_init__(self):
-        if self.head_input not in ("codes", "decoded"):
-            raise ValueError(f"VQConfig.head_input must be 'codes' or 'decoded', got {self.head_input!r}")
+        if self.head_input not in HEAD_INPUTS:
+            raise ValueError(f"VQConfig.head_input must be one of {', '.join(HEAD_INPUTS)}; "
+                             f"got {self.head_input!r}")
+        if self.recon not in RECONS:
+            raise ValueError(f"VQConfig.recon must be one of {', '.join(RECONS)}; got {self.recon!r}")
 
 
 def quantize(z_e, codebook):
@@ -145,13 +162,16 @@ def standardized_codes(params, idx):
 
 def head_features(params, cfg: VQConfig, idx):
     """What the decision head reads for code indices idx [..., M]: the flattened code vectors
-    [..., M*D] (head_input "codes"), or their decoding Σ(z) [..., M] ("decoded")."""
+    [..., M*D] (head_input "codes"), the same standardised per factor ("standardized"), or
+    their decoding Σ(z) [..., M] ("decoded")."""
+    if cfg.head_input == "standardized":
+        return flatten(standardized_codes(params, idx))
     z = lookup(params, idx)
     return flatten(z) if cfg.head_input == "codes" else decode(params, cfg, z)
 
 
 def head_dim(cfg: VQConfig, num_factors: int) -> int:
-    return num_factors * cfg.code_dim if cfg.head_input == "codes" else num_factors
+    return num_factors if cfg.head_input == "decoded" else num_factors * cfg.code_dim
 
 
 def represent(params, cfg: VQConfig, obs):
@@ -179,7 +199,8 @@ def _terms(params, cfg: VQConfig, obs):
     z_q, idx = quantize_factors(params, z_e)
     code = lookup(params, idx)
     x_hat = _decoder(cfg, num_factors(params)).apply(params["dec"], flatten(z_q))
-    recon = jnp.mean((x_hat - standardize(params, obs)) ** 2)
+    err = (x_hat - standardize(params, obs)) ** 2              # [..., M]
+    recon = jnp.mean(jnp.sum(err, axis=-1)) if cfg.recon == "sum" else jnp.mean(err)
     # Mean over batch and factors of the squared norm over the code dimension.
     codebook = jnp.mean(jnp.sum((jax.lax.stop_gradient(z_e) - code) ** 2, axis=-1))
     commit = jnp.mean(jnp.sum((z_e - jax.lax.stop_gradient(code)) ** 2, axis=-1))
@@ -202,7 +223,7 @@ def _loss(params, cfg: VQConfig, obs):
 
 
 def loss(params, cfg: VQConfig, obs):
-    """Eq. (3) averaged over factors -> (loss, metrics incl. perplexity and dead-code share)."""
+    """Eq. (3) averaged over the batch -> (loss, metrics incl. perplexity and dead-code share)."""
     total, (metrics, _, _) = _loss(params, cfg, obs)
     return total, metrics
 

@@ -131,3 +131,30 @@ def test_standardized_codes_have_zero_mean_unit_std_over_each_factors_codebook()
     np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(z.std(0), 1.0, rtol=1e-4)
     np.testing.assert_allclose(vq.standardized_codes(params, every[:2]), z[:2], rtol=1e-6)
+
+
+def test_head_features_standardized_match_numpy():
+    cfg, params, obs = _small()
+    params = {**params, "codebook": params["codebook"] * 9.0 - 4.0}
+    std_cfg = vq.VQConfig(**{**cfg.__dict__, "head_input": "standardized"})
+    idx = np.asarray(vq.encode_indices(params, cfg, obs))                 # [N, M]
+    cb = np.asarray(params["codebook"], np.float64)                        # [M, K, D]
+    want = np.stack([(cb[i, idx[:, i]] - cb[i].mean(0)) / cb[i].std(0) for i in range(cb.shape[0])], 1)
+    got = vq.represent(params, std_cfg, obs)
+    np.testing.assert_allclose(got, want.reshape(len(obs), -1), rtol=1e-4, atol=1e-5)
+    assert vq.head_dim(std_cfg, 4) == 8
+
+
+def test_reconstruction_is_summed_over_factors_by_default():
+    cfg, params, obs = _small()
+    assert cfg.recon == "sum"
+    z_q, _ = vq.quantize_factors(params, vq.encode(params, cfg, obs))
+    norm = params["norm"]
+    x_hat = (np.asarray(vq.decode(params, cfg, z_q)) - np.asarray(norm["mean"])) / np.asarray(norm["std"])
+    err = (x_hat - (np.asarray(obs) - np.asarray(norm["mean"])) / np.asarray(norm["std"])) ** 2
+    recon_sum = vq.loss_terms(params, cfg, obs)[0]
+    recon_mean = vq.loss_terms(params, vq.VQConfig(**{**cfg.__dict__, "recon": "mean"}), obs)[0]
+    np.testing.assert_allclose(recon_sum, err.sum(-1).mean(), rtol=1e-4)
+    np.testing.assert_allclose(recon_mean, err.mean(), rtol=1e-4)
+    with pytest.raises(ValueError, match="recon"):
+        vq.VQConfig(recon="max")
