@@ -110,7 +110,7 @@ def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
     def iql_sample(icfg):
         return lambda k, d: iql.sample_batch(k, d, icfg.batch_size)
 
-    window_sampler = proxy.make_sampler(lambda k, e: ds.sample_windows(k, e, pc.batch_size, pc.window))
+    window_sampler = proxy.make_batch_sampler(pc)
     return {
         "vq": _vmapped_chunk(vq.make_update(vq_cfg), vq.make_sampler(vq_cfg), n["vq"], DATA_AXES["vq"]),
         "head": _vmapped_chunk(iql_update(head_cfg), iql_sample(head_cfg), n["head"], DATA_AXES["head"]),
@@ -140,14 +140,15 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     def proxy_init(keys, deps):
         m, k, d = deps["vq"].params["codebook"].shape[-3:]
         params = jax.vmap(lambda key: proxy.init(key, cfg.proxy, m, k, d, act_dim))(keys)
-        return jax.vmap(lambda p: training.create(p, proxy.optimizer(cfg.proxy)))(params)
+        stream_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1))(keys)
+        return jax.vmap(lambda p, key: proxy.create_state(key, p, cfg.proxy, episodes, m))(params, stream_keys)
 
     def proxy_data(deps):
         codes = jax.jit(jax.vmap(lambda p, x: vq.encode_indices(p, cfg.vq, x), in_axes=(0, None)))
         vq_params = deps["vq"].params
         return episodes, vq_params, codes(vq_params, data.observations)
 
-    episodes = ds.make_episodes(data, min_len=1)
+    episodes = proxy.sequence_index(cfg.proxy, data)
     return {
         "vq": (vq_init, lambda deps: data.observations),
         "head": (iql_init(cfg.head, vq.head_dim(cfg.vq, obs_dim)), head_data),

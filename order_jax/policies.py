@@ -21,7 +21,9 @@ Constructors:
       observed value per factor, 0 before the first observation; the carry holds it).
   iql_raw_policy(iql_cfg, fill, obs_dim) the same on an IQL actor (`iql.act`).
   order_policy(vq_cfg, proxy_cfg, iql_cfg) ORDER: proxy encoder Φ̃ (single-step form, GRU state
-      in the carry) -> predicted codes -> codebook rows -> flattened z -> IQL decision head.
+      in the carry) -> predicted codes (masked ones sampled from ω^i with the row's key, or
+      the argmax) -> z (vq.head_features: the code vectors, standardised or not, or Σ(z))
+      -> IQL decision head.
       params = {"vq": ..., "proxy": ..., "actor": ...}.
 
 Constructors are memoised, so the same arguments give the same function objects and the
@@ -114,8 +116,9 @@ def iql_raw_policy(iql_cfg, fill: str, obs_dim: int) -> Policy:
 def order_policy(vq_cfg, proxy_cfg, iql_cfg) -> Policy:
     """ORDER's deployed policy: a(t) = h(Φ̃(o_≤t, m_≤t, a_<t)).
 
-    Observed factors keep their own code Φ^i(s^i); masked ones take the proxy head's argmax
-    (proxy.step). The carry is the proxy GRU state [B, hidden].
+    Observed factors keep their own code Φ^i(s^i); masked ones are drawn from the proxy
+    head's ω^i with the row's `key` (proxy_cfg.execution "sample", Eq. (5)) or take its argmax
+    ("argmax"); see proxy.step. The carry is the proxy GRU state [B, hidden].
     """
     from order_jax import iql, proxy
 
@@ -125,7 +128,7 @@ def order_policy(vq_cfg, proxy_cfg, iql_cfg) -> Policy:
     def act(params, carry, obs, mask, prev_action, key):
         clean = masks_lib.fill_zeros(obs, mask)
         z, carry = proxy.represent(params["proxy"], proxy_cfg, params["vq"], vq_cfg,
-                                   carry, clean, mask, prev_action)
+                                   carry, clean, mask, prev_action, key)
         return iql.act(iql_cfg, params["actor"], z), carry
 
     return Policy(init_carry, act)

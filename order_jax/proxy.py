@@ -6,15 +6,31 @@ concatenation over factors plus the previous action a_{t−1}; a GRU runs over t
 (`lax.scan`), and one categorical head per factor gives K logits. The loss is cross-entropy
 on masked factors only (Eq. (6)), averaged over the masked (factor, step) pairs.
 
-Prediction keeps the true code of observed factors and takes the argmax of the head for
-masked ones, so with nothing masked Φ̃(τ) = Φ(s) exactly. `step` is the single-step form
-(carry in, carry out) used when acting in an environment.
+Training sequences (`ProxyConfig.sequences`): "episode" (the default) trains on histories
+from the episode start (Eq. (6) conditions on τ_{0:t}): each of the batch's rows walks through
+one episode from its first step, `window` steps per update, and the GRU carry at the end of a
+window is stored in the train state (`ProxyState.stream`) and starts the row's next window,
+so the carry at every trained step is the one the policy has at that step of the episode, up
+to the parameter updates made since the episode's start (R2D2's "stored state"; ≤ 1000 /
+`window` updates). A row that passes its episode's end starts a uniformly drawn episode with
+a zero carry, a new η ~ U(eta_range) and a new scenario (dynamic or reduction, p = 1/2), and
+keeps both for the whole episode (a reduction mask stays fixed across its windows). This
+costs what mid-episode windows cost, where a burn-in from the episode start (or whole-episode
+sequences) needs a scan of up to 1000 sequential steps per update.
+"windows" (the earlier default) draws windows of `window` steps starting at any row,
+mid-episode, from a zero carry, with the scenario alternating between updates.
+
+Prediction keeps the true code of observed factors; a masked factor's code is sampled from
+the head's categorical ω^i (Eq. (5); `ProxyConfig.execution="sample"`, the default, keyed by
+the policy's per-row key) or taken as its argmax ("argmax"). So with nothing masked
+Φ̃(τ) = Φ(s) exactly either way. `step` is the single-step form (carry in, carry out) used
+when acting in an environment; `represent` is what the deployed policy calls.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -23,7 +39,11 @@ import optax
 
 from order_jax import masks as masks_lib
 from order_jax import training, vq
+from order_jax.data import dataset as ds
 from order_jax.nets import MLP, gru_scan
+
+SEQUENCES = ("episode", "windows")
+EXECUTIONS = ("sample", "argmax")
 
 
 @dataclass(frozen=True)
@@ -32,14 +52,28 @@ class ProxyConfig:
     embed: Sequence[int] = (128,)   # per-step input MLP before the GRU
     head: Sequence[int] = (256,)    # MLP head to M×K logits (authors' code: [256])
     lr: float = 1e-3
-    batch_size: int = 64            # windows per batch
-    window: int = 64                # steps per window
+    batch_size: int = 64            # sequences per batch
+    window: int = 64                # steps per sequence
     steps: int = 20_000
     eta_range: tuple = (0.1, 0.9)
     # Read the observed factors' codes standardised per factor (vq.standardized_codes), not
     # as raw code vectors: on the paper preset's drifted codebook this lowered the masked CE
     # after 3000 updates from 2.54 to 2.32.
     standardize_codes: bool = False
+    # Where training sequences start: "episode" = at an episode's first step (zero carry, the
+    # policy's own carry at every trained step); "windows" = at any row (mid-episode windows
+    # from a zero carry, the earlier default).
+    sequences: str = "episode"
+    # A masked factor's code at execution: "sample" from ω^i (Eq. (5)) or its "argmax".
+    execution: str = "sample"
+
+    def __post_init__(self):
+        if self.sequences not in SEQUENCES:
+            raise ValueError(f"ProxyConfig.sequences must be one of {', '.join(SEQUENCES)}; "
+                             f"got {self.sequences!r}")
+        if self.execution not in EXECUTIONS:
+            raise ValueError(f"ProxyConfig.execution must be one of {', '.join(EXECUTIONS)}; "
+                             f"got {self.execution!r}")
 
 
 class _Nets:
@@ -98,13 +132,19 @@ def _head_logits(nets: _Nets, params, h):
     return out.reshape(*out.shape[:-1], nets.num_factors, nets.num_codes)
 
 
-def logits_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None):
-    """Per-factor code logits [B, T, M, K] from code indices idx [B, T, M] (observed read only)."""
+def run_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None, h0=None):
+    """(final carry [B, H], logits [B, T, M, K]) from code indices idx [B, T, M], starting
+    from carry h0 [B, H] (zeros by default)."""
     nets = _Nets(cfg, *_sizes(vq_params))
     x = nets.embed.apply(params["embed"], inputs_from_indices(params, cfg, vq_params, idx, mask, prev_actions))
-    h0 = jnp.zeros((idx.shape[0], cfg.hidden))
-    _, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
-    return _head_logits(nets, params, hs)
+    h0 = jnp.zeros((idx.shape[0], cfg.hidden)) if h0 is None else h0
+    carry, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
+    return carry, _head_logits(nets, params, hs)
+
+
+def logits_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None):
+    """Per-factor code logits [B, T, M, K] from code indices idx [B, T, M] (observed read only)."""
+    return run_from_indices(params, cfg, vq_params, idx, mask, prev_actions, resets)[1]
 
 
 def logits(params, cfg: ProxyConfig, vq_params, vq_cfg, obs, mask, prev_actions, resets=None):
@@ -127,6 +167,28 @@ def masked_cross_entropy(logits_, target_idx, mask, valid=None):
 def predict_indices(logits_, true_idx, mask):
     """Observed factors keep their true code; masked factors take the head's argmax."""
     return jnp.where(mask > 0, true_idx, jnp.argmax(logits_, axis=-1).astype(jnp.int32))
+
+
+def sample_indices(key, logits_, true_idx, mask):
+    """Observed factors keep their true code; masked factors' codes are drawn from the head's
+    categorical ω^i = softmax(logits) (Eq. (5)). key: one PRNG key per batch row [B, 2];
+    logits_ [B, M, K], true_idx / mask [B, M]. Each row's draw depends on its own key only."""
+    draw = jax.vmap(lambda k, lg: jax.random.categorical(k, lg, axis=-1))(key, logits_)
+    return jnp.where(mask > 0, true_idx, draw.astype(jnp.int32))
+
+
+def accuracy_by_position(logits_, target_idx, mask, valid, edges):
+    """Masked-factor accuracy of the argmax per bin of the position in the sequence.
+
+    logits_ [B, T, M, K], target_idx / mask [B, T, M], valid [B, T]; `edges` (static
+    ascending ints e_0 < e_1 < ...) make bins [e_j, e_{j+1}). Returns (correct [J], counts [J]):
+    per bin, the number of masked (factor, step) pairs predicted right and their number."""
+    T = target_idx.shape[1]
+    w = (1.0 - mask) * valid[..., None]
+    correct = (jnp.argmax(logits_, -1) == target_idx).astype(jnp.float32) * w
+    t = jnp.arange(T)
+    bins = jnp.stack([(t >= lo) & (t < hi) for lo, hi in zip(edges[:-1], edges[1:])]).astype(jnp.float32)
+    return (jnp.einsum("jt,btm->j", bins, correct), jnp.einsum("jt,btm->j", bins, w))
 
 
 def _field(batch, name):
@@ -153,7 +215,103 @@ def optimizer(cfg: ProxyConfig):
     return optax.adam(cfg.lr)
 
 
+class ProxyState(NamedTuple):
+    """The proxy's train state with sequences="episode": TrainState's fields plus the stream
+    of the batch's rows (`init_stream`)."""
+
+    params: Any
+    opt_state: Any
+    step: Any
+    stream: Any
+
+
+def draw_episodes(key, cfg: ProxyConfig, episodes: ds.Episodes, batch_size: int, num_factors: int):
+    """A fresh stream: per row the first row of a uniformly drawn episode (`episodes` indexed
+    with from_start=True), a zero carry, η ~ U(eta_range), a scenario (0 dynamic / 1
+    reduction, p = 1/2) and the reduction's factor mask `keep` [B, M] drawn with that η."""
+    k_ep, k_eta, k_scen, k_keep = jax.random.split(key, 4)
+    lo, hi = cfg.eta_range
+    masks_lib.check_ratio(jnp.asarray([lo, hi]), "eta_range")
+    n = episodes.window_starts.shape[0]
+    eta = jax.random.uniform(k_eta, (batch_size,), minval=lo, maxval=hi)
+    return {"row": episodes.window_starts[jax.random.randint(k_ep, (batch_size,), 0, n)],
+            "carry": jnp.zeros((batch_size, cfg.hidden)),
+            "eta": eta,
+            "scenario": (jax.random.uniform(k_scen, (batch_size,)) < 0.5).astype(jnp.int32),
+            "keep": (jax.random.uniform(k_keep, (batch_size, num_factors)) >= eta[:, None]).astype(jnp.float32)}
+
+
+def stream_masks(key, stream, T: int, M: int):
+    """[B, T, M] masks of the rows' next window: dynamic rows draw each (step, factor) with
+    their η, reduction rows repeat their episode's `keep`."""
+    eta = stream["eta"][:, None, None]
+    dyn = (jax.random.uniform(key, (eta.shape[0], T, M)) >= eta).astype(jnp.float32)
+    red = jnp.broadcast_to(stream["keep"][:, None, :], dyn.shape)
+    return jnp.where(stream["scenario"][:, None, None] == masks_lib.REDUCTION, red, dyn)
+
+
+def create_state(key, params, cfg: ProxyConfig, episodes: ds.Episodes, num_factors: int):
+    """The proxy phase's initial state: a TrainState ("windows"), or a ProxyState with a
+    fresh stream ("episode"; `episodes` from `sequence_index`)."""
+    opt_state = optimizer(cfg).init(params)
+    step = jnp.zeros((), jnp.int32)
+    if cfg.sequences == "windows":
+        return training.TrainState(params, opt_state, step)
+    return ProxyState(params, opt_state, step, draw_episodes(key, cfg, episodes, cfg.batch_size, num_factors))
+
+
+def stream_loss(params, cfg: ProxyConfig, vq_params, windows, codes, mask, h0):
+    """Masked CE over the rows' current windows from their stored carries h0 [B, H];
+    aux = (metrics, carry after the window)."""
+    carry, lg = run_from_indices(params, cfg, vq_params, codes, mask, windows.prev_actions,
+                                 windows.starts, jax.lax.stop_gradient(h0))
+    ce, acc = masked_cross_entropy(lg, codes, mask, windows.valid)
+    return ce, ({"proxy/loss": ce, "proxy/masked_acc": acc, "proxy/observed": mask.mean()}, carry)
+
+
+def make_stream_update(cfg: ProxyConfig):
+    """update(state: ProxyState, (episodes, vq_params, codes [N, M]), key) -> (state, metrics):
+    trains on each row's next `window` steps from its stored carry, then advances the rows
+    (a row past its episode's end starts a new one)."""
+    opt = optimizer(cfg)
+
+    def update(state: ProxyState, batch, key):
+        episodes, vq_params, all_codes = batch
+        k_mask, k_new = jax.random.split(key)
+        st = state.stream
+        windows = ds.windows_at(episodes, st["row"], cfg.window)
+        codes = jax.lax.stop_gradient(all_codes[windows.rows])
+        B, T, M = codes.shape
+        mask = stream_masks(k_mask, st, T, M)
+        grads, (metrics, carry) = jax.grad(stream_loss, has_aux=True)(
+            state.params, cfg, vq_params, windows, codes, mask, st["carry"])
+        ts = training.apply_gradients(training.TrainState(state.params, state.opt_state, state.step), grads, opt)
+        nxt = st["row"] + T
+        done = nxt > episodes.last[st["row"]]
+        fresh = draw_episodes(k_new, cfg, episodes, B, M)
+        moved = {**st, "row": nxt, "carry": carry}
+        stream = jax.tree.map(lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)), f, o),
+                              fresh, moved)
+        return ProxyState(ts.params, ts.opt_state, ts.step, stream), metrics
+
+    return update
+
+
 def make_update(cfg: ProxyConfig, vq_cfg):
+    """The proxy phase's update for cfg.sequences: `make_stream_update` ("episode"; batch =
+    (episodes, vq_params, codes [N, M])) or `make_window_update` ("windows")."""
+    return make_stream_update(cfg) if cfg.sequences == "episode" else make_window_update(cfg, vq_cfg)
+
+
+def make_batch_sampler(cfg: ProxyConfig):
+    """The sampler paired with `make_update`: "episode" hands the data through (the update
+    reads its rows from the stream); "windows" draws windows (`make_sampler`)."""
+    if cfg.sequences == "episode":
+        return lambda key, data: data
+    return make_sampler(sample_sequences(cfg))
+
+
+def make_window_update(cfg: ProxyConfig, vq_cfg):
     """update(state, (windows, vq_params[, codes [B, T, M]]), key) -> (state, metrics).
 
     The frozen encoder travels with the batch so one jitted update serves every seed under
@@ -174,6 +332,17 @@ def make_update(cfg: ProxyConfig, vq_cfg):
     return update
 
 
+def sequence_index(cfg: ProxyConfig, data: ds.Transitions) -> ds.Episodes:
+    """Where training sequences may start (cfg.sequences): only at episodes' first rows
+    ("episode"), or at any row ("windows")."""
+    return ds.make_episodes(data, min_len=1, from_start=cfg.sequences == "episode")
+
+
+def sample_sequences(cfg: ProxyConfig):
+    """sample(key, episodes) -> Windows [cfg.batch_size, cfg.window] from `sequence_index`."""
+    return lambda key, episodes: ds.sample_windows(key, episodes, cfg.batch_size, cfg.window)
+
+
 def make_sampler(sample_windows):
     """sample(key, (source, vq_params[, codes [N, M]])) -> (windows, vq_params[, codes [B, T, M]]).
 
@@ -192,24 +361,44 @@ def make_sampler(sample_windows):
 
 
 def make_train(cfg: ProxyConfig, vq_params, vq_cfg, sample_windows, source=None):
-    """train(state, key, n) -> (state, metrics[n]); `sample_windows(key, source) -> windows`."""
-    return training.scan_updates(make_update(cfg, vq_cfg), make_sampler(sample_windows), (source, vq_params))
+    """train(state, key, n) -> (state, metrics[n]) on mid-episode windows (`make_window_update`);
+    `sample_windows(key, source) -> windows`."""
+    return training.scan_updates(make_window_update(cfg, vq_cfg), make_sampler(sample_windows), (source, vq_params))
+
+
+def make_stream_train(cfg: ProxyConfig, vq_params, vq_cfg, episodes: ds.Episodes):
+    """train(state: ProxyState, key, n) -> (state, metrics[n]) on histories from episode
+    starts (`make_stream_update`); `episodes` from `sequence_index`."""
+    codes = vq.encode_indices(vq_params, vq_cfg, episodes.data.observations)
+    return training.scan_updates(make_stream_update(cfg), lambda key, data: data, (episodes, vq_params, codes))
 
 
 def init_carry(cfg: ProxyConfig, batch_size: int):
     return jnp.zeros((batch_size, cfg.hidden))
 
 
-def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_action):
-    """Single step for acting: obs/mask [B, M], prev_action [B, A] -> (idx [B, M], carry)."""
+def step_logits(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_action):
+    """One GRU step: obs/mask [B, M], prev_action [B, A] -> (logits [B, M, K], carry)."""
     nets = _Nets(cfg, *_sizes(vq_params))
     x = nets.embed.apply(params["embed"], step_inputs(params, cfg, vq_params, vq_cfg, obs, mask, prev_action))
     carry, h = nets.gru.apply(params["gru"], carry, x)
-    idx = predict_indices(_head_logits(nets, params, h), true_indices(vq_params, vq_cfg, obs, mask), mask)
-    return idx, carry
+    return _head_logits(nets, params, h), carry
 
 
-def represent(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action):
-    """Φ̃(τ) for the decision head (`vq.head_features` of the predicted codes), and the new carry."""
-    idx, carry = step(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action)
+def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_action, key=None):
+    """Single step for acting: obs/mask [B, M], prev_action [B, A] -> (idx [B, M], carry).
+
+    With `key` (one PRNG key per row, [B, 2]) masked codes follow cfg.execution (sampled from
+    ω^i, or the argmax); without it they are the argmax (the mode of ω^i)."""
+    lg, carry = step_logits(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action)
+    true = true_indices(vq_params, vq_cfg, obs, mask)
+    if key is not None and cfg.execution == "sample":
+        return sample_indices(key, lg, true, mask), carry
+    return predict_indices(lg, true, mask), carry
+
+
+def represent(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action, key=None):
+    """Φ̃(τ) for the decision head (`vq.head_features` of the predicted codes), and the new
+    carry; `key` [B, 2] as in `step` (the deployed policy always passes it)."""
+    idx, carry = step(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action, key)
     return vq.head_features(vq_params, vq_cfg, idx), carry

@@ -247,3 +247,27 @@ def test_save_rejects_bad_input(tmp_path, actor):
     with pytest.raises(policy_io.PolicyFileError, match="params do not fit"):
         policy_io.save_policy(tmp_path, "x", "raw", actor, bad)
     assert not (tmp_path / "policies" / "x").exists() or not any((tmp_path / "policies" / "x").iterdir())
+
+
+def test_order_policy_samples_masked_codes_with_each_rows_key(order_params):
+    """Default execution samples ω^i: the same keys give the same actions, a row's action
+    does not depend on the other rows of its batch, other keys (or argmax execution) can
+    give others, and argmax execution ignores the key."""
+    obs, mask, prev = _inputs(seed=3, T=1, p_obs=0.3)
+    obs, mask, prev = obs[0], mask[0], prev[0]
+    params = {**order_params, "proxy": {**order_params["proxy"],
+                                        "head": jax.tree.map(lambda x: 0.0 * x, order_params["proxy"]["head"])}}
+    sample = policies.order_policy(VQ_CFG, PROXY_CFG, IQL_CFG)                 # uniform ω^i: logits 0
+    hard = policies.order_policy(VQ_CFG, proxy.ProxyConfig(hidden=16, embed=(16,), head=(16,),
+                                                           execution="argmax"), IQL_CFG)
+    assert PROXY_CFG.execution == "sample"
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4), B), jax.random.split(jax.random.PRNGKey(5), B)
+
+    def act(pol, keys, rows=slice(None)):
+        n = len(range(B)[rows])
+        return pol.act(params, pol.init_carry(params, n), obs[rows], mask[rows], prev[rows], keys[rows])[0]
+
+    np.testing.assert_array_equal(act(sample, k1), act(sample, k1))
+    np.testing.assert_allclose(act(sample, k1, slice(1, 3)), act(sample, k1)[1:3], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(act(sample, k1), act(sample, k2))
+    np.testing.assert_array_equal(act(hard, k1), act(hard, k2))

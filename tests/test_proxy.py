@@ -153,3 +153,116 @@ def test_standardized_inputs_do_not_see_where_the_codebook_drifted():
             assert np.abs(observed).max() < 10.0
         else:
             assert float(jnp.abs(a - b).max()) > 1.0
+
+
+def test_sampled_codes_follow_the_heads_categorical_and_are_keyed():
+    p = np.array([0.6, 0.25, 0.1, 0.05])
+    n = 4000
+    logits = jnp.broadcast_to(jnp.log(jnp.asarray(p)), (n, 2, 4))          # [B, M, K]
+    true = jnp.full((n, 2), 3, jnp.int32)
+    mask = jnp.broadcast_to(jnp.array([1.0, 0.0]), (n, 2))                # factor 0 observed
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    idx = np.asarray(proxy.sample_indices(keys, logits, true, mask))
+    assert (idx[:, 0] == 3).all()                                           # observed keep their code
+    freq = np.bincount(idx[:, 1], minlength=4) / n
+    np.testing.assert_allclose(freq, p, atol=0.03)                          # binomial s.e. <= 0.008
+    np.testing.assert_array_equal(proxy.sample_indices(keys, logits, true, mask), idx)
+    # A row's draw depends on its own key only, not on which rows share the batch.
+    np.testing.assert_array_equal(proxy.sample_indices(keys[7:9], logits[7:9], true[7:9], mask[7:9]), idx[7:9])
+
+
+def test_step_executes_as_configured():
+    vq_cfg, vq_params, obs = _setup()
+    cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
+    params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
+    params = {**params, "head": jax.tree.map(lambda x: 30 * x, params["head"])}   # peaked but not one-hot
+    o, m = obs[:, 0], jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), (256, 3))
+    carry, prev = proxy.init_carry(cfg, 256), jnp.zeros((256, 1))
+    keys = jax.random.split(jax.random.PRNGKey(5), 256)
+    lg, _ = proxy.step_logits(params, cfg, vq_params, vq_cfg, carry, o, m, prev)
+    argmax = proxy.predict_indices(lg, vq.encode_indices(vq_params, vq_cfg, o), m)
+    sampled, _ = proxy.step(params, cfg, vq_params, vq_cfg, carry, o, m, prev, keys)
+    hard = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), execution="argmax")
+    np.testing.assert_array_equal(proxy.step(params, hard, vq_params, vq_cfg, carry, o, m, prev, keys)[0], argmax)
+    np.testing.assert_array_equal(sampled, proxy.sample_indices(keys, lg, argmax, m))
+    assert bool(jnp.any(sampled != argmax))
+    with pytest.raises(ValueError, match="execution"):
+        proxy.ProxyConfig(execution="mode")
+    with pytest.raises(ValueError, match="sequences"):
+        proxy.ProxyConfig(sequences="chunks")
+
+
+def test_accuracy_by_position_matches_a_loop():
+    rng = np.random.default_rng(0)
+    lg = rng.normal(size=(3, 10, 2, 4)).astype(np.float32)
+    target = rng.integers(0, 4, size=(3, 10, 2))
+    mask = (rng.uniform(size=(3, 10, 2)) > 0.5).astype(np.float32)
+    valid = np.ones((3, 10), np.float32)
+    valid[2, 7:] = 0
+    c, n = proxy.accuracy_by_position(jnp.asarray(lg), jnp.asarray(target), jnp.asarray(mask), jnp.asarray(valid), (0, 3, 10))
+    want_c, want_n = np.zeros(2), np.zeros(2)
+    for b in range(3):
+        for t in range(10):
+            for i in range(2):
+                if mask[b, t, i] == 0 and valid[b, t]:
+                    j = 0 if t < 3 else 1
+                    want_n[j] += 1
+                    want_c[j] += lg[b, t, i].argmax() == target[b, t, i]
+    np.testing.assert_array_equal(c, want_c)
+    np.testing.assert_array_equal(n, want_n)
+
+
+def _episodes_data(lengths=(9, 5, 14), M=3, A=1):
+    from order_jax.data import dataset as ds
+
+    n = sum(lengths)
+    obs = _sequences(jax.random.PRNGKey(3), 1, n)[0]
+    ends = np.zeros(n, np.float32)
+    ends[np.cumsum(lengths) - 1] = 1
+    acts = jax.random.uniform(jax.random.PRNGKey(4), (n, A), minval=-1, maxval=1)
+    return ds.Transitions(obs, acts, jnp.zeros(n), obs, jnp.zeros(n), jnp.asarray(ends))
+
+
+def test_episode_sequences_start_at_episode_starts():
+    cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), batch_size=64)
+    data = _episodes_data()
+    episodes = proxy.sequence_index(cfg, data)
+    np.testing.assert_array_equal(episodes.window_starts, [0, 9, 14])
+    stream = proxy.draw_episodes(jax.random.PRNGKey(0), cfg, episodes, 64, 3)
+    assert set(np.asarray(stream["row"]).tolist()) == {0, 9, 14}
+    assert float(jnp.abs(stream["carry"]).max()) == 0.0
+    eta = np.asarray(stream["eta"])
+    assert ((eta >= 0.1) & (eta <= 0.9)).all() and 0 < np.asarray(stream["scenario"]).mean() < 1
+    masks_ = np.asarray(proxy.stream_masks(jax.random.PRNGKey(1), stream, 6, 3))
+    red = np.asarray(stream["scenario"]) == masks.REDUCTION
+    np.testing.assert_array_equal(masks_[red], np.broadcast_to(np.asarray(stream["keep"])[red][:, None], (red.sum(), 6, 3)))
+    assert (masks_[~red].std(1) > 0).any()                    # dynamic rows vary over time
+    windows_cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), sequences="windows")
+    assert len(proxy.sequence_index(windows_cfg, data).window_starts) == 28
+
+
+def test_stream_carry_is_the_policys_carry_from_the_episode_start():
+    """With the parameters frozen (lr = 0), the carry the stream stores after any number of
+    updates equals the one the acting form (proxy.step) reaches from the episode's first step
+    at that row's position; rows that ran past their episode restart one from a zero carry."""
+    vq_cfg, vq_params, _ = _setup()
+    cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), lr=0.0, batch_size=6, window=4, eta_range=(0.0, 0.0))
+    data = _episodes_data()
+    episodes = proxy.sequence_index(cfg, data)
+    params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
+    state = proxy.create_state(jax.random.PRNGKey(1), params, cfg, episodes, 3)
+    train = proxy.make_stream_train(cfg, vq_params, vq_cfg, episodes)
+    first = np.repeat([0, 9, 14], [9, 5, 14])
+    positions = set()
+    for k in range(5):
+        state, metrics = train(state, jax.random.PRNGKey(10 + k), 1)
+        rows = np.asarray(state.stream["row"])
+        for b, r in enumerate(rows):
+            carry = proxy.init_carry(cfg, 1)
+            for t in range(first[r], r):
+                prev = data.actions[t - 1][None] if t > first[r] else jnp.zeros((1, 1))
+                _, carry = proxy.step(params, cfg, vq_params, vq_cfg, carry, data.observations[t][None],
+                                      jnp.ones((1, 3)), prev)
+            np.testing.assert_allclose(state.stream["carry"][b], carry[0], rtol=1e-5, atol=1e-6)
+            positions.add(int(r - first[r]))
+    assert {0, 4, 8} <= positions and max(positions) >= 12     # restarted rows and deep ones

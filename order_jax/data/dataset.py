@@ -4,7 +4,7 @@ and jit-able sampling of transition batches and fixed-length trajectory windows.
 Host side (NumPy, once): ``episode_ends`` (boundaries as the IQL reference finds them, plus
 timeouts), ``episode_returns``, ``from_arrays`` (D4RL-schema dict -> device ``Transitions``),
 ``scale_rewards``, ``make_episodes`` (the window index), ``dataset_stats``.
-Device side (inside jit): ``sample_batch`` and ``sample_windows``.
+Device side (inside jit): ``sample_batch``, ``sample_windows`` and ``windows_at``.
 """
 
 from __future__ import annotations
@@ -154,10 +154,12 @@ def dataset_stats(data: Transitions | Mapping[str, np.ndarray]) -> dict[str, flo
     }
 
 
-def make_episodes(data: Transitions, min_len: int = 1) -> Episodes:
+def make_episodes(data: Transitions, min_len: int = 1, from_start: bool = False) -> Episodes:
     """Window index for :func:`sample_windows`. A window may start at any row that has at least
     ``min_len`` steps left in its episode (episodes shorter than ``min_len`` still offer their
-    first row), so ``min_len`` = T avoids padded windows except in short episodes."""
+    first row), so ``min_len`` = T avoids padded windows except in short episodes.
+    ``from_start``: windows start only at episodes' first rows (each episode equally likely),
+    so a recurrent model run over a window starts from the episode's start."""
     first, lengths = episode_bounds(np.asarray(data.episode_ends))
     ep_first = np.repeat(first, lengths).astype(np.int32)
     ep_last = np.repeat(first + lengths - 1, lengths).astype(np.int32)
@@ -165,6 +167,8 @@ def make_episodes(data: Transitions, min_len: int = 1) -> Episodes:
     left = ep_last - rows + 1
     ep_len = np.repeat(lengths, lengths)
     ok = (left >= min_len) | ((rows == ep_first) & (ep_len < min_len))
+    if from_start:
+        ok = rows == ep_first
     return Episodes(
         data=data,
         first=jnp.asarray(ep_first),
@@ -188,11 +192,17 @@ def sample_batch(key: jax.Array, data: Transitions, batch_size: int) -> Transiti
 def sample_windows(key: jax.Array, episodes: Episodes, batch_size: int, length: int) -> Windows:
     """``batch_size`` windows of ``length`` steps, each starting at a row drawn uniformly from
     ``episodes.window_starts`` and staying inside that row's episode (padded past its end)."""
-    d = episodes.data
-    n = d.rewards.shape[0]
     start = episodes.window_starts[
         jax.random.randint(key, (batch_size,), 0, episodes.window_starts.shape[0])
     ]
+    return windows_at(episodes, start, length)
+
+
+def windows_at(episodes: Episodes, start: jax.Array, length: int) -> Windows:
+    """Windows of ``length`` steps starting at rows ``start`` [B] (any rows, e.g. a stream's
+    current position), each staying inside its start row's episode (padded past its end)."""
+    d = episodes.data
+    n = d.rewards.shape[0]
     t = start[:, None] + jnp.arange(length)[None, :]  # [B, T]
     valid = t <= episodes.last[start][:, None]
     rows = jnp.minimum(t, n - 1)

@@ -1,0 +1,301 @@
+"""The measurements behind docs/RESULTS.md "Deviations from the paper": one run per setting.
+
+    python -m order_jax.experiments.deviations train VARIANT --out DIR [--seeds 0,1,2]
+        [--from RUN_DIR --reuse vq[,head,...]] [--phases P[,P...]]
+    python -m order_jax.experiments.deviations eval DIR [DIR ...] --out FILE.json
+        [--seeds 0,1,2] [--episodes 10] [--ratios 0,0.5]
+    python -m order_jax.experiments.deviations positions DIR [DIR ...] --out FILE.json
+    python -m order_jax.experiments.deviations final-metrics DIR [DIR ...] --phase vq --out FILE.json
+
+VARIANT is a quick-preset config with some of the paper's choices reverted (`VARIANTS`):
+  faithful     the preset as it is: head on z (standardised code vectors), Eq. (3) summed,
+               proxy sequences from episode starts, masked codes sampled at execution;
+  decoded      the head reads Σ(z) (only the head differs: reuse vq and proxy);
+  windows      the proxy trains on mid-episode windows (reuse vq and head);
+  recon_mean   Eq. (3)'s reconstruction averaged over factors (everything retrains);
+  old          all four reverted at once (the earlier defaults).
+`--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
+trains them identically (checked: the phase configs must be equal), so only the rest trains.
+The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
+ways on the same policies (methods "order" and "order_argmax") and the oracle.
+
+`eval` writes, per run directory, mean ± s.e. over training seeds of each method on both
+scenarios (same episodes for every method of a training seed, reproduce.evaluate_run's rule);
+`positions` writes the proxy's masked-code accuracy by position in the episode (whole dataset
+episodes from their first step, η = 0.5, both scenarios). Both record the command and the git
+revision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from order_jax import atomic
+
+VARIANTS = {
+    "faithful": {},
+    "decoded": {"vq": {"head_input": "decoded"}},
+    "windows": {"proxy": {"sequences": "windows"}},
+    "recon_mean": {"vq": {"recon": "mean"}},
+    "old": {"vq": {"head_input": "decoded", "recon": "mean"},
+            "proxy": {"sequences": "windows", "execution": "argmax"}},
+}
+# Bins of the position in the episode for `positions`: [e_j, e_{j+1}).
+POSITION_EDGES = (0, 32, 100, 300, 1000)
+
+
+def variant_config(name: str, seeds, preset: str = "quick"):
+    from order_jax import config
+
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
+    cfg = config.preset(preset, seeds=tuple(seeds))
+    subs = {k: dataclasses.replace(getattr(cfg, k), **v) for k, v in VARIANTS[name].items()}
+    return dataclasses.replace(cfg, **subs)
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _phase_cfg(cfg, phase: str):
+    return getattr(cfg, phase)
+
+
+def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
+    """Copies `phases`' checkpoints from `source` into a new run_dir and writes cfg there.
+    The VQ phase's training does not read head_input (the head's input is computed after it),
+    so it is compared without that field; every other phase must be configured identically."""
+    from order_jax.config import TrainConfig
+
+    src = TrainConfig.from_dict(json.loads((source / "config.json").read_text()))
+    for p in phases:
+        a, b = _phase_cfg(cfg, p), _phase_cfg(src, p)
+        if p == "vq":
+            a, b = dataclasses.replace(a, head_input="codes"), dataclasses.replace(b, head_input="codes")
+        deps_ok = p in ("vq", "raw") or cfg.vq == src.vq or (
+            dataclasses.replace(cfg.vq, head_input="codes") == dataclasses.replace(src.vq, head_input="codes")
+            and p == "proxy")
+        if a != b or cfg.seeds != src.seeds or not deps_ok:
+            raise ValueError(f"--reuse {p}: {source}/config.json trains it differently "
+                             f"(or on another encoder / seeds); it cannot be reused")
+    run_dir.mkdir(parents=True, exist_ok=False)
+    for p in phases:
+        shutil.copytree(source / "checkpoints" / p, run_dir / "checkpoints" / p)
+    atomic.write_json(run_dir / "config.json", cfg.to_dict())
+
+
+def cmd_train(a) -> int:
+    from order_jax import pipeline
+
+    cfg = variant_config(a.variant, a.seeds)
+    out = Path(a.out)
+    resume = a.resume
+    if a.source:
+        reuse_phases(cfg, out, Path(a.source), a.reuse)
+        resume = True
+    phases = a.phases or tuple(p for p in ("vq", "head", "proxy") if p not in a.reuse)
+    t0 = time.time()
+    summary = pipeline.train(cfg, out, resume=resume, log=lambda s: print(s, flush=True), phases=phases)
+    print(f"[deviations] {a.variant}: trained {','.join(phases)} in {time.time() - t0:.0f} s; "
+          f"policies {summary.get('policies')}", flush=True)
+    return 0
+
+
+def _order_variants(spec_cfgs):
+    """(method, Policy) pairs for an ORDER policy folder: sampled and argmax execution."""
+    from order_jax import iql, policies, proxy, vq
+
+    vq_cfg = vq.VQConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["vq"].items()})
+    pc = proxy.ProxyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["proxy"].items()})
+    ic = iql.IQLConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["iql"].items()})
+    return {"order": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="sample"), ic),
+            "order_argmax": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="argmax"), ic)}
+
+
+def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print) -> dict:
+    """{method: curve} for oracle, order (sampled), order_argmax on every training seed."""
+    from order_jax import evaluate, pipeline, policy_io
+    from order_jax.experiments.reproduce import aggregate
+
+    per = {"oracle": {}, "order": {}, "order_argmax": {}}
+    for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
+        oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
+        cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
+        log(f"[deviations] eval oracle seed {seed} ({d})")
+        per["oracle"][seed] = evaluate.evaluate("hopper", oracle, params, cfg, env=env, full_state=True, log=log)
+        _, params, spec = policy_io.load_policy(d, "order", env="hopper")
+        for m, pol in _order_variants(spec["configs"]).items():
+            log(f"[deviations] eval {m} seed {seed} ({d})")
+            cfg = evaluate.SweepConfig(seeds=(seed,), **sweep_kw)
+            per[m][seed] = evaluate.evaluate("hopper", pol, params, cfg, env=env, log=log)
+    return {m: aggregate(v) for m, v in per.items()}
+
+
+def cmd_eval(a) -> int:
+    from order_jax import envs
+
+    env = envs.make_env("hopper")
+    sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, scenarios=("dynamic", "reduction"))
+    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+           "git_revision": git_revision(), "sweep": {**sweep_kw, "train_seeds": list(a.seeds)}, "runs": {}}
+    for d in a.run_dirs:
+        d = Path(d)
+        t0 = time.time()
+        out["runs"][d.name] = {"config": json.loads((d / "config.json").read_text()),
+                               "curves": evaluate_dir(d, a.seeds, sweep_kw, env),
+                               "eval_wall_s": round(time.time() - t0, 1)}
+        atomic.write_json(Path(a.out), out)
+    print(summary_table(out))
+    return 0
+
+
+def summary_table(results: dict) -> str:
+    """Markdown: one row per (run, method), one column per (scenario, η)."""
+    lines = []
+    for name, r in results["runs"].items():
+        for m, c in r["curves"].items():
+            cells = []
+            for si, sc in enumerate(c["scenarios"]):
+                for ei, eta in enumerate(c["ratios"]):
+                    cells.append(f"{sc[:3]} {eta:g}: {c['score_mean'][si][ei]:.1f} ± {c['score_se'][si][ei]:.1f}")
+            lines.append(f"| {name} | {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def position_accuracy(run_dir: Path, seeds, eta: float = 0.5, batch: int = 64, log=print) -> dict:
+    """Masked-code accuracy (argmax) by position bin, over every dataset episode from its
+    first step (padded), masks at `eta` in each scenario, keyed by the episode's index so
+    every run sees the same masks. Per training seed (its saved ORDER policy); mean over seeds."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from order_jax import masks, pipeline, policy_io
+    from order_jax.config import TrainConfig
+    from order_jax.data import dataset as ds
+
+    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    data, *_ = pipeline.load_data(cfg)
+    episodes = ds.make_episodes(data, min_len=1, from_start=True)
+    n_ep = int(episodes.window_starts.shape[0])
+    length = min(int(np.asarray(episodes.last - episodes.first).max()) + 1, POSITION_EDGES[-1])
+    fn = _pos_fn(cfg)
+    params = {s: policy_io.load_policy(d, "order", env=cfg.env)[1]
+              for s, d in pipeline.seed_run_dirs(run_dir, seeds).items()}
+    out = {}
+    for si, scen in enumerate(masks.SCENARIOS):
+        correct = np.zeros((len(params), len(POSITION_EDGES) - 1))
+        count = np.zeros_like(correct)
+        for b0 in range(0, n_ep, batch):
+            idx = jnp.arange(b0, min(b0 + batch, n_ep))
+            w = ds.windows_at(episodes, episodes.window_starts[idx], length)
+            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(1234 + si), i))(idx)
+            m = jax.vmap(lambda k: masks.sample_masks(k, si, eta, 1, length, w.observations.shape[-1])[0])(keys)
+            for j, p in enumerate(params.values()):
+                c, n = fn(p["proxy"], p["vq"], w.observations, m, w.prev_actions, w.valid)
+                correct[j] += np.asarray(c)
+                count[j] += np.asarray(n)
+        acc = correct / np.maximum(count, 1)
+        out[scen] = {"edges": list(POSITION_EDGES), "per_seed": acc.tolist(), "mean": acc.mean(0).tolist(),
+                     "masked_pairs": count[0].tolist()}
+        log(f"[deviations] {run_dir.name} {scen}: accuracy by position {np.round(acc.mean(0), 3).tolist()}")
+    return out
+
+
+_POS_FNS: dict = {}
+
+
+def _pos_fn(cfg):
+    import jax
+
+    from order_jax import proxy, vq
+
+    key = (cfg.vq, cfg.proxy)
+    if key not in _POS_FNS:
+        def one(pp, vp, obs, m, prev, valid):
+            lg = proxy.logits(pp, cfg.proxy, vp, cfg.vq, obs, m, prev)
+            return proxy.accuracy_by_position(lg, vq.encode_indices(vp, cfg.vq, obs), m, valid, POSITION_EDGES)
+
+        _POS_FNS[key] = jax.jit(one)
+    return _POS_FNS[key]
+
+
+def cmd_positions(a) -> int:
+    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+           "git_revision": git_revision(), "eta": 0.5, "runs": {}}
+    for d in a.run_dirs:
+        out["runs"][Path(d).name] = position_accuracy(Path(d), a.seeds)
+        atomic.write_json(Path(a.out), out)
+    return 0
+
+
+def cmd_final_metrics(a) -> int:
+    """The last logged chunk of `--phase` in each run's metrics.jsonl (per seed and mean)."""
+    import numpy as np
+
+    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+           "git_revision": git_revision(), "phase": a.phase, "runs": {}}
+    for d in a.run_dirs:
+        rows = [json.loads(line) for line in (Path(d) / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        last = [r for r in rows if r["phase"] == a.phase]
+        if not last:
+            print(f"deviations: error: {d}/metrics.jsonl: no row of phase {a.phase!r}", file=sys.stderr)
+            return 2
+        r = last[-1]
+        out["runs"][Path(d).name] = {"step": r["step"], "per_seed": r["metrics"],
+                                     "mean": {k: float(np.mean(v)) for k, v in r["metrics"].items()}}
+    atomic.write_json(Path(a.out), out)
+    print(json.dumps({k: v["mean"] for k, v in out["runs"].items()}, indent=1))
+    return 0
+
+
+def _ints(text):
+    return [int(t) for t in text.split(",") if t.strip()]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("variant", choices=list(VARIANTS))
+    t.add_argument("--out", required=True)
+    t.add_argument("--seeds", type=_ints, default=[0, 1, 2])
+    t.add_argument("--from", dest="source", default=None)
+    t.add_argument("--reuse", type=lambda s: tuple(x for x in s.split(",") if x), default=())
+    t.add_argument("--phases", type=lambda s: tuple(x for x in s.split(",") if x), default=None)
+    t.add_argument("--resume", action="store_true")
+    e = sub.add_parser("eval")
+    e.add_argument("run_dirs", nargs="+")
+    e.add_argument("--out", required=True)
+    e.add_argument("--seeds", type=_ints, default=[0, 1, 2])
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--ratios", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.5])
+    q = sub.add_parser("positions")
+    q.add_argument("run_dirs", nargs="+")
+    q.add_argument("--out", required=True)
+    q.add_argument("--seeds", type=_ints, default=[0, 1, 2])
+    f = sub.add_parser("final-metrics")
+    f.add_argument("run_dirs", nargs="+")
+    f.add_argument("--phase", default="vq")
+    f.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    if a.cmd == "train" and bool(a.source) != bool(a.reuse):
+        p.error("--from and --reuse go together")
+    return {"train": cmd_train, "eval": cmd_eval, "positions": cmd_positions,
+            "final-metrics": cmd_final_metrics}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
