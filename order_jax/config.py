@@ -2,13 +2,16 @@
 
 Presets:
   quick  the default; finishes on the embedded hopper-medium data in under 10 minutes on a
-         2-core CPU, compile included (small step counts, the reference network sizes); its
-         decision head reads the decoded codes Σ(z) (VQConfig.head_input = "decoded").
+         2-core CPU, compile included (small step counts, the reference network sizes).
   paper  the paper's scale: 200k encoder steps at batch 1024, K = 50 codes, 1M IQL steps,
-         200k proxy steps on 64 windows × 64 steps; its head reads Σ(z) too, and its proxy
-         the codes standardised per factor (ProxyConfig.standardize_codes): at this scale the
-         codebook drifts far from the origin.
+         200k proxy steps on 64 sequences × 64 steps; its proxy reads the codes standardised
+         per factor too (ProxyConfig.standardize_codes): at this scale the codebook drifts
+         far from the origin.
   tiny   a few steps of tiny networks, for tests and smoke runs.
+Every preset follows the paper: the decision head reads z, the concatenated per-factor code
+vectors, standardised per factor by their own codebook (VQConfig.head_input="standardized",
+a fixed affine map of z); Eq. (3) sums the reconstruction over factors; the proxy trains on
+sequences from episode starts and samples masked codes at execution (ProxyConfig defaults).
 Configs round-trip through JSON (`to_dict` / `from_dict`), which is how a run directory
 records what trained it and how `--resume` refuses a checkpoint from another config.
 """
@@ -89,9 +92,7 @@ def preset(name: str, **overrides) -> TrainConfig:
     """The named preset with field overrides (e.g. env=, dataset=, seeds=)."""
     if name == "quick":
         cfg = TrainConfig(
-            # The head reads Σ(z), the decoding of the codes (measured: oracle 58.7 vs 47.3 with
-            # the code vectors at this scale; see README "Results").
-            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000, head_input="decoded"),
+            vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000, head_input="standardized"),
             head=IQLConfig(steps=20_000),
             raw=IQLConfig(steps=20_000),
             proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
@@ -100,16 +101,17 @@ def preset(name: str, **overrides) -> TrainConfig:
         cfg = TrainConfig(
             # Over 200k steps hopper's code vectors drift to |e| ≈ 94 (std ≈ 1 around offsets of
             # ≈ 13): an IQL head reading them raw saturated its tanh actor (every |a| = 1, oracle
-            # score 0.8 after 100k updates). So the head reads Σ(z), as in the quick preset, and
-            # the proxy reads the codes standardised per factor.
-            vq=VQConfig(num_codes=50, code_dim=2, batch_size=1024, steps=200_000, head_input="decoded"),
+            # score 0.8 after 100k updates). So the head and the proxy read the code vectors
+            # standardised per factor.
+            vq=VQConfig(num_codes=50, code_dim=2, batch_size=1024, steps=200_000, head_input="standardized"),
             head=IQLConfig(steps=1_000_000),
             raw=IQLConfig(steps=1_000_000),
             proxy=ProxyConfig(batch_size=64, window=64, steps=200_000, standardize_codes=True),
             chunk=5000, checkpoint_every=4, preset="paper")
     elif name == "tiny":
         cfg = TrainConfig(
-            vq=VQConfig(num_codes=8, code_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=64, steps=40),
+            vq=VQConfig(num_codes=8, code_dim=2, enc_hidden=(16,), dec_hidden=(32,), batch_size=64, steps=40,
+                        head_input="standardized"),
             head=IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
             raw=IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
             proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
