@@ -109,8 +109,9 @@ def points(rng, count):
         lambda: {"spec": {"kind": "write", "match": "summary.json"}},
         lambda: {"spec": {"kind": "write", "match": "config.json"}},
     ]
-    # Each kind once, then more of the in-process kinds (their n and delay drawn again).
-    picks = list(range(len(menu))) + [int(i) for i in rng.integers(3, len(menu), size=count - len(menu))]
+    # Each kind once, then more of the in-process kinds whose point is drawn (n, delay): append,
+    # commit, save, a policy file.
+    picks = list(range(len(menu))) + [int(i) for i in rng.integers(3, 7, size=count - len(menu))]
     return [menu[i]() for i in picks]
 
 
