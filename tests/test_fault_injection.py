@@ -11,7 +11,7 @@ config.json existed, the plain command again) must finish with exit 0 and leave 
 policy bytes, and the same per-chunk metrics, as the uninterrupted run.
 
 Subprocesses share one JAX compilation cache, filled by the uninterrupted run, so a resume
-does not compile again (the fast tier's two points then cost seconds); runs killed during a
+does not compile again; runs killed during a
 compile run without it, so that they do compile. The slow test runs 13 points, the fast one 2.
 """
 

@@ -22,6 +22,7 @@ FORMATS = ("d4rl", "d4rl_nonext", "own", "minari")
 FLOATS = (np.float16, np.float32, np.float64)
 FLAGS = (np.bool_, np.uint8, np.int32, np.float32)
 N_CASES = 48
+READER_NAMES = {"d4rl": "d4rl", "d4rl_nonext": "d4rl", "own": FORMAT_NAME, "minari": "minari"}
 
 
 def _episodes(rng, fmt):
@@ -108,7 +109,7 @@ def test_random_valid_file_loads_with_the_right_counts(i, tmp_path):
     path = write_case(case, tmp_path / "data.hdf5", rng)
     arrays, meta = read_dataset(path, expected_obs_dim=case["m"], expected_act_dim=case["a"])
     want = expected(case)
-    assert meta["format"]["name"] == {"d4rl_nonext": "d4rl"}.get(case["fmt"], case["fmt"]).replace("own", FORMAT_NAME)
+    assert meta["format"]["name"] == READER_NAMES[case["fmt"]]
     for k, v in want.items():
         np.testing.assert_array_equal(arrays[k], v, err_msg=k)
     if case["fmt"] == "minari":
