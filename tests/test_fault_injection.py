@@ -11,7 +11,7 @@ config.json existed, the plain command again) must finish with exit 0 and leave 
 policy bytes, and the same per-chunk metrics, as the uninterrupted run.
 
 Subprocesses share one JAX compilation cache, filled by the uninterrupted run, so a resume
-does not compile again (the fast tier's two points then cost seconds); runs killed during a
+does not compile again; runs killed during a
 compile run without it, so that they do compile. The slow test runs 13 points, the fast one 2.
 """
 
@@ -109,8 +109,9 @@ def points(rng, count):
         lambda: {"spec": {"kind": "write", "match": "summary.json"}},
         lambda: {"spec": {"kind": "write", "match": "config.json"}},
     ]
-    # Each kind once, then more of the in-process kinds (their n and delay drawn again).
-    picks = list(range(len(menu))) + [int(i) for i in rng.integers(3, len(menu), size=count - len(menu))]
+    # Each kind once, then more of the in-process kinds whose point is drawn (n, delay): append,
+    # commit, save, a policy file.
+    picks = list(range(len(menu))) + [int(i) for i in rng.integers(3, 7, size=count - len(menu))]
     return [menu[i]() for i in picks]
 
 
