@@ -151,3 +151,24 @@ def test_bench_paper_quick_projects_every_phase(tmp_path):
         assert math.isfinite(r["updates_per_s"]) and r["updates_per_s"] > 0
         assert r["projected_s"] == pytest.approx(r["steps"] / r["updates_per_s"])
     assert "| tiny   | proxy" in run.stdout or "| tiny | proxy" in run.stdout
+
+
+@pytest.mark.slow
+def test_bench_eval_quick_prints_the_three_peers_and_the_ratio(tmp_path):
+    out = tmp_path / "bench_eval.json"
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    r = subprocess.run([sys.executable, os.path.join(BENCH, "bench_eval.py"), "--quick", "--batch", "8",
+                        "--steps", "12", "--out", str(out)], capture_output=True, text=True,
+                       timeout=1800, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.strip().splitlines()
+    for peer in ("mjx sweep", "mujoco.batch", "one episode at a time"):
+        assert any(line.startswith(peer) for line in lines), peer
+    assert lines[-1].startswith("sweep / mujoco.batch = ")
+    doc = json.loads(out.read_text())
+    rates = doc["env_steps_per_s"]
+    assert all(_finite_positive(x) for x in rates["mjx_sweep"] + rates["mujoco_batch"])
+    assert _finite_positive(rates["one_at_a_time"])
+    ratio = float(lines[-1].split("=")[1])
+    assert abs(ratio - doc["sweep_over_mujoco_batch"]) < 0.006
