@@ -4,7 +4,7 @@
 For every method in both files and every (scenario, η): the two mean normalised scores, their
 difference and its standard error (the cells hold the same episodes — same start states, masks
 and policy keys — so the per-episode differences are paired), and |diff| / s.e.; plus each
-file's wall time and per-method timings. Writes a small JSON summary with --out.
+file's wall time and per-method run time. Writes a small JSON summary with --out.
 
     python benchmarks/compare_eval_runs.py A.json B.json [--out FILE.json]
 """
@@ -44,8 +44,8 @@ def compare(a: dict, b: dict) -> dict:
                               "z": float(d.mean() / se) if se > 0 else float("nan")})
     return {"cells": cells,
             "wall_s": {"a": a.get("total_wall_s"), "b": b.get("total_wall_s")},
-            "timings": {"a": {m: r["timings"] for m, r in a["methods"].items()},
-                        "b": {m: r["timings"] for m, r in b["methods"].items()}}}
+            "run_s": {"a": {m: r["timings"]["run_s"] for m, r in a["methods"].items()},
+                      "b": {m: r["timings"]["run_s"] for m, r in b["methods"].items()}}}
 
 
 def main(argv=None):
