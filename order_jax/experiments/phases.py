@@ -156,10 +156,9 @@ def _checkpoint_path(log_path: Path, name: str) -> Path:
     return log_path.parent / "checkpoints" / f"extras-{name}.msgpack"
 
 
-def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
+def _checkpointed(name: str, state, log_path: Path, ident: dict, log: Callable):
     """(state, chunks done) from the phase's checkpoint when it was written by the same
-    config and seeds (`ident`), else (state, 0); log rows of chunks after it are dropped, so a
-    resumed phase logs each chunk once."""
+    config and seeds (`ident`), else (state, 0)."""
     from flax import serialization
 
     path = _checkpoint_path(log_path, name)
@@ -174,12 +173,18 @@ def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
         log(f"[{name}] checkpoint {path} is from another config or seeds; starting over")
         return state, 0
     saved = serialization.from_bytes({"chunks": np.int64(0), "state": state}, path.read_bytes())
-    state, done = saved["state"], int(saved["chunks"])
+    log(f"[{name}] resumed from {path} after {int(saved['chunks'])} chunks")
+    return saved["state"], int(saved["chunks"])
+
+
+def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
+    """_checkpointed, and the log rows of this phase's chunks from there on dropped (a killed
+    call may have logged chunks after its last checkpoint), so each chunk is logged once."""
+    state, done = _checkpointed(name, state, log_path, ident, log)
     if log_path.exists():
         keep = [x for x in log_path.read_text().splitlines()
                 if x.strip() and not (json.loads(x)["phase"] == name and json.loads(x)["chunk"] >= done)]
         atomic.write_text(log_path, "".join(k + "\n" for k in keep))
-    log(f"[{name}] resumed from {path} after {done} chunks")
     return state, done
 
 
