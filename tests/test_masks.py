@@ -148,3 +148,22 @@ def test_official_masks_are_nested_across_eta_for_one_key():
     k_dyn, _ = jax.random.split(jax.random.split(k, 1)[0])
     np.testing.assert_array_equal(np.asarray(masks.sample_masks(k, "dynamic", 0.4, 1, T, M)[0]),
                                   np.asarray(masks.dynamic_missing(k_dyn, 0.4, T, M)))
+
+
+def test_eval_cli_lists_and_accepts_every_mask_scenario(tmp_path, capsys):
+    """eval.py's --scenarios help names every scenario of masks.EVAL_SCENARIOS, and parses
+    'official' (argparse exits 2 on an unknown one)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("eval_cli", Path(__file__).parent.parent / "eval.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    p = cli.build_parser()
+    text = " ".join(p.format_help().split())
+    for name in masks.EVAL_SCENARIOS:
+        assert name in text
+    cli.check_args(p, p.parse_args([str(tmp_path), "--scenarios", "dynamic,official"]))   # no error
+    with pytest.raises(SystemExit) as e:
+        cli.check_args(p, p.parse_args([str(tmp_path), "--scenarios", "offical"]))
+    assert e.value.code == 2 and "--scenarios: unknown scenario 'offical'" in capsys.readouterr().err
