@@ -53,7 +53,8 @@ class ProxyConfig:
     head: Sequence[int] = (256,)    # MLP head to M×K logits (authors' code: [256])
     lr: float = 1e-3
     batch_size: int = 64            # sequences per batch
-    window: int = 64                # steps per sequence
+    window: int = 64                # steps per sequence and update ("episode": a row's
+                                    # consecutive windows make up its episode)
     steps: int = 20_000
     eta_range: tuple = (0.1, 0.9)
     # Read the observed factors' codes standardised per factor (vq.standardized_codes), not
@@ -217,7 +218,7 @@ def optimizer(cfg: ProxyConfig):
 
 class ProxyState(NamedTuple):
     """The proxy's train state with sequences="episode": TrainState's fields plus the stream
-    of the batch's rows (`init_stream`)."""
+    of the batch's rows (`draw_episodes`: row, carry, eta, scenario, keep; each [B, ...])."""
 
     params: Any
     opt_state: Any

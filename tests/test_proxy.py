@@ -175,7 +175,6 @@ def test_step_executes_as_configured():
     vq_cfg, vq_params, obs = _setup()
     cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
     params = proxy.init(jax.random.PRNGKey(0), cfg, 3, 8, 2, 1)
-    params = {**params, "head": jax.tree.map(lambda x: 30 * x, params["head"])}   # peaked but not one-hot
     o, m = obs[:, 0], jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), (256, 3))
     carry, prev = proxy.init_carry(cfg, 256), jnp.zeros((256, 1))
     keys = jax.random.split(jax.random.PRNGKey(5), 256)

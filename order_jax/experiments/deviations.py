@@ -69,27 +69,29 @@ def git_revision() -> str:
         return "unknown"
 
 
-def _phase_cfg(cfg, phase: str):
-    return getattr(cfg, phase)
+# What each phase's training reads from the config: its own section, plus the encoder's for
+# the phases trained on Φ. head_input changes how Φ is read, not how Φ is trained, so the VQ
+# phase is compared without it (tests/test_pipeline.py checks that its numbers are identical).
+READS = {"vq": ("vq",), "head": ("vq", "head"), "proxy": ("vq", "proxy")}
+
+
+def _reads(cfg, phase: str):
+    vq_cfg = cfg.vq if phase == "head" else dataclasses.replace(cfg.vq, head_input="codes")
+    return tuple(vq_cfg if part == "vq" else getattr(cfg, part) for part in READS[phase])
 
 
 def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
     """Copies `phases`' checkpoints from `source` into a new run_dir and writes cfg there.
-    The VQ phase's training does not read head_input (the head's input is computed after it),
-    so it is compared without that field; every other phase must be configured identically."""
+    Each reused phase must be trained identically in both configs (same seeds and the same
+    config sections it reads, `READS`); a ValueError names the phase otherwise."""
     from order_jax.config import TrainConfig
 
     src = TrainConfig.from_dict(json.loads((source / "config.json").read_text()))
     for p in phases:
-        a, b = _phase_cfg(cfg, p), _phase_cfg(src, p)
-        if p == "vq":
-            a, b = dataclasses.replace(a, head_input="codes"), dataclasses.replace(b, head_input="codes")
-        deps_ok = p in ("vq", "raw") or cfg.vq == src.vq or (
-            dataclasses.replace(cfg.vq, head_input="codes") == dataclasses.replace(src.vq, head_input="codes")
-            and p == "proxy")
-        if a != b or cfg.seeds != src.seeds or not deps_ok:
-            raise ValueError(f"--reuse {p}: {source}/config.json trains it differently "
-                             f"(or on another encoder / seeds); it cannot be reused")
+        if p not in READS:
+            raise ValueError(f"--reuse: expected phases from {', '.join(READS)}, got {p!r}")
+        if cfg.seeds != src.seeds or _reads(cfg, p) != _reads(src, p):
+            raise ValueError(f"--reuse {p}: {source}/config.json trains it differently; it cannot be reused")
     run_dir.mkdir(parents=True, exist_ok=False)
     for p in phases:
         shutil.copytree(source / "checkpoints" / p, run_dir / "checkpoints" / p)
@@ -147,7 +149,8 @@ def cmd_eval(a) -> int:
     from order_jax import envs
 
     env = envs.make_env("hopper")
-    sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, scenarios=("dynamic", "reduction"))
+    sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, scenarios=("dynamic", "reduction"),
+                    episode_length=a.max_steps)
     out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
            "git_revision": git_revision(), "sweep": {**sweep_kw, "train_seeds": list(a.seeds)}, "runs": {}}
     for d in a.run_dirs:
@@ -282,6 +285,7 @@ def main(argv=None) -> int:
     e.add_argument("--seeds", type=_ints, default=[0, 1, 2])
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--ratios", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.5])
+    e.add_argument("--max-steps", type=int, default=None, help="episode length (default: the env's); smoke tests")
     q = sub.add_parser("positions")
     q.add_argument("run_dirs", nargs="+")
     q.add_argument("--out", required=True)
