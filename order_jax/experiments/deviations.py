@@ -119,9 +119,11 @@ def _order_variants(spec_cfgs):
     """(method, Policy) pairs for an ORDER policy folder: sampled and argmax execution."""
     from order_jax import iql, policies, proxy, vq
 
-    vq_cfg = vq.VQConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["vq"].items()})
-    pc = proxy.ProxyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["proxy"].items()})
-    ic = iql.IQLConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_cfgs["iql"].items()})
+    def build(cls, fields):
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+    vq_cfg, pc, ic = (build(c, spec_cfgs[n]) for c, n in
+                      ((vq.VQConfig, "vq"), (proxy.ProxyConfig, "proxy"), (iql.IQLConfig, "iql")))
     return {"order": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="sample"), ic),
             "order_argmax": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="argmax"), ic)}
 
