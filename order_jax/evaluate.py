@@ -336,15 +336,17 @@ def _program(env, policy, T, M, block, queue, devices):
 
 def _calls(n: int, queue: int, ndev: int):
     """Row order of each program call: [calls, ndev, queue] indices into the n rows (-1 =
-    empty). Rows are dealt round-robin over the devices so each gets a share of every cell."""
-    per_call = queue * ndev
+    empty). The rows are put in one fixed pseudo-random order (so every queue holds a mix of
+    cells, and devices get similar work) and cut into queues of `queue` rows; queue k runs on
+    device k % ndev in call k // ndev. Each queue is a fresh loop, so which slot and step a
+    row gets depends on its queue only — not on the device count."""
+    order = np.random.default_rng(0).permutation(n)
+    queues = [order[i:i + queue] for i in range(0, n, queue)]
     plan = []
-    for c0 in range(0, n, per_call):
-        chunk = np.arange(c0, min(c0 + per_call, n))
+    for c in range(0, len(queues), ndev):
         shards = np.full((ndev, queue), -1, np.int64)
-        for d in range(ndev):
-            mine = chunk[d::ndev]
-            shards[d, :len(mine)] = mine
+        for d, q in enumerate(queues[c:c + ndev]):
+            shards[d, :len(q)] = q
         plan.append(shards)
     return plan
 

@@ -386,3 +386,12 @@ def test_compile_cache_directory_and_switch(monkeypatch, tmp_path):
     monkeypatch.setenv(compile_cache.ENV_VAR, "OFF")
     assert compile_cache.default_dir() is None
     assert compile_cache.enable(None) is None and compile_cache.enable("off") is None
+
+
+def test_queues_do_not_depend_on_the_device_count():
+    n, q = 1300, 512
+    one, two = evaluate._calls(n, q, 1), evaluate._calls(n, q, 2)
+    queues = lambda plan: [tuple(s[s >= 0]) for shards in plan for s in shards if (s >= 0).any()]
+    assert queues(one) == queues(two)                     # the same queues, in the same order
+    assert len(one) == 3 and len(two) == 2 and two[1][1].max() == -1   # 3 queues, one empty slot
+    assert sorted(np.concatenate(queues(one))) == list(range(n))       # every row exactly once
