@@ -350,6 +350,8 @@ def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="MJX's vmapped step is slot-dependent in float32 "
+                   "(benchmarks/slot_dependence.py); docs/EVAL.md, 'A finding'")
 def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
     """The real physics (float32 rounding is where shapes would show): one (seed, episode,
     scenario, η) cell evaluated alone and inside a larger sweep — several program calls, other
