@@ -350,6 +350,8 @@ def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="MJX's vmapped step is slot-dependent in float32 "
+                   "(benchmarks/slot_dependence.py); docs/EVAL.md, 'A finding'")
 def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
     """The real physics (float32 rounding is where shapes would show): one (seed, episode,
     scenario, η) cell evaluated alone and inside a larger sweep — several program calls, other
@@ -386,3 +388,12 @@ def test_compile_cache_directory_and_switch(monkeypatch, tmp_path):
     monkeypatch.setenv(compile_cache.ENV_VAR, "OFF")
     assert compile_cache.default_dir() is None
     assert compile_cache.enable(None) is None and compile_cache.enable("off") is None
+
+
+def test_queues_do_not_depend_on_the_device_count():
+    n, q = 1300, 512
+    one, two = evaluate._calls(n, q, 1), evaluate._calls(n, q, 2)
+    queues = lambda plan: [tuple(s[s >= 0]) for shards in plan for s in shards if (s >= 0).any()]
+    assert queues(one) == queues(two)                     # the same queues, in the same order
+    assert len(one) == 3 and len(two) == 2 and two[1][1].max() == -1   # 3 queues, one empty slot
+    assert sorted(np.concatenate(queues(one))) == list(range(n))       # every row exactly once
