@@ -11,10 +11,12 @@ accumulating after termination. The queue is split over all JAX devices (`shard_
 draw comes from the row's own key.
 
 Shapes are fixed (block_rows slots, queue_rows rows per device per call, whatever the sweep's
-size): a row's computation is the same vmapped program at any slot, so a (seed, episode,
-scenario, η) cell's return does not depend on which other cells share the sweep, nor on the
-device count (tested with `==`). A sweep larger than one call runs several calls of the same
-program; a smaller one leaves queue entries empty, and empty entries are never stepped.
+size), so the compiled program does not depend on the sweep: a larger sweep runs several
+calls of the same program, a smaller one leaves queue entries empty (never stepped). Rows
+are cut into queues from one fixed order, queue k on device k % D, so a row's slot and step
+do not depend on the device count. A row's float32 result does depend on its slot in MJX's
+vmapped step (benchmarks/slot_dependence.py), so a cell can end differently in a sweep of
+another composition; docs/EVAL.md has the measurement and the fix not built yet.
 
 Keys: row (seed s, episode e) uses k = fold_in(PRNGKey(s), e); its reset state, its mask
 uniforms and its policy keys are all derived from k alone, so every (scenario, η) sees the same
