@@ -19,6 +19,7 @@ class _State:
     obs: jnp.ndarray
     reward: jnp.ndarray
     done: jnp.ndarray
+    pos: jnp.ndarray  # the same array as obs, as brax's pipeline_state.q is its qpos
 
 
 class _Bandit:
@@ -29,13 +30,14 @@ class _Bandit:
         self.episode_done = episode_done
 
     def reset(self, key):
-        return _State(obs=jnp.ones((2,)), reward=jnp.float32(0.0), done=jnp.float32(0.0))
+        obs = 1.0 + 0.0 * jax.random.uniform(key, (2,))
+        return _State(obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0), pos=obs)
 
     def step(self, state, action):
         r = -jnp.sum((action - 0.3) ** 2) * 10.0
         done = jnp.float32(1.0 if self.episode_done else 0.0)
         obs = state.obs + 0.01 * jnp.sum(action)  # next obs depends on the action
-        return _State(obs=obs, reward=r, done=done)
+        return _State(obs=obs, reward=r, done=done, pos=obs)
 
 
 def _settings(**kw):

@@ -495,6 +495,7 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
     a small pure-jnp env instead.
     """
     import jax
+    import jax.numpy as jnp
 
     if env_obj is None:
         from order_jax.envs import get_spec, make_env, normalized_score
@@ -557,10 +558,15 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
     chunk = make_chunk(env_obj, settings, act_dim, settings.eval_every // settings.num_envs)
     evaluate = make_evaluator(env_obj, make_act(settings, act_dim), settings.eval_episodes,
                               settings.episode_length)
-    state = jax.device_put(state)
     t0 = time.time()
     step = step0
     while step < end:
+        # the chunk donates its input, and XLA refuses one buffer donated twice: brax envs
+        # share one zeros array among several State fields, so give every leaf its own copy
+        # (the replay buffer's arrays are distinct already and are not copied)
+        state = {**jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True),
+                                          {k: v for k, v in state.items() if k != "buffer"}),
+                 "buffer": jax.device_put(state["buffer"])}
         state, out = chunk(state)
         out = jax.device_get(out)
         trans = out["transitions"]
