@@ -1,4 +1,4 @@
-"""Benchmarks of order-jax's jitted core against peers measured in the same run (issue #7).
+"""Benchmarks of order-jax's jitted core against peers measured in the same run.
 
 Blocks (each: calls/s and items/s after warm-up, median of repeats, compile time apart,
 every timed call ends in `block_until_ready`):

@@ -69,7 +69,7 @@ class PhysicsOptions:
 
 MJX_DEFAULT = PhysicsOptions()
 # 1 solver iteration / 4 line-search iterations: ~4x faster per env step on this CPU
-# (DESIGN.md; our own figures in docs/ENVS.md), and a hopper policy trained under it keeps its
+# (docs/ENVS.md), and a hopper policy trained under it keeps its
 # return under the default options. Not safe everywhere: halfcheetah went NaN in PPO with it.
 FAST = PhysicsOptions(iterations=1, ls_iterations=4)
 
@@ -142,7 +142,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
                      "-1 < qpos[2] < 1; truncated at 1000 steps"),
         d4rl_random=1.629008, d4rl_expert=4592.3,
         physics=FAST,
-        physics_note=("iterations 1 / ls 4: PPO trains under it without NaN (DESIGN.md); "
+        physics_note=("iterations 1 / ls 4: PPO trains under it without NaN; "
                       "same speed/fidelity trade as hopper"),
         dt=0.008,
     ),
@@ -153,7 +153,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         d4rl_random=-280.178953, d4rl_expert=12135.0,
         physics=MJX_DEFAULT,
         physics_note=("default MJX options (iterations 4 / ls 50): PPO under iterations 1 / "
-                      "ls 4 went NaN within 256k steps (DESIGN.md)"),
+                      "ls 4 went NaN within 256k steps"),
         dt=0.05,
     ),
 }

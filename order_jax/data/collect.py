@@ -11,7 +11,7 @@ CLI (python -m order_jax.data.collect ...):
   stats FILE... [--json OUT]    datasets' statistics.
 
 Holds:
-  PPOSettings, default_ppo_settings(env)   the PPO settings measured to work here (DESIGN.md).
+  PPOSettings, default_ppo_settings(env)   the PPO settings measured to work here.
   train_behaviour(env, run_dir, ...)        resumable brax PPO run; writes a checkpoint and a
                                             progress line (eval return) every eval interval.
   list_checkpoints(run_dir), load_params(path, env, settings), save_policy(...)
@@ -29,7 +29,7 @@ Holds:
 Design notes:
   * brax 0.14.2's trainers call `jax.device_put_replicated`, which jax 0.10.2 no longer exports;
     `_patch_jax()` re-exports jax's own internal implementation before the trainers are used
-    (the DESIGN.md shim; no version pin needed).
+    (a one-line shim; no version pin needed).
   * The CLI asks XLA for 2 host devices (before jax initialises its backend): PPO pmaps over
     them, recording shards its env batch over them with `jax.shard_map`. Each env carries its
     own key, so the recorded data do not depend on the number of devices.
@@ -84,7 +84,7 @@ def _patch_jax():
 
 @dataclasses.dataclass(frozen=True)
 class PPOSettings(JSONSettings):
-    """brax PPO settings (DESIGN.md: ~11k env-steps/s on MJX hopper, 2 host devices)."""
+    """brax PPO settings (~11k env-steps/s on MJX hopper, 2 host devices, measured here)."""
 
     num_timesteps: int = 3_000_000
     num_evals: int = 41            # eval + checkpoint every num_timesteps / (num_evals - 1)
@@ -103,7 +103,7 @@ class PPOSettings(JSONSettings):
 
 
 def default_ppo_settings(env: str) -> PPOSettings:
-    if env == "hopper":   # 3169 return at 2.6M steps (DESIGN.md)
+    if env == "hopper":   # 3169 return at 2.6M steps, measured here
         return PPOSettings(num_timesteps=3_000_000, num_evals=41)
     if env == "walker2d":  # ~1600-2000 at 5-6M steps
         return PPOSettings(num_timesteps=6_000_000, num_evals=41)

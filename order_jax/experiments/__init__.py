@@ -1,4 +1,4 @@
-"""Experiments of issue #6: training drivers for the extra methods (`phases`), the
+"""Experiments: training drivers for the extra methods (`phases`), the
 reproduction CLI (`reproduce`) and the representation-alignment measure (`alignment`).
 
 Importing this package registers the baselines' policy kinds ("iql_r", "continuous",

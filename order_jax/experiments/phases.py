@@ -1,4 +1,4 @@
-"""Training drivers for the methods the paper compares ORDER with (issue #6), in the
+"""Training drivers for the methods the paper compares ORDER with, in the
 pipeline's style: every phase is `pipeline._vmapped_chunk` — `chunk` scanned updates in one
 jitted call, vmapped over training seeds — driven by a short host loop over chunks that
 logs per-chunk mean metrics to RUN_DIR/experiments.jsonl and refuses non-finite metrics.
