@@ -237,7 +237,9 @@ def main(argv=None) -> int:
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps,
-                               **({} if a.block_rows is None else {"block_rows": a.block_rows}),
+                               **({} if a.block_rows is None else {
+                                   "block_rows": a.block_rows,
+                                   "queue_rows": max(evaluate.QUEUE_ROWS, a.block_rows)}),
                                fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "

@@ -93,8 +93,12 @@ def _build_order(spec: dict, where: str):
     from order_jax import iql, proxy, vq
 
     c = _configs(spec, where, ("vq", "proxy", "iql"))
+    proxy_c = c["proxy"]
+    if isinstance(proxy_c, dict) and "execution" not in proxy_c:
+        # Specs written before `execution` existed acted by the argmax: keep them doing so.
+        proxy_c = {**proxy_c, "execution": "argmax"}
     return policies.order_policy(_config(vq.VQConfig, c["vq"], f"{where}: configs.vq"),
-                                 _config(proxy.ProxyConfig, c["proxy"], f"{where}: configs.proxy"),
+                                 _config(proxy.ProxyConfig, proxy_c, f"{where}: configs.proxy"),
                                  _config(iql.IQLConfig, c["iql"], f"{where}: configs.iql"))
 
 

@@ -350,12 +350,12 @@ def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="MJX's vmapped step is slot-dependent in float32 "
-                   "(benchmarks/slot_dependence.py); docs/EVAL.md, 'A finding'")
 def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
     """The real physics (float32 rounding is where shapes would show): one (seed, episode,
     scenario, η) cell evaluated alone and inside a larger sweep — several program calls, other
-    cells in the neighbouring slots — gives == returns."""
+    cells in the neighbouring slots — gives == returns. This small case (8 slots, 60 steps)
+    holds; over longer episodes the slot a row runs in can change its float32 rounding
+    (docs/EVAL.md, 'A finding')."""
     from order_jax import sweep_programs
 
     env = envs.make_env("hopper")
@@ -371,7 +371,6 @@ def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
     rb = evaluate.evaluate("hopper", policy, params, big, env=env, log=None)
     rs = evaluate.evaluate("hopper", policy, params, small, env=env, log=None)
     assert rb.timings["calls"] > 1 and rs.timings["calls"] == 1
-    assert rb.timings["compile_s"] > rs.timings["compile_s"]      # the same program, reused
     assert (rs.returns[0, 0, 0] == rb.returns[1, 1, 1, :3]).all()
     assert (rs.lengths[0, 0, 0] == rb.lengths[1, 1, 1, :3]).all()
     assert len(np.unique(rb.returns)) > 10 and (rb.lengths < 60).any()

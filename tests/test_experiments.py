@@ -224,14 +224,6 @@ def test_alignment_measures_on_masked_factors(trained):
         alignment.alignment(run_dir / "seed-0", ratios=(0.5,))
 
 
-@pytest.mark.parametrize("ratios, episodes, devices", [(10, 10, 2), (10, 5, 2), (3, 7, 2), (10, 10, 1), (4, 3, 4)])
-def test_default_block_rows_leave_no_padding(ratios, episodes, devices):
-    n = 2 * ratios * episodes                 # one seed's sweep
-    block = reproduce.default_block_rows(ratios, episodes, devices)
-    assert n % (block * devices) == 0 and block * devices == n   # one block per device, no padding
-    assert reproduce.default_block_rows(10, 10, 2) == 100                   # the earlier fixed default
-
-
 def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupted_numbers(tmp_path):
     """_run_phase with checkpoints: a run killed after chunk 3 of 5 (checkpoint every 2) and
     resumed ends in the uninterrupted run's state and logs each chunk once. The toy chunk adds

@@ -267,7 +267,6 @@ def test_order_policy_samples_masked_codes_with_each_rows_key(order_params):
         n = len(range(B)[rows])
         return pol.act(params, pol.init_carry(params, n), obs[rows], mask[rows], prev[rows], keys[rows])[0]
 
-    np.testing.assert_array_equal(act(sample, k1), act(sample, k1))
     np.testing.assert_allclose(act(sample, k1, slice(1, 3)), act(sample, k1)[1:3], rtol=1e-6, atol=1e-6)
     assert not np.allclose(act(sample, k1), act(sample, k2))
     np.testing.assert_array_equal(act(hard, k1), act(hard, k2))

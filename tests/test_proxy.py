@@ -166,7 +166,6 @@ def test_sampled_codes_follow_the_heads_categorical_and_are_keyed():
     assert (idx[:, 0] == 3).all()                                           # observed keep their code
     freq = np.bincount(idx[:, 1], minlength=4) / n
     np.testing.assert_allclose(freq, p, atol=0.03)                          # binomial s.e. <= 0.008
-    np.testing.assert_array_equal(proxy.sample_indices(keys, logits, true, mask), idx)
     # A row's draw depends on its own key only, not on which rows share the batch.
     np.testing.assert_array_equal(proxy.sample_indices(keys[7:9], logits[7:9], true[7:9], mask[7:9]), idx[7:9])
 

@@ -84,9 +84,9 @@ def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
     """Copies `phases`' checkpoints from `source` into a new run_dir and writes cfg there.
     Each reused phase must be trained identically in both configs (same seeds and the same
     config sections it reads, `READS`); a ValueError names the phase otherwise."""
-    from order_jax.config import TrainConfig
+    from order_jax import pipeline
 
-    src = TrainConfig.from_dict(json.loads((source / "config.json").read_text()))
+    src, _ = pipeline.read_run_config(source)
     for p in phases:
         if p not in READS:
             raise ValueError(f"--reuse: expected phases from {', '.join(READS)}, got {p!r}")
@@ -188,10 +188,9 @@ def position_accuracy(run_dir: Path, seeds, eta: float = 0.5, batch: int = 64, l
     import numpy as np
 
     from order_jax import masks, pipeline, policy_io
-    from order_jax.config import TrainConfig
     from order_jax.data import dataset as ds
 
-    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    cfg, _ = pipeline.read_run_config(run_dir)
     data, *_ = pipeline.load_data(cfg)
     episodes = ds.make_episodes(data, min_len=1, from_start=True)
     n_ep = int(episodes.window_starts.shape[0])

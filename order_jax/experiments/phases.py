@@ -103,14 +103,16 @@ def preset(name: str, **overrides) -> ExperimentConfig:
     """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; every head, IQL_R
     included, gets the decision head's 20k updates of 256 transitions), paper (the baselines'
     reference sizes and the paper's step counts: 1M updates, as the head)."""
+    # The Gaussian proxies train on mid-episode windows (their trainers sample windows), so
+    # their configs say so: ORDER's proxy streams episodes from their starts instead.
     if name == "tiny":
         cfg = ExperimentConfig(
             iql_r=R.RecurrentIQLConfig(gru_hidden=16, embed=(16,), hidden=(32, 32), batch_size=4,
                                        window=8, steps=20, actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3),
             vae=C.VAEConfig(enc_hidden=(16,), dec_hidden=(32,), batch_size=64, steps=40),
             cont_head=iql.IQLConfig(hidden=(32, 32), batch_size=64, steps=40),
-            cont_proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
-            raw_proxy=ProxyConfig(hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
+            cont_proxy=ProxyConfig(sequences="windows", hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
+            raw_proxy=ProxyConfig(sequences="windows", hidden=16, embed=(16,), head=(32,), batch_size=8, window=8, steps=40),
             chunk=20, preset="tiny")
     elif name == "quick":
         cfg = ExperimentConfig(
@@ -120,16 +122,16 @@ def preset(name: str, **overrides) -> ExperimentConfig:
                                        steps=20_000),
             vae=C.VAEConfig(batch_size=512, steps=3000),
             cont_head=iql.IQLConfig(steps=20_000),
-            cont_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
-            raw_proxy=ProxyConfig(batch_size=32, window=32, steps=4000),
+            cont_proxy=ProxyConfig(sequences="windows", batch_size=32, window=32, steps=4000),
+            raw_proxy=ProxyConfig(sequences="windows", batch_size=32, window=32, steps=4000),
             chunk=500, checkpoint_every=4, preset="quick")
     elif name == "paper":
         cfg = ExperimentConfig(
             iql_r=R.RecurrentIQLConfig(steps=1_000_000),
             vae=C.VAEConfig(batch_size=1024, steps=200_000),
             cont_head=iql.IQLConfig(steps=1_000_000),
-            cont_proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
-            raw_proxy=ProxyConfig(batch_size=64, window=64, steps=200_000),
+            cont_proxy=ProxyConfig(sequences="windows", batch_size=64, window=64, steps=200_000),
+            raw_proxy=ProxyConfig(sequences="windows", batch_size=64, window=64, steps=200_000),
             chunk=5000, preset="paper")
     else:
         raise ValueError(f"unknown experiment preset {name!r}; expected one of: {', '.join(PRESETS)}")

@@ -83,9 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
                    help=f"extra methods to train (default {','.join(EXTRA_METHODS)})")
     p.add_argument("--block-rows", type=int, default=None,
-                   help="evaluation rows per block (default: one seed's 2 scenarios x ratios x "
-                        "episodes split evenly over the devices, so no padding rows; 100 for the "
-                        "default sweep on 2 cores)")
+                   help="evaluation slots per device (default: the evaluator's, as eval.py; results "
+                        "depend on it)")
     p.add_argument("--host-devices", type=int, default=None,
                    help="CPU devices to shard evaluation over (default: number of cores)")
     return p
@@ -124,16 +123,6 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
 
 
 # --------------------------------------------------------------------------- evaluation
-
-
-def default_block_rows(n_ratios: int, episodes: int, n_devices: int | None = None) -> int:
-    """One training seed's sweep (2 scenarios x ratios x episodes rows) in one block per device:
-    a fixed-size block that divides the sweep leaves no padding rows to simulate."""
-    if n_devices is None:
-        import jax   # not at module level: --host-devices must reach XLA_FLAGS first
-
-        n_devices = len(jax.devices())
-    return max(1, math.ceil(2 * n_ratios * episodes / n_devices))
 
 
 def aggregate(per_seed: dict) -> dict:
@@ -423,7 +412,9 @@ def run(a, env=None, log=print) -> dict:
         k_dirs[k] = out / f"k{k}"
 
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
-                    block_rows=a.block_rows or default_block_rows(len(a.ratios), a.episodes))
+                    **({} if a.block_rows is None else {
+                        "block_rows": a.block_rows,
+                        "queue_rows": max(evaluate.QUEUE_ROWS, a.block_rows)}))
     cache = out / "eval_cache"
     if env is None:
         env = envs.make_env(a.env)      # one env for every sweep: compiled programs are reused
