@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import iql, masks, proxy, training
+from order_jax import evaluate, iql, masks, policy_io, proxy, training
 from order_jax.baselines import continuous, raw_proxy
 from order_jax.baselines import recurrent_iql as R
 from order_jax.data import dataset
@@ -385,7 +385,6 @@ class _ToyEnv:
 
 
 def test_policies_run_through_the_evaluators_rollout_with_nan_in_masked_slots():
-    evaluate = pytest.importorskip("order_jax.evaluate")
     B, T = 4, 6
     mk = masks.sample_masks(jax.random.PRNGKey(0), 0, 0.5, B, T, M)
     keys = jax.random.split(jax.random.PRNGKey(1), B)
@@ -399,7 +398,6 @@ def test_policies_run_through_the_evaluators_rollout_with_nan_in_masked_slots():
 
 
 def test_policies_save_and_load_through_policy_io(tmp_path):
-    policy_io = pytest.importorskip("order_jax.policy_io")
     from order_jax import baselines
 
     for kind, builder in baselines.policy_kinds().items():

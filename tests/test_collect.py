@@ -20,6 +20,21 @@ ASSETS = os.path.join(os.path.dirname(collect.__file__), "..", "assets")
 EMBEDDED = os.path.join(ASSETS, "hopper-medium.hdf5")
 
 
+def _loop_episodes(rewards, terminals, timeouts, limit=1000, complete_only=True):
+    """Reference for the metadata: one pass over the rows, an episode closed at each terminal
+    or timeout and kept (complete_only) if it terminated or lasted `limit` steps."""
+    rets, lens, ret, n = [], [], 0.0, 0
+    for r, term, tout in zip(rewards.tolist(), terminals.tolist(), timeouts.tolist()):
+        ret, n = ret + r, n + 1
+        if term or tout:
+            if term or n >= limit or not complete_only:
+                rets.append(ret)
+                lens.append(n)
+            ret, n = 0.0, 0
+    return np.array(rets), np.array(lens)
+
+
+
 def test_episode_returns_complete_only():
     r = np.arange(10, dtype=np.float32)
     term = np.zeros(10, bool)
@@ -69,16 +84,16 @@ def test_embedded_default_loads_and_matches_metadata():
     assert os.path.getsize(EMBEDDED) <= 15 * 2**20
     assert arrays["observations"].dtype == np.float32
     assert meta["env"] == "hopper" and meta["level"] == "medium"
-    from order_jax.envs import get_spec, normalized_score
+    from order_jax.envs import get_spec
 
     assert meta["physics"] == get_spec("hopper").physics.as_dict()
-    rets, lens = collect.episode_returns(arrays["rewards"], arrays["terminals"],
-                                         arrays["timeouts"], 1000)
+    rets, lens = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
     b = meta["behaviour"]
     assert len(rets) == b["episodes_complete"] > 50
     np.testing.assert_allclose(np.mean(rets), b["mean_return"], rtol=1e-5)
     np.testing.assert_allclose(np.std(rets), b["std_return"], rtol=1e-4)
-    np.testing.assert_allclose(normalized_score("hopper", np.mean(rets)),
+    # D4RL's hopper references (infos.py): random -20.272305, expert 3234.3
+    np.testing.assert_allclose(100 * (np.mean(rets) + 20.272305) / (3234.3 + 20.272305),
                                b["normalized_score"], rtol=1e-5)
     # a medium-level behaviour policy (D4RL hopper-medium: normalised ~44)
     assert 25 <= b["normalized_score"] <= 65
@@ -87,8 +102,8 @@ def test_embedded_default_loads_and_matches_metadata():
     np.testing.assert_array_equal(arrays["next_observations"][:-1][cont],
                                   arrays["observations"][1:][cont])
     # timeouts are either at the 1000-step limit or the end of one of the recording streams
-    _, lens_all = collect.episode_returns(arrays["rewards"], arrays["terminals"],
-                                          arrays["timeouts"], 1000, complete_only=False)
+    _, lens_all = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"],
+                                 complete_only=False)
     assert lens_all.max() <= 1000
     ends = np.flatnonzero(arrays["terminals"] | arrays["timeouts"])
     assert int(np.sum(lens_all < 1000) - np.sum(arrays["terminals"])) <= \
@@ -140,7 +155,7 @@ def test_tiny_random_collection(tiny_random):
     # metadata
     assert m["level"] == "random" and m["collection"]["transitions"] == n
     assert m["physics"] == {"iterations": 1, "ls_iterations": 4}
-    rets, _ = collect.episode_returns(arrays["rewards"], term, arrays["timeouts"], 1000)
+    rets, _ = _loop_episodes(arrays["rewards"], term, arrays["timeouts"])
     np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
     assert m["behaviour"]["episodes_complete"] == term.sum()
 
@@ -368,8 +383,7 @@ def test_expert_level_from_shipped_policies(tmp_path):
     arrays, m = read_dataset(str(out), env="hopper")
     assert arrays["rewards"].shape == (400,)
     assert m["collection"]["policies"]["expert"]["step"] == 2457600
-    rets, _ = collect.episode_returns(arrays["rewards"], arrays["terminals"],
-                                      arrays["timeouts"], 1000)
+    rets, _ = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
     if len(rets):
         np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
     # an expert hopper stays up: its 100-step streams hold (almost) no falls

@@ -88,17 +88,18 @@ def test_rollout_obs_follow_factor_layout(hopper):
     assert np.all(np.abs(rew - 1.0) < 0.5)
 
 
-def test_normalized_score():
-    spec = envs.get_spec("hopper")
-    assert envs.normalized_score("hopper", spec.d4rl_random) == pytest.approx(0.0)
-    assert envs.normalized_score("hopper", spec.d4rl_expert) == pytest.approx(100.0)
-    r = np.array([[1000.0, 2000.0]])
-    s = envs.normalized_score("walker2d", r)
-    assert s.shape == (1, 2)
-    np.testing.assert_allclose(s, 100 * (r - 1.629008) / (4592.3 - 1.629008))
-    # stays a jax array (usable under jit)
-    j = jax.jit(lambda x: envs.normalized_score("halfcheetah", x))(jnp.array([12135.0]))
-    np.testing.assert_allclose(np.asarray(j), [100.0], rtol=1e-5)
+@pytest.mark.parametrize("name,ret,score", [
+    # Scores of D4RL's formula with the reference returns of its infos.py (REF_MIN_SCORE /
+    # REF_MAX_SCORE, the same for every dataset of an env), worked out by hand:
+    # hopper (-20.272305, 3234.3), walker2d (1.629008, 4592.3), halfcheetah (-280.178953, 12135.0).
+    ("hopper", 1500.0, 46.711892), ("walker2d", 1000.0, 21.747823), ("halfcheetah", 5000.0, 42.530027)])
+def test_normalized_score_matches_hand_computed_d4rl_scores(name, ret, score):
+    assert float(envs.normalized_score(name, ret)) == pytest.approx(score, abs=1e-5)
+    # any array shape, and it stays a jax array under jit
+    r = np.full((2, 3), ret)
+    assert envs.normalized_score(name, r).shape == (2, 3)
+    j = jax.jit(lambda x: envs.normalized_score(name, x))(jnp.asarray(r, jnp.float32))
+    np.testing.assert_allclose(np.asarray(j), score, rtol=1e-5)
 
 
 def test_unknown_env_error():

@@ -174,11 +174,19 @@ def test_eta_zero_equals_the_unmasked_evaluation(toy_sweep):
     np.testing.assert_array_equal(full.returns, np.broadcast_to(full.returns[:1, :1], full.returns.shape))
 
 
-def test_rerun_is_deterministic_and_reuses_the_program(toy_sweep):
+def test_results_do_not_depend_on_the_slot_count_and_a_rerun_reuses_the_program(toy_sweep):
+    """Another slot count is another program (other shapes, other row-to-slot assignment):
+    the same returns. A rerun of the first configuration compiles nothing (its log says so)."""
     res, env, frac, cfg = toy_sweep
-    again = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=None)
+    lines = []
+    other = evaluate.evaluate("hopper", frac, None, dataclasses.replace(cfg, block_rows=8),
+                              env=env, log=lines.append)
+    assert any("compiling" in line for line in lines)
+    np.testing.assert_array_equal(res.returns, other.returns)
+    lines.clear()
+    again = evaluate.evaluate("hopper", frac, None, cfg, env=env, log=lines.append)
+    assert lines and not any("compiling" in line for line in lines), lines
     np.testing.assert_array_equal(res.returns, again.returns)
-    assert again.timings["compile_s"] < 0.5   # cache hit: nothing compiled
 
 
 def test_sweep_config_rejects_bad_values():

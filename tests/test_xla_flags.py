@@ -1,14 +1,15 @@
 """The XLA:CPU flag order_jax sets on import (order_jax/__init__.py): without it the recurrent
-IQL update vmapped over seeds at the quick preset's GRU width deadlocks in its first call on
-this 2-core machine (measured: every thread in a futex wait, 0 % CPU, for minutes). Each case
-runs in a fresh process (XLA reads its flags once) under a timeout, so a hang fails the test
-instead of stalling the suite."""
+IQL update vmapped over seeds at the quick preset's GRU width deadlocked in its first call on a
+2-core machine (every thread in a futex wait, 0 % CPU). XLA reads its flags once per process,
+so each case runs in a fresh process; a run that does not finish in time fails the test."""
 
 import os
 import subprocess
 import sys
 
 import pytest
+
+FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
 SCRIPT = r"""
 import os, sys
@@ -41,28 +42,25 @@ print("OK", float(loss.mean()))
 """
 
 
-def _run(env_flags: str):
+def _run(env_flags: str, script: str = SCRIPT, timeout: float = 150):
     env = {**os.environ, "XLA_FLAGS": env_flags, "JAX_PLATFORMS": "cpu"}
-    return subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True,
-                          timeout=240)
+    try:
+        return subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                              text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the program did not finish within {timeout:.0f} s (a hang?)")
 
 
-def test_vmapped_recurrent_update_runs_with_the_flag_order_jax_sets():
-    out = _run("")
-    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
+@pytest.mark.parametrize("given,want", [("", f"{FLAG}=false"),
+                                        ("--xla_force_host_platform_device_count=2",
+                                         f"--xla_force_host_platform_device_count=2 {FLAG}=false")])
+def test_importing_order_jax_turns_the_scheduler_off_and_keeps_other_flags(given, want):
+    out = _run(given, "import os, order_jax; print(repr(os.environ['XLA_FLAGS']))", timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == repr(want)
 
 
 @pytest.mark.slow
-def test_without_the_flag_the_same_program_hangs_here():
-    """The reason for the flag (positive control; machine- and XLA-version-dependent, so slow-
-    marked): with the scheduler on, the program does not finish within 60 s."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
-    try:
-        out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
-                             text=True, timeout=60)
-    except subprocess.TimeoutExpired:
-        return
-    assert out.returncode == 0, out.stderr[-2000:]        # a crash is a failure, not a skip
-    pytest.skip("the program finished without the flag here: the XLA deadlock this flag "
-                "avoids did not occur on this machine / version")
+def test_vmapped_recurrent_update_runs_with_the_flag_order_jax_sets():
+    out = _run("")
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
