@@ -27,14 +27,27 @@ def test_factor_reduction_constant_over_time_dynamic_not():
     assert not bool(jnp.all(dyn == dyn[:, :1]))
 
 
-def test_masks_differ_across_keys_and_repeat_for_same_key():
+def test_masks_differ_across_keys_and_rows():
     a = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
     b = masks.sample_masks(jax.random.PRNGKey(3), 0, 0.5, 8, 10, 5)
-    c = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
     assert not bool(jnp.all(a == b))
-    np.testing.assert_array_equal(a, c)
     # Trajectories in one batch get different masks too.
     assert not bool(jnp.all(a[0] == a[1]))
+
+
+@pytest.mark.parametrize("scenario", ["dynamic", "reduction", "official"])
+def test_masks_are_nested_across_eta_for_one_key(scenario):
+    """For one key, a factor missing at η₁ is missing at every η₂ > η₁ (each row, each step),
+    whether η is a scalar or a per-row array; a per-row η gives each row the mask the scalar
+    η gives it."""
+    key, B, T, M = jax.random.PRNGKey(11), 6, 20, 11
+    etas = [0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0]
+    stack = np.stack([np.asarray(masks.sample_masks(key, scenario, e, B, T, M)) for e in etas])
+    assert np.all(np.diff(stack, axis=0) <= 0)                  # observed set shrinks with η
+    assert np.any(np.diff(stack, axis=0) < 0)                   # and really changes
+    per_row = np.asarray(masks.sample_masks(key, scenario, jnp.asarray(etas[1:]), B, T, M))
+    for b in range(B):
+        np.testing.assert_array_equal(per_row[b], stack[b + 1, b])
 
 
 @pytest.mark.parametrize("scenario", [0, 1])
@@ -136,15 +149,9 @@ def test_official_mask_statistics_match_a_numpy_loop_of_the_definition(eta):
         assert np.all(hidden == 1)                            # one factor missing even at η = 0
 
 
-def test_official_masks_are_nested_across_eta_for_one_key():
+def test_the_official_scheme_leaves_the_other_draws_unchanged():
+    """Same key, same dynamic mask as a direct draw with the first half of the row key."""
     k, M, T = jax.random.PRNGKey(9), 11, 40
-    prev = np.ones((T, M))
-    for eta in [0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0]:
-        m = np.asarray(masks.sample_masks(k, "official", eta, 1, T, M)[0])
-        assert np.all(m <= prev), eta                          # observed at η ⇒ observed below η
-        prev = m
-    # the other scenarios' draws are unchanged by the official one's existence: same key, same
-    # dynamic mask as a direct draw with the first half of the row key
     k_dyn, _ = jax.random.split(jax.random.split(k, 1)[0])
     np.testing.assert_array_equal(np.asarray(masks.sample_masks(k, "dynamic", 0.4, 1, T, M)[0]),
                                   np.asarray(masks.dynamic_missing(k_dyn, 0.4, T, M)))

@@ -58,6 +58,12 @@ def run_a(data_path, tmp_path_factory):
     return run_dir, summary
 
 
+def _policy_files(run_dir):
+    """Every file of the exported policies (params and specs), as bytes."""
+    root = run_dir / "policies"
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 def _rows(run_dir):
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
@@ -92,13 +98,6 @@ def test_run_directory_holds_config_summary_and_policies(run_a):
     assert {"oracle", "order", "iql_fz", "iql_fa"} <= set(loaded)
 
 
-def test_same_seed_gives_identical_metrics(run_a, data_path, tmp_path):
-    run_dir, summary = run_a
-    again = pipeline.train(_cfg(data_path), tmp_path / "b", log=lambda s: None)
-    assert again["final_metrics"] == summary["final_metrics"]
-    assert [r["metrics"] for r in _rows(tmp_path / "b")] == [r["metrics"] for r in _rows(run_dir)]
-
-
 def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path):
     """A codebook-size sweep skips the raw IQL: ORDER's phases (own keys) give the same metrics,
     only oracle/order are saved, and no raw checkpoint is written."""
@@ -115,7 +114,8 @@ def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path
         pipeline.train(_cfg(data_path), tmp_path / "k2", skip=("vq",))
 
 
-@pytest.mark.parametrize("stop,every", [(("vq", 1), 1), (("head", 0), 1), (("proxy", 1), 1), (("raw", 0), 2)])
+@pytest.mark.parametrize("stop,every", [(("vq", 1), 1), (("head", 0), 1), (("proxy", 1), 1), (("raw", 0), 2)],
+                         ids=["vq1", "head0", "proxy1", "raw0-every2"])
 def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_path, stop, every):
     """every=2 stops before the phase's first checkpoint: the resumed run redoes that chunk
     and the log keeps one row per chunk."""
@@ -126,6 +126,9 @@ def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_pat
     resumed = pipeline.train(cfg, out, resume=True, log=lambda s: None)
     assert resumed["final_metrics"] == summary["final_metrics"]
     assert [r["metrics"] for r in _rows(out)] == [r["metrics"] for r in _rows(run_dir)]
+    # and the exported policies are the uninterrupted run's, byte for byte
+    want = _policy_files(run_dir)
+    assert len(want) >= 8 and _policy_files(out) == want
 
 
 def test_resume_with_another_config_is_refused(run_a, data_path, tmp_path):

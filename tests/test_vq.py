@@ -85,6 +85,34 @@ def test_kmeans_init_uses_every_code_on_spread_data():
     assert float(m["vq/perplexity"]) > float(m_rand["vq/perplexity"])
 
 
+def _np_lloyd(z, centers, iters):
+    """Plain Lloyd iterations in float64; a code left without points keeps its place."""
+    z, c = np.asarray(z, np.float64), np.array(centers, np.float64)
+    for _ in range(iters):
+        assign = np.argmin(((z[:, None, :] - c[None]) ** 2).sum(-1), axis=1)
+        for k in range(len(c)):
+            if np.any(assign == k):
+                c[k] = z[assign == k].mean(0)
+    return c
+
+
+def test_kmeans_codebook_equals_a_numpy_lloyd_loop():
+    """From the same starting points (0 iterations returns them), vq.kmeans_codebook's Lloyd
+    steps land where a numpy loop does, on clustered data with more codes than clusters."""
+    key = jax.random.PRNGKey(12)
+    centres = np.array([[-3.0, 0.0], [2.0, 2.0], [2.5, -2.0]])
+    z = np.concatenate([c + 0.4 * np.random.default_rng(i).normal(size=(60, 2))
+                        for i, c in enumerate(centres)]).astype(np.float32)
+    start = np.asarray(vq.kmeans_codebook(key, jnp.asarray(z), 5, 0))
+    assert len({tuple(np.round(c, 3)) for c in start}) == 5                  # distinct points
+    for iters in (1, 3, 12):
+        got = np.asarray(vq.kmeans_codebook(key, jnp.asarray(z), 5, iters))
+        np.testing.assert_allclose(got, _np_lloyd(z, start, iters), rtol=1e-4, atol=1e-4)
+    # at convergence every true cluster centre has a code near it
+    near = np.min(np.linalg.norm(got[:, None] - centres[None], axis=-1), axis=0)
+    assert np.all(near < 0.5), near
+
+
 def test_lookup_and_represent_shapes():
     cfg, params, obs = _small()
     idx = vq.encode_indices(params, cfg, obs)
