@@ -1,0 +1,303 @@
+"""The docs' tables, regenerated from the result files committed under docs/results/.
+
+Every table in docs/*.md that reports measured numbers is rendered here from its result
+file(s) and sits in its document between two markers:
+
+    <!-- report:NAME -->
+    | ... the table ... |
+    <!-- /report:NAME -->
+
+    python -m order_jax.experiments.report            # print every table (Markdown)
+    python -m order_jax.experiments.report NAME ...   # only these tables
+    python -m order_jax.experiments.report --check    # exit 1 if a docs table differs
+    python -m order_jax.experiments.report --write    # rewrite the marked tables in docs/
+
+A table is a pure function of its files, so a number in the docs can be traced to the file
+and to the command and git revision recorded in it. A missing or
+unreadable result file is a one-line error naming it (exit 2); with `--check`, a table whose
+markers are not in its document is reported and counts as a difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = Path("docs/results")
+
+
+class ReportError(ValueError):
+    """A result file is missing, not JSON, or lacks a field a table needs."""
+
+
+@dataclass(frozen=True)
+class Table:
+    doc: str                                   # the document holding it, relative to the root
+    sources: tuple[str, ...]                   # its result files, relative to the root
+    render: Callable[[Callable[[str], dict]], str]   # (file reader) -> Markdown table
+
+
+def markdown(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
+    def line(cells):
+        return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
+
+    return "\n".join([line(headers), "|" + "---|" * len(headers)] + [line(r) for r in rows])
+
+
+def _field(d: dict, *path, where: str):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            raise ReportError(f"{where}: missing field {'.'.join(map(str, path))!r}")
+        d = d[k]
+    return d
+
+
+def _pm(mean: float, se: float, digits: int = 1) -> str:
+    return f"{mean:.{digits}f} ± {se:.{digits}f}"
+
+
+# --- the tables -----------------------------------------------------------------------------
+
+def eval_default_sweep(read) -> str:
+    src = str(RESULTS / "eval_default_sweep_hopper_quick.json")
+    methods = _field(read(src), "mjx", "methods", where=src)
+    rows = []
+    for name, m in sorted(methods.items()):
+        compile_s = m["compile_s"]
+        rows.append([name, m["episodes"], "0 (shared)" if compile_s < 1e-3 else f"{compile_s:.1f}",
+                     f"{m['run_s']:.1f}", f"{m['env_steps']:,}", f"{m['env_steps'] / m['episodes']:.0f}",
+                     f"{100 * m['slot_use']:.0f} %", f"{m['env_steps_per_s']:,.0f}"])
+    return markdown(["method", "episodes", "compile s", "run s", "env-steps (Σ lengths)",
+                     "mean length", "slots busy", "env-steps/s"], rows)
+
+
+def bench_eval(read) -> str:
+    src = str(RESULTS / "bench_eval.json")
+    d = read(src)
+    rate = _field(d, "env_steps_per_s", where=src)
+    load = _field(d, "load", where=src)
+
+    def as_list(x):
+        return x if isinstance(x, list) else [x]
+
+    sweep = statistics.median(as_list(rate["mjx_sweep"]))
+    peers = [("mjx_sweep", f"mjx sweep, {d['devices']} devices × {d['block_rows']} slots", d["batch"]),
+             ("mujoco_batch", f"mujoco.batch, {d['cores']} threads", d["batch"]),
+             ("one_at_a_time", "one episode at a time (mj_step)", 1)]
+    rows = []
+    for key, label, in_flight in peers:
+        r, ld = as_list(rate[key]), as_list(load[key])
+        med = statistics.median(r)
+        span = f"{min(ld):.1f}–{max(ld):.1f}" if len(ld) > 1 else f"{ld[0]:.1f}"
+        rows.append([label, in_flight, f"{med:,.0f}", f"{max(r):,.0f}", span, f"{sweep / med:.2f}"])
+    return markdown(["peer", "in flight", "median env-steps/s", "best", "load", "sweep / this"], rows)
+
+
+def _datasets(read, src: str) -> str:
+    """One row per dataset of a `collect stats --json` file."""
+    rows = []
+    for ds in _field(read(src), "datasets", where=src):
+        parts = ds["parts"]
+        role = [p.get("role", ds["level"]) for p in parts]
+        if len(parts) == 1:
+            pol = f"{role[0]} {parts[0]['checkpoint_step']:,}"
+        else:
+            pol = "; ".join(f"{r} {p['checkpoint_step']:,}: {p['mean_return']:.1f}" for r, p in zip(role, parts))
+        rows.append([ds["env"], ds["level"], f"{ds['transitions']:,}", f"{ds['episodes_complete']:,}",
+                     _pm(ds["mean_return"], ds["stderr_return"]), f"{ds['normalized']:.1f}",
+                     f"{ds['recording_wall_s']:.0f}", pol])
+    return markdown(["env", "level", "transitions", "complete episodes", "behaviour return",
+                     "normalised", "recording wall (s)", "policies (step: part's return)"], rows)
+
+
+def datasets_d4rl_size(read) -> str:
+    return _datasets(read, str(RESULTS / "datasets-hopper-d4rl-size.json"))
+
+
+def datasets_embedded(read) -> str:
+    return _datasets(read, str(RESULTS / "datasets-embedded-hopper-medium.json"))
+
+
+SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json")
+
+
+def shipped_scores(read) -> str:
+    rows = []
+    for name in SCORE_FILES:
+        src = str(RESULTS / name)
+        d = read(src)
+        rows.append([d["env"], d["level"], f"{d['policy_step']:,}",
+                     f"**{_pm(d['normalized'], d['normalized_stderr'])}** (return {d['mean_return']:.1f})",
+                     d["episodes"], f"`{src}`"])
+    return markdown(["env", "role", "policy step", "`collect score`", "episodes", "result file"], rows)
+
+
+def physics_fidelity(read) -> str:
+    src = str(RESULTS / "physics_fidelity_hopper.json")
+    rows = []
+    for r in _field(read(src), "rows", where=src):
+        p = r["physics"]
+        label = f"{p['iterations']} / {p['ls_iterations']}"
+        label += {"default": " (MJX default)", "fast": " (FAST, hopper's)"}.get(r["physics_name"], "")
+        rows.append([label, r["policy"], _pm(r["mean_return"], r["stderr_return"]),
+                     f"{r['normalized']:.1f}", f"{r['mean_length']:.1f}",
+                     f"{r['env_steps_per_s']:,.0f}"])
+    return markdown(["physics (iterations / ls)", "policy", "return", "normalised", "mean length",
+                     "env-steps/s (both policies' episodes)"], rows)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def deviations_vq(read) -> str:
+    from order_jax import envs
+
+    src = str(RESULTS / "deviations-vq-hopper-quick.json")
+    runs = _field(read(src), "runs", where=src)
+    m_factors = envs.get_spec("hopper").obs_dim
+    now = _field(runs, "faithful", "mean", where=src)      # recon summed over the factors
+    old = _field(runs, "old", "mean", where=src)           # recon averaged over the factors
+    rows = [["Eq. (3) summed (now)", f"{now['vq/recon'] / m_factors:.4f} (sum {now['vq/recon']:.3f})",
+             f"{now['vq/codebook']:.2f}", f"{now['vq/perplexity']:.1f}", _pct(now["vq/dead_codes"])],
+            ["averaged (before)", f"{old['vq/recon']:.4f}", f"{old['vq/codebook']:.2f}",
+             f"{old['vq/perplexity']:.1f}", _pct(old["vq/dead_codes"])]]
+    return markdown(["VQ phase after 3k updates", "reconstruction per factor", "codebook term",
+                     "perplexity (of K = 40)", "codes unused in a batch"], rows)
+
+
+def deviations_scores(read) -> str:
+    src = str(RESULTS / "deviations-hopper-quick-faithful.json")
+    curves = _field(read(src), "runs", "faithful", "curves", where=src)
+
+    def cell(method, scenario, eta):
+        c = curves[method]
+        i, j = c["scenarios"].index(scenario), c["ratios"].index(eta)
+        return _pm(c["score_mean"][i][j], c["score_se"][i][j])
+
+    oracle = cell("oracle", "dynamic", 0.0)
+    labels = {"order": "now: z standardised, sequences from episode starts, Eq. (3) summed; "
+                       "masked codes sampled",
+              "order_argmax": "the same policies, masked codes argmax"}
+    rows = [[label, oracle, cell(m, "dynamic", 0.0), cell(m, "dynamic", 0.5), cell(m, "reduction", 0.5)]
+            for m, label in labels.items()]
+    return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
+                     "reduction η = 0.5"], rows)
+
+
+TABLES: dict[str, Table] = {
+    "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
+                                eval_default_sweep),
+    "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
+    "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
+                                datasets_d4rl_size),
+    "datasets-embedded": Table("docs/DATASETS.md",
+                               (str(RESULTS / "datasets-embedded-hopper-medium.json"),), datasets_embedded),
+    "shipped-scores": Table("docs/DATASETS.md", tuple(str(RESULTS / n) for n in SCORE_FILES),
+                            shipped_scores),
+    "physics-fidelity": Table("docs/ENVS.md", (str(RESULTS / "physics_fidelity_hopper.json"),),
+                              physics_fidelity),
+    "deviations-vq": Table("docs/RESULTS.md", (str(RESULTS / "deviations-vq-hopper-quick.json"),),
+                           deviations_vq),
+    "deviations-scores": Table("docs/RESULTS.md", (str(RESULTS / "deviations-hopper-quick-faithful.json"),),
+                               deviations_scores),
+}
+
+
+# --- reading, checking and writing ------------------------------------------------------------
+
+def reader(root: Path) -> Callable[[str], dict]:
+    def read(rel: str) -> dict:
+        path = root / rel
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ReportError(f"{path}: result file not found") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ReportError(f"{path}: not valid JSON ({e})") from None
+    return read
+
+
+def render(name: str, root: Path = ROOT) -> str:
+    try:
+        return TABLES[name].render(reader(root))
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        if isinstance(e, ReportError):
+            raise
+        raise ReportError(f"table {name!r} from {', '.join(TABLES[name].sources)}: "
+                          f"unexpected content ({type(e).__name__}: {e})") from None
+
+
+def _block(name: str) -> re.Pattern:
+    return re.compile(rf"(<!-- report:{re.escape(name)} -->)\n(.*?)\n?(<!-- /report:{re.escape(name)} -->)",
+                      re.S)
+
+
+def placed(name: str, root: Path = ROOT) -> str | None:
+    """The table as it stands in its document, or None where its markers are absent."""
+    m = _block(name).search((root / TABLES[name].doc).read_text())
+    return m.group(2) if m else None
+
+
+def replace_in(text: str, name: str, table: str) -> str:
+    return _block(name).sub(lambda m: f"{m.group(1)}\n{table}\n{m.group(3)}", text)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m order_jax.experiments.report",
+                                description="Regenerates the docs' tables from docs/results/.")
+    p.add_argument("names", nargs="*", metavar="NAME", help=f"tables (default: all): {', '.join(TABLES)}")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--check", action="store_true",
+                   help="exit 1 if a table in docs/ differs from what its files give")
+    g.add_argument("--write", action="store_true", help="rewrite the marked tables in docs/")
+    p.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    unknown = [n for n in a.names if n not in TABLES]
+    if unknown:
+        p.error(f"NAME: unknown table(s) {unknown}; expected names among {list(TABLES)}")
+    names = a.names or list(TABLES)
+    try:
+        tables = {n: render(n, a.root) for n in names}
+    except ReportError as e:
+        print(f"report: {e}", file=sys.stderr)
+        return 2
+    if a.write:
+        from order_jax import atomic
+
+        for doc in sorted({TABLES[n].doc for n in names}):
+            path = a.root / doc
+            text = new = path.read_text()
+            for n in names:
+                if TABLES[n].doc == doc:
+                    if placed(n, a.root) is None:
+                        print(f"{doc}: no markers for table {n!r}; not written", file=sys.stderr)
+                    new = replace_in(new, n, tables[n])
+            if new != text:
+                atomic.write_text(path, new)
+                print(f"wrote {doc}")
+        return 0
+    if a.check:
+        bad = 0
+        for n in names:
+            have = placed(n, a.root)
+            if have != tables[n]:
+                bad += 1
+                why = "markers missing" if have is None else "differs from its result files"
+                print(f"{TABLES[n].doc}: table {n!r} {why} ({', '.join(TABLES[n].sources)})")
+        print(f"{len(names) - bad} of {len(names)} tables match their result files")
+        return 1 if bad else 0
+    for n in names:
+        print(f"<!-- report:{n} --> {TABLES[n].doc}, from {', '.join(TABLES[n].sources)}\n{tables[n]}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
