@@ -312,3 +312,46 @@ def test_iql_r_gets_the_decision_heads_update_budget(name):
         assert exp.iql_r.batch_size * exp.iql_r.window == head.batch_size
         assert exp.iql_r.gru_hidden == config.preset(name).proxy.hidden
     assert exp.phase_steps()["iql_r_norew"] == exp.iql_r.steps
+
+
+@pytest.mark.slow
+def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
+    """reproduce.run trains the pipeline, one extra method and one more codebook size at the
+    tiny preset (40 updates a phase), evaluates them on the toy env and writes its outputs; each
+    curve in results.json equals a separate evaluate.evaluate of that seed's saved policy, and
+    results.csv holds the same numbers."""
+    data = tmp_path / "synthetic.hdf5"
+    _write_synthetic(data, n=960)
+    out = tmp_path / "repro"
+    argv = ["--preset", "tiny", "--dataset", str(data), "--seeds", "0,1", "--methods", "iql_r",
+            "--codebook-sizes", "5", "--episodes", "2", "--ratios", "0,0.5", "--max-steps", "6",
+            "--block-rows", "8", "--out", str(out)]
+    p = reproduce.build_parser()
+    a = p.parse_args(argv)
+    reproduce.check_args(p, a)
+    a.argv = argv
+    results = reproduce.run(a, env=ToyEnv(), log=lambda m: None)
+    written = json.loads((out / "results.json").read_text())
+    assert written == json.loads(json.dumps(results))
+    for name in ("results.csv", "results.md", "fig4_5.png", "fig6d.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert set(written["methods"]) >= {"order", "oracle", "iql_fz", "iql_fa", "iql_r", "order_k5"}
+    kw = dict(ratios=(0.0, 0.5), episodes=2, episode_length=6, block_rows=8,
+              queue_rows=max(evaluate.QUEUE_ROWS, 8))
+    import csv
+
+    rows = {(r["method"], r["scenario"], float(r["eta"])): r
+            for r in csv.DictReader((out / "results.csv").read_text().splitlines())}
+    for method, folder in (("order", "main"), ("iql_r", "main"), ("order", "k5")):
+        key = method if folder == "main" else "order_k5"
+        for seed, d in pipeline.seed_run_dirs(out / folder, (0, 1)).items():
+            pol, params, spec = policy_io.load_policy(d, method, env="hopper")
+            res = evaluate.evaluate("hopper", pol, params, evaluate.SweepConfig(seeds=(seed,), **kw),
+                                    env=ToyEnv(), full_state=policy_io.full_state(spec), log=None)
+            np.testing.assert_allclose(written["methods"][key]["per_seed_mean"][str(seed)],
+                                       res.score_mean, rtol=1e-9)
+        c = written["methods"][key]
+        for i, scen in enumerate(c["scenarios"]):
+            for j, eta in enumerate(c["ratios"]):
+                assert float(rows[(key, scen, eta)]["score_mean"]) == pytest.approx(
+                    c["score_mean"][i][j], abs=1e-4)
