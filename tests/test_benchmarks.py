@@ -157,7 +157,7 @@ def test_bench_paper_quick_projects_every_phase(tmp_path):
 def test_bench_eval_quick_prints_the_three_peers_and_the_ratio(tmp_path):
     out = tmp_path / "bench_eval.json"
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("ORDER_JAX_TEST_XLA_FLAGS", "")
     r = subprocess.run([sys.executable, os.path.join(BENCH, "bench_eval.py"), "--quick", "--batch", "8",
                         "--steps", "12", "--out", str(out)], capture_output=True, text=True,
                        timeout=1800, env=env, cwd=ROOT)

@@ -107,7 +107,7 @@ def test_bad_options_name_the_field(kw, field):
 
 def _script(name, *args, timeout=600):
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("ORDER_JAX_TEST_XLA_FLAGS", "")
     root = Path(__file__).resolve().parents[1]
     return subprocess.run([sys.executable, str(root / name), *map(str, args)], capture_output=True,
                           text=True, timeout=timeout, env=env, cwd=root)

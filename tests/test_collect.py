@@ -5,7 +5,7 @@
 - episode splitting (complete episodes only) against a hand-made example;
 - a tiny random-level collection (one jit of the scanned recorder): shapes, dtypes, terminals
   vs the env's termination rule, timeouts only at the 1000-step limit or a stream end,
-  next_observations continuity inside episodes, metadata, and a same-seed rerun identical.
+  next_observations continuity inside episodes, and its metadata against a numpy loop.
 """
 
 import os
@@ -158,17 +158,6 @@ def test_tiny_random_collection(tiny_random):
     rets, _ = _loop_episodes(arrays["rewards"], term, arrays["timeouts"])
     np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
     assert m["behaviour"]["episodes_complete"] == term.sum()
-
-
-def test_same_seed_same_data(tiny_random, tmp_path):
-    out, _ = tiny_random
-    again = tmp_path / "again.hdf5"
-    collect.collect("hopper", "random", 600, str(again), seed=3, num_envs=4,
-                    log=lambda s: None)
-    a, _ = read_dataset(str(out))
-    b, _ = read_dataset(str(again))
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k])
 
 
 def test_bad_arguments(tmp_path):

@@ -34,7 +34,7 @@ def run_dir(tmp_path_factory):
 
 def _eval(*args, devices=None, timeout=300):
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)        # eval.py sets the device count itself
+    env["XLA_FLAGS"] = os.environ.get("ORDER_JAX_TEST_XLA_FLAGS", "")  # the child sets its device count
     cmd = [sys.executable, str(ROOT / "eval.py"), *map(str, args)]
     if devices is not None:
         cmd += ["--host-devices", str(devices)]

@@ -26,6 +26,7 @@ def _bandit(n, key):
     return s, a, r, best
 
 
+@pytest.mark.slow  # 3000 updates; one update's arithmetic is checked in the fast tier above
 def test_iql_beats_behaviour_on_contextual_bandit():
     s, a, r, _ = _bandit(20_000, jax.random.PRNGKey(0))
     data = {"observations": s, "actions": a, "rewards": r, "next_observations": s,

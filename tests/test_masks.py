@@ -7,12 +7,16 @@ import pytest
 
 from order_jax import masks
 
+# One jitted program per (scenario, shape) instead of dozens of eagerly compiled primitives; η
+# is traced, so every ratio of a shape reuses it. The error tests call masks.sample_masks.
+_draw = jax.jit(masks.sample_masks, static_argnums=(1, 3, 4, 5))
+
 
 @pytest.mark.parametrize("scenario", [0, 1])
 @pytest.mark.parametrize("eta", [0.1, 0.5, 0.8])
 def test_observed_fraction_within_binomial_tolerance(scenario, eta):
     B, T, M = 128, 40, 11
-    m = masks.sample_masks(jax.random.PRNGKey(0), scenario, eta, B, T, M)
+    m = _draw(jax.random.PRNGKey(0), scenario, eta, B, T, M)
     assert m.shape == (B, T, M)
     # Independent Bernoulli draws: per entry (dynamic) or per (trajectory, factor) (reduction).
     n = B * T * M if scenario == 0 else B * M
@@ -21,15 +25,15 @@ def test_observed_fraction_within_binomial_tolerance(scenario, eta):
 
 
 def test_factor_reduction_constant_over_time_dynamic_not():
-    red = masks.sample_masks(jax.random.PRNGKey(1), "reduction", 0.5, 16, 30, 6)
-    dyn = masks.sample_masks(jax.random.PRNGKey(1), "dynamic", 0.5, 16, 30, 6)
+    red = _draw(jax.random.PRNGKey(1), "reduction", 0.5, 16, 30, 6)
+    dyn = _draw(jax.random.PRNGKey(1), "dynamic", 0.5, 16, 30, 6)
     assert bool(jnp.all(red == red[:, :1]))
     assert not bool(jnp.all(dyn == dyn[:, :1]))
 
 
 def test_masks_differ_across_keys_and_rows():
-    a = masks.sample_masks(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
-    b = masks.sample_masks(jax.random.PRNGKey(3), 0, 0.5, 8, 10, 5)
+    a = _draw(jax.random.PRNGKey(2), 0, 0.5, 8, 10, 5)
+    b = _draw(jax.random.PRNGKey(3), 0, 0.5, 8, 10, 5)
     assert not bool(jnp.all(a == b))
     # Trajectories in one batch get different masks too.
     assert not bool(jnp.all(a[0] == a[1]))
@@ -42,18 +46,18 @@ def test_masks_are_nested_across_eta_for_one_key(scenario):
     η gives it."""
     key, B, T, M = jax.random.PRNGKey(11), 6, 20, 11
     etas = [0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0]
-    stack = np.stack([np.asarray(masks.sample_masks(key, scenario, e, B, T, M)) for e in etas])
+    stack = np.stack([np.asarray(_draw(key, scenario, e, B, T, M)) for e in etas])
     assert np.all(np.diff(stack, axis=0) <= 0)                  # observed set shrinks with η
     assert np.any(np.diff(stack, axis=0) < 0)                   # and really changes
-    per_row = np.asarray(masks.sample_masks(key, scenario, jnp.asarray(etas[1:]), B, T, M))
+    per_row = np.asarray(_draw(key, scenario, jnp.asarray(etas[1:]), B, T, M))
     for b in range(B):
         np.testing.assert_array_equal(per_row[b], stack[b + 1, b])
 
 
 @pytest.mark.parametrize("scenario", [0, 1])
 def test_eta_zero_and_one(scenario):
-    assert bool(jnp.all(masks.sample_masks(jax.random.PRNGKey(4), scenario, 0.0, 4, 5, 3) == 1))
-    assert bool(jnp.all(masks.sample_masks(jax.random.PRNGKey(4), scenario, 1.0, 4, 5, 3) == 0))
+    assert bool(jnp.all(_draw(jax.random.PRNGKey(4), scenario, 0.0, 4, 5, 3) == 1))
+    assert bool(jnp.all(_draw(jax.random.PRNGKey(4), scenario, 1.0, 4, 5, 3) == 0))
 
 
 @pytest.mark.parametrize("eta", [-0.1, 1.5, float("nan")])
@@ -71,7 +75,7 @@ def test_unknown_scenario_is_an_error():
 
 def test_per_trajectory_eta():
     eta = jnp.array([0.0, 1.0, 0.0, 1.0])
-    m = masks.sample_masks(jax.random.PRNGKey(5), 0, eta, 4, 20, 3)
+    m = _draw(jax.random.PRNGKey(5), 0, eta, 4, 20, 3)
     np.testing.assert_array_equal(m.mean(axis=(1, 2)), [1.0, 0.0, 1.0, 0.0])
 
 
@@ -132,7 +136,7 @@ def test_official_count_is_int_d_eta_plus_one_capped(M):
 @pytest.mark.parametrize("eta", [0.0, 0.3, 0.7])
 def test_official_mask_statistics_match_a_numpy_loop_of_the_definition(eta):
     M, T, B = 11, 50, 80
-    m = np.asarray(masks.sample_masks(jax.random.PRNGKey(5), "official", eta, B, T, M))
+    m = np.asarray(_draw(jax.random.PRNGKey(5), "official", eta, B, T, M))
     ref = np.stack([_official_numpy(np.random.default_rng(i), eta, T, M) for i in range(B)])
     hidden, hidden_ref = (M - m.sum(-1)).ravel(), (M - ref.sum(-1)).ravel()   # distinct masked per step
     n = min(int(M * eta) + 1, M)

@@ -114,8 +114,10 @@ def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path
         pipeline.train(_cfg(data_path), tmp_path / "k2", skip=("vq",))
 
 
-@pytest.mark.parametrize("stop,every", [(("vq", 1), 1), (("head", 0), 1), (("proxy", 1), 1), (("raw", 0), 2)],
-                         ids=["vq1", "head0", "proxy1", "raw0-every2"])
+@pytest.mark.parametrize("stop,every", [
+    (("vq", 1), 1), pytest.param(("head", 0), 1, marks=pytest.mark.slow),
+    pytest.param(("proxy", 1), 1, marks=pytest.mark.slow), (("raw", 0), 2)],
+    ids=["vq1", "head0", "proxy1", "raw0-every2"])
 def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_path, stop, every):
     """every=2 stops before the phase's first checkpoint: the resumed run redoes that chunk
     and the log keeps one row per chunk."""
@@ -300,6 +302,7 @@ def _train_script():
     return module
 
 
+@pytest.mark.slow  # compiles the tiny preset for one seed (the rest of the file trains two)
 def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_path, tmp_path, capsys):
     train_script, out = _train_script(), tmp_path / "cli"
     base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0"]

@@ -59,7 +59,7 @@ def _setup():
     return vq_cfg, vq_params, obs
 
 
-@pytest.mark.parametrize("standardize", [False, True])
+@pytest.mark.parametrize("standardize", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_proxy_learns_masked_factor_from_observed_and_previous_step(standardize):
     vq_cfg, vq_params, obs = _setup()
     codes = vq.encode_indices(vq_params, vq_cfg, obs)

@@ -123,6 +123,7 @@ def test_lookup_and_represent_shapes():
     assert vq.represent(params, cfg, obs).shape == (64, 8)
 
 
+@pytest.mark.slow  # two 600-update trainings
 def test_dead_code_restart_keeps_codes_alive():
     obs = jax.random.normal(jax.random.PRNGKey(0), (8000, 5)) * jnp.arange(1.0, 6.0)
     result = {}
