@@ -117,8 +117,7 @@ def test_iql_flop_formula_matches_xla_count():
     batch = iql.Batch(*(jax.numpy.asarray(host[k]) for k in iql.Batch._fields))
     _, _, xla = _common.compile_aot(functools.partial(iql.update, cfg), state, batch, jax.random.key(1))
     formula = bench_core.iql_update_flops(B, hidden, bench_core.OBS_DIM, bench_core.ACT_DIM)
-    if xla is None:
-        pytest.skip("this jax backend reports no cost analysis")
+    assert xla is not None, "XLA's CPU backend (the pinned jax) reported no cost analysis"
     assert 0.95 * formula <= xla <= 1.6 * formula, (formula, xla)
 
 

@@ -390,3 +390,42 @@ def test_stats_cli_on_the_embedded_dataset(tmp_path):
     assert row["episodes_complete"] == meta["behaviour"]["episodes_complete"]
     assert row["mean_return"] == pytest.approx(meta["behaviour"]["mean_return"], rel=1e-9)
     assert collect.main(["stats", str(tmp_path / "missing.hdf5")]) == 2
+
+
+@pytest.mark.slow  # a brax PPO compile and two recorder compiles
+def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_path):
+    """The PPO path of `collect`: a toy brax PPO run (a few hundred env steps) writes one
+    checkpoint per evaluation with its progress line; `medium` records the checkpoint the rule
+    picks (choose_checkpoints, tested above) and `medium-replay` every checkpoint up to it, an
+    equal share each; the metadata's returns equal a numpy loop over the recorded arrays, and a
+    second call reuses the finished run instead of training again."""
+    settings = collect.PPOSettings(num_timesteps=480, num_evals=3, num_envs=8, unroll_length=5,
+                                   batch_size=8, num_minibatches=2, num_updates_per_batch=1,
+                                   hidden=(16, 16), num_eval_envs=4, episode_length=50)
+    run = str(tmp_path / "ppo")
+    logs = []
+    ck = collect.train_behaviour("hopper", run, settings, seed=0, log=logs.append)
+    assert len(ck) >= 2 and [c["step"] for c in ck] == sorted({c["step"] for c in ck})
+    assert os.path.exists(os.path.join(run, "DONE"))
+    assert all(np.isfinite(c["eval_return"]) for c in ck)
+    chosen = collect.choose_checkpoints(ck, "medium")
+    for level, n in (("medium", 240), ("medium-replay", 240)):
+        out = tmp_path / f"{level}.hdf5"
+        meta = collect.collect("hopper", level, n, str(out), run_dir=run, settings=settings,
+                               num_envs=4, log=logs.append)
+        arrays, m = read_dataset(str(out), env="hopper")
+        assert arrays["observations"].shape == (n, 11) and m["level"] == level
+        assert m["collection"]["trainer"] == "ppo" and meta["collection"]["transitions"] == n
+        parts = m["behaviour"]["parts"]
+        if level == "medium":
+            assert [p["checkpoint_step"] for p in parts] == [chosen["medium"]["step"]]
+        else:
+            want = [c["step"] for c in chosen["replay"]]
+            assert [p["checkpoint_step"] for p in parts] == want
+            assert [p["n"] for p in parts] == [n // len(want) + (i < n % len(want)) for i in range(len(want))]
+        rets, _ = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
+        if len(rets):
+            np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
+        assert m["behaviour"]["episodes_complete"] == len(rets)
+    again = collect.train_behaviour("hopper", run, settings, seed=0, log=logs.append)
+    assert [c["step"] for c in again] == [c["step"] for c in ck]

@@ -1,0 +1,80 @@
+"""order_jax.experiments.report: the docs' tables match their result files; a table is
+rendered from hand-made files with hand-checked numbers; --check fails on a drifted table or
+missing markers; --write fixes them; a missing result file is a one-line error, exit 2."""
+
+import json
+import shutil
+
+import pytest
+
+from order_jax.experiments import report
+
+
+def test_every_docs_table_matches_its_result_files(capsys):
+    assert report.main(["--check"]) == 0, capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"{len(report.TABLES)} of {len(report.TABLES)} tables match" in out
+
+
+def _root(tmp_path, bench):
+    """A checkout with only docs/EVAL.md (the bench-eval table's markers) and its file."""
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "bench_eval.json").write_text(json.dumps(bench))
+    (tmp_path / "docs" / "EVAL.md").write_text(
+        "# eval\n\ntext\n\n<!-- report:bench-eval -->\n| old |\n|---|\n<!-- /report:bench-eval -->\n\nmore\n")
+    return tmp_path
+
+
+BENCH = {"devices": 2, "block_rows": 64, "batch": 512, "cores": 2,
+         "env_steps_per_s": {"mjx_sweep": [3000.0, 1000.0, 2000.0], "mujoco_batch": [4000.0, 5000.0],
+                             "one_at_a_time": 1000.0},
+         "load": {"mjx_sweep": [1.0, 3.5], "mujoco_batch": [2.0, 2.0], "one_at_a_time": 1.25}}
+
+
+def test_a_table_from_hand_made_files_check_then_write(tmp_path, capsys):
+    root = _root(tmp_path, BENCH)
+    assert report.main(["bench-eval", "--root", str(root), "--check"]) == 1
+    assert "differs from its result files" in capsys.readouterr().out
+    assert report.main(["bench-eval", "--root", str(root), "--write"]) == 0
+    text = (root / "docs" / "EVAL.md").read_text()
+    assert text.startswith("# eval\n\ntext\n\n<!-- report:bench-eval -->\n| peer |") and text.endswith(
+        "<!-- /report:bench-eval -->\n\nmore\n")
+    rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| m") or line.startswith("| one")]
+    # medians by hand: sweep 2000, batch 4500, one-at-a-time 1000; best = the max
+    assert rows[0][1:] == ["512", "2,000", "3,000", "1.0–3.5", "1.00 |"]
+    assert rows[1][1:] == ["512", "4,500", "5,000", "2.0–2.0", "0.44 |"]
+    assert rows[2][1:] == ["1", "1,000", "1,000", "1.2", "2.00 |"]
+    assert report.main(["bench-eval", "--root", str(root), "--check"]) == 0
+
+
+def test_missing_markers_and_missing_files(tmp_path, capsys):
+    root = _root(tmp_path, BENCH)
+    doc = root / "docs" / "EVAL.md"
+    doc.write_text("# no markers\n")
+    assert report.main(["bench-eval", "--root", str(root), "--check"]) == 1
+    assert "markers missing" in capsys.readouterr().out
+    (root / "docs" / "results" / "bench_eval.json").unlink()
+    assert report.main(["bench-eval", "--root", str(root), "--check"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bench_eval.json: result file not found" in err[0]
+    (root / "docs" / "results" / "bench_eval.json").write_text("{not json")
+    assert report.main(["bench-eval", "--root", str(root)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    (root / "docs" / "results" / "bench_eval.json").write_text(json.dumps({"devices": 2}))
+    assert report.main(["bench-eval", "--root", str(root)]) == 2
+    assert "missing field 'env_steps_per_s'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        report.main(["no-such-table"])
+    assert e.value.code == 2 and "unknown table" in capsys.readouterr().err
+
+
+def test_the_physics_table_shows_the_file_rows(tmp_path):
+    """Hand-made physics_fidelity file: every row's numbers appear as formatted by hand."""
+    shutil.copytree(report.ROOT / "docs", tmp_path / "docs")
+    path = tmp_path / "docs" / "results" / "physics_fidelity_hopper.json"
+    row = {"physics": {"iterations": 1, "ls_iterations": 4}, "physics_name": "fast", "policy": "stochastic",
+           "mean_return": 1234.56, "stderr_return": 7.891, "normalized": 38.5, "mean_length": 512.25,
+           "env_steps_per_s": 12345.6}
+    path.write_text(json.dumps({"rows": [row]}))
+    table = report.render("physics-fidelity", tmp_path)
+    assert table.splitlines()[2] == "| 1 / 4 (FAST, hopper's) | stochastic | 1234.6 ± 7.9 | 38.5 | 512.2 | 12,346 |"
