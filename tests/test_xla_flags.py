@@ -51,13 +51,13 @@ def _run(env_flags: str, script: str = SCRIPT, timeout: float = 150):
         pytest.fail(f"the program did not finish within {timeout:.0f} s (a hang?)")
 
 
-@pytest.mark.parametrize("given,want", [("", f"{FLAG}=false"),
-                                        ("--xla_force_host_platform_device_count=2",
-                                         f"--xla_force_host_platform_device_count=2 {FLAG}=false")])
-def test_importing_order_jax_turns_the_scheduler_off_and_keeps_other_flags(given, want):
-    out = _run(given, "import os, order_jax; print(repr(os.environ['XLA_FLAGS']))", timeout=60)
+@pytest.mark.parametrize("given", ["", "--xla_force_host_platform_device_count=2"],
+                         ids=["unset", "another-flag"])
+def test_importing_order_jax_turns_the_scheduler_off_and_keeps_other_flags(given):
+    out = _run(given, "import os, order_jax; print(os.environ['XLA_FLAGS'])", timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == repr(want)
+    flags = out.stdout.strip().splitlines()[-1].split()
+    assert f"{FLAG}=false" in flags and set(given.split()) <= set(flags), flags
 
 
 @pytest.mark.slow

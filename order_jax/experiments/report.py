@@ -13,9 +13,10 @@ file(s) and sits in its document between two markers:
     python -m order_jax.experiments.report --write    # rewrite the marked tables in docs/
 
 A table is a pure function of its files, so a number in the docs can be traced to the file
-and to the command and git revision recorded in it. A missing or
-unreadable result file is a one-line error naming it (exit 2); with `--check`, a table whose
-markers are not in its document is reported and counts as a difference.
+and to the command and git revision recorded in it. A missing or unreadable result file is a
+one-line error naming it (exit 2); with `--check`, a table whose markers are not in its
+document is reported and counts as a difference. New tables: a render function here, an
+entry in TABLES, the markers in the document, then `--write`.
 """
 
 from __future__ import annotations
