@@ -73,6 +73,7 @@ def _context_episodes(key, n_eps, length):
     return data, obs_all[:, :length], best
 
 
+@pytest.mark.slow  # 1000 recurrent IQL updates; the update's pieces are checked below
 def test_recurrent_iql_learns_and_remembers_a_factor_masked_after_the_first_step():
     cfg, T, n = RCFG, T_R, RCFG.steps
     data, _, _ = _context_episodes(jax.random.PRNGKey(0), 300, T)
