@@ -1,4 +1,4 @@
-"""The three-phase pipeline on a tiny synthetic dataset: losses fall, seeds reproduce,
+"""The three-phase pipeline on a tiny synthetic dataset: losses fall,
 resume repeats the uninterrupted run, bad runs and checkpoints give clear errors."""
 
 import dataclasses
