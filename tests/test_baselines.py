@@ -275,6 +275,7 @@ def test_continuous_head_inputs_match_a_numpy_standardisation_of_the_posterior_m
 # Continuous / raw: training
 
 
+@pytest.mark.slow  # a training run; the losses and inputs are checked in closed form above
 def test_vae_and_continuous_proxy_train():
     data = _episodes(jax.random.PRNGKey(0))
     vcfg = VCFG
@@ -296,6 +297,7 @@ def test_vae_and_continuous_proxy_train():
     assert float(pm["proxy/masked_mse"][-30:].mean()) < float(pm["proxy/masked_mse"][:30].mean())
 
 
+@pytest.mark.slow  # a training run; the losses and inputs are checked in closed form above
 def test_raw_proxy_trains_and_keeps_observed_values():
     data = _episodes(jax.random.PRNGKey(0))
     enc = raw_proxy.encoder_from_data(data.observations)
