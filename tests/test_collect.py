@@ -34,7 +34,6 @@ def _loop_episodes(rewards, terminals, timeouts, limit=1000, complete_only=True)
     return np.array(rets), np.array(lens)
 
 
-
 def test_episode_returns_complete_only():
     r = np.arange(10, dtype=np.float32)
     term = np.zeros(10, bool)
