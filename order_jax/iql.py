@@ -37,6 +37,10 @@ class IQLConfig:
     batch_size: int = 256
     steps: int = 1_000_000         # length of the actor's cosine schedule
     exp_adv_max: float = 100.0
+    # LayerNorm on the first hidden layer of the actor, critics and value (nets.MLP); off in
+    # the reference IQL. An option for inputs whose scale differs from raw states (the
+    # decision head's z; docs/RESULTS.md "Deviations from the paper" measures it).
+    layer_norm: bool = False
 
 
 class Batch(NamedTuple):
@@ -62,7 +66,8 @@ def as_batch(data) -> Batch:
 
 
 def _nets(cfg: IQLConfig, act_dim: int):
-    return GaussianActor(tuple(cfg.hidden), act_dim), TwinQ(tuple(cfg.hidden)), ValueNet(tuple(cfg.hidden))
+    h, ln = tuple(cfg.hidden), cfg.layer_norm
+    return GaussianActor(h, act_dim, layer_norm=ln), TwinQ(h, layer_norm=ln), ValueNet(h, layer_norm=ln)
 
 
 def _optimizers(cfg: IQLConfig):
@@ -95,7 +100,7 @@ def act(cfg: IQLConfig, actor_params, x, act_dim: int | None = None):
     """Deterministic action tanh(mean) for inputs x [..., obs_dim]."""
     if act_dim is None:
         act_dim = actor_params["params"]["Dense_0"]["bias"].shape[0]
-    mean, _ = GaussianActor(tuple(cfg.hidden), act_dim).apply(actor_params, x)
+    mean, _ = GaussianActor(tuple(cfg.hidden), act_dim, layer_norm=cfg.layer_norm).apply(actor_params, x)
     return mean
 
 

@@ -11,17 +11,23 @@ import jax.numpy as jnp
 
 
 class MLP(nn.Module):
-    """ReLU MLP; `features` lists every layer width, the last one is the output."""
+    """ReLU MLP; `features` lists every layer width, the last one is the output.
+    `layer_norm` normalises the first layer's pre-activations (LayerNorm, learned scale and
+    offset), so the rest of the network sees the same scale whatever the input's."""
 
     features: Sequence[int]
     activate_final: bool = False
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         for i, width in enumerate(self.features):
             x = nn.Dense(width, kernel_init=nn.initializers.variance_scaling(
                 2.0 if i < len(self.features) - 1 else 1.0, "fan_avg", "uniform"))(x)
-            if i < len(self.features) - 1 or self.activate_final:
+            hidden = i < len(self.features) - 1 or self.activate_final
+            if hidden and i == 0 and self.layer_norm:
+                x = nn.LayerNorm()(x)
+            if hidden:
                 x = nn.relu(x)
         return x
 
@@ -33,10 +39,11 @@ class GaussianActor(nn.Module):
     act_dim: int
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        h = MLP(tuple(self.hidden), activate_final=True)(x)
+        h = MLP(tuple(self.hidden), activate_final=True, layer_norm=self.layer_norm)(x)
         mean = jnp.tanh(nn.Dense(self.act_dim)(h))
         log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
         log_std = jnp.clip(log_std, self.log_std_min, self.log_std_max)
@@ -45,22 +52,24 @@ class GaussianActor(nn.Module):
 
 class ValueNet(nn.Module):
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        return MLP((*self.hidden, 1))(x)[..., 0]
+        return MLP((*self.hidden, 1), layer_norm=self.layer_norm)(x)[..., 0]
 
 
 class TwinQ(nn.Module):
     """Two independent Q(s, a) heads; returns (q1, q2)."""
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x, a):
         xa = jnp.concatenate([x, a], axis=-1)
-        q1 = MLP((*self.hidden, 1), name="q1")(xa)[..., 0]
-        q2 = MLP((*self.hidden, 1), name="q2")(xa)[..., 0]
+        q1 = MLP((*self.hidden, 1), name="q1", layer_norm=self.layer_norm)(xa)[..., 0]
+        q2 = MLP((*self.hidden, 1), name="q2", layer_norm=self.layer_norm)(xa)[..., 0]
         return q1, q2
 
 

@@ -33,7 +33,7 @@ from order_jax import training
 from order_jax.nets import MLP
 
 
-HEAD_INPUTS = ("codes", "standardized", "decoded")
+HEAD_INPUTS = ("codes", "standardized", "state_scaled", "decoded")
 RECONS = ("sum", "mean")
 
 
@@ -60,6 +60,9 @@ class VQConfig:
     #                   so the head sees O(1) inputs however far the codebook drifted (hopper
     #                   at 200k VQ steps: offsets ≈ 13, |e| up to 94, where an IQL head on the
     #                   raw vectors saturated its tanh actor). The presets use it.
+    #   "state_scaled"  the standardised vectors times the data std of the factor's state
+    #                   value (params["norm"]["std"]): still a fixed per-factor affine map of
+    #                   z, giving each factor the scale it has in the raw state (and in Σ(z)).
     #   "decoded"       the decoder's reconstruction Σ(z) [M] (an ablation: Σ mixes factors,
     #                   so the head's view of an observed factor depends on the masked ones).
     head_input: str = "codes"
@@ -163,9 +166,13 @@ def standardized_codes(params, idx):
 def head_features(params, cfg: VQConfig, idx):
     """What the decision head reads for code indices idx [..., M]: the flattened code vectors
     [..., M*D] (head_input "codes"), the same standardised per factor ("standardized"), or
-    their decoding Σ(z) [..., M] ("decoded")."""
+    their decoding Σ(z) [..., M] ("decoded"); "state_scaled" multiplies the standardised
+    vectors of factor i by the data std of s_i."""
     if cfg.head_input == "standardized":
         return flatten(standardized_codes(params, idx))
+    if cfg.head_input == "state_scaled":
+        std = jax.lax.stop_gradient(params["norm"]["std"])
+        return flatten(standardized_codes(params, idx) * std[:, None])
     z = lookup(params, idx)
     return flatten(z) if cfg.head_input == "codes" else decode(params, cfg, z)
 

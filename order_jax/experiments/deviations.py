@@ -14,10 +14,19 @@ VARIANT is a quick-preset config with some of the paper's choices reverted (`VAR
   windows      the proxy trains on mid-episode windows (reuse vq and head);
   recon_mean   Eq. (3)'s reconstruction averaged over factors (everything retrains);
   old          all four reverted at once (the earlier defaults).
+Head-only training variants of `faithful` (the head still reads z; reuse vq and proxy), the
+candidates for closing the gap between the head on z and the head on Σ(z) (`HEAD_VARIANTS`):
+  head_layernorm  LayerNorm on the first hidden layer of the head's actor, critics and value;
+  head_lr_high    the head's three learning rates 1e-3 (reference IQL: 3e-4);
+  head_lr_low     the head's three learning rates 1e-4;
+  head_state_scale  z of factor i times the data std of s_i (VQConfig.head_input
+                  "state_scaled": the per-factor scale the raw state and Σ(z) have).
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
 trains them identically (checked: the phase configs must be equal), so only the rest trains.
 The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
 ways on the same policies (methods "order" and "order_argmax") and the oracle.
+
+`eval --methods oracle` scores only the head on the full state (no proxy phase needed).
 
 `eval` writes, per run directory, mean ± s.e. over training seeds of each method on both
 scenarios (same episodes for every method of a training seed, reproduce.evaluate_run's rule);
@@ -47,6 +56,14 @@ VARIANTS = {
     "old": {"vq": {"head_input": "decoded", "recon": "mean"},
             "proxy": {"sequences": "windows", "execution": "argmax"}},
 }
+HEAD_VARIANTS = {
+    "head_layernorm": {"head": {"layer_norm": True}},
+    "head_lr_high": {"head": {"actor_lr": 1e-3, "critic_lr": 1e-3, "value_lr": 1e-3}},
+    "head_lr_low": {"head": {"actor_lr": 1e-4, "critic_lr": 1e-4, "value_lr": 1e-4}},
+    "head_state_scale": {"vq": {"head_input": "state_scaled"}},
+}
+VARIANTS.update(HEAD_VARIANTS)
+EVAL_METHODS = ("oracle", "order", "order_argmax")
 # Bins of the position in the episode for `positions`: [e_j, e_{j+1}).
 POSITION_EDGES = (0, 32, 100, 300, 1000)
 
@@ -128,19 +145,25 @@ def _order_variants(spec_cfgs):
             "order_argmax": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="argmax"), ic)}
 
 
-def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print) -> dict:
-    """{method: curve} for oracle, order (sampled), order_argmax on every training seed."""
+def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print, methods=EVAL_METHODS) -> dict:
+    """{method: curve} for oracle, order (sampled), order_argmax (those in `methods`) on
+    every training seed."""
     from order_jax import evaluate, pipeline, policy_io
     from order_jax.experiments.reproduce import aggregate
 
-    per = {"oracle": {}, "order": {}, "order_argmax": {}}
+    per = {m: {} for m in methods}
     for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
-        oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
-        cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
-        log(f"[deviations] eval oracle seed {seed} ({d})")
-        per["oracle"][seed] = evaluate.evaluate("hopper", oracle, params, cfg, env=env, full_state=True, log=log)
+        if "oracle" in methods:
+            oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
+            cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
+            log(f"[deviations] eval oracle seed {seed} ({d})")
+            per["oracle"][seed] = evaluate.evaluate("hopper", oracle, params, cfg, env=env, full_state=True, log=log)
+        if not set(methods) - {"oracle"}:
+            continue
         _, params, spec = policy_io.load_policy(d, "order", env="hopper")
         for m, pol in _order_variants(spec["configs"]).items():
+            if m not in methods:
+                continue
             log(f"[deviations] eval {m} seed {seed} ({d})")
             cfg = evaluate.SweepConfig(seeds=(seed,), **sweep_kw)
             per[m][seed] = evaluate.evaluate("hopper", pol, params, cfg, env=env, log=log)
@@ -159,7 +182,7 @@ def cmd_eval(a) -> int:
         d = Path(d)
         t0 = time.time()
         out["runs"][d.name] = {"config": json.loads((d / "config.json").read_text()),
-                               "curves": evaluate_dir(d, a.seeds, sweep_kw, env),
+                               "curves": evaluate_dir(d, a.seeds, sweep_kw, env, methods=a.methods),
                                "eval_wall_s": round(time.time() - t0, 1)}
         atomic.write_json(Path(a.out), out)
     print(summary_table(out))
@@ -265,6 +288,14 @@ def cmd_final_metrics(a) -> int:
     return 0
 
 
+def _methods(text):
+    ms = tuple(m for m in text.split(",") if m.strip())
+    bad = [m for m in ms if m not in EVAL_METHODS]
+    if bad or not ms:
+        raise argparse.ArgumentTypeError(f"expected methods from {','.join(EVAL_METHODS)}, got {text!r}")
+    return ms
+
+
 def _ints(text):
     return [int(t) for t in text.split(",") if t.strip()]
 
@@ -287,6 +318,8 @@ def main(argv=None) -> int:
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--ratios", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.5])
     e.add_argument("--max-steps", type=int, default=None, help="episode length (default: the env's); smoke tests")
+    e.add_argument("--methods", type=_methods, default=EVAL_METHODS,
+                   help=f"comma-separated, from {','.join(EVAL_METHODS)} (default: all)")
     q = sub.add_parser("positions")
     q.add_argument("run_dirs", nargs="+")
     q.add_argument("--out", required=True)
