@@ -125,3 +125,20 @@ def test_eval_methods_flag_rejects_unknown_methods(capsys):
         deviations.main(["eval", "somewhere", "--out", "x.json", "--methods", "oracle,iql_r"])
     assert e.value.code == 2
     assert "--methods" in capsys.readouterr().err
+
+
+def test_rank_statistics_on_hand_cases():
+    np.testing.assert_allclose(deviations.rank_average([10, 30, 20, 20]), [0, 3, 1.5, 1.5])
+    assert deviations.spearman([1, 2, 3, 4], [5, 9, 10, 100]) == pytest.approx(1.0)   # monotone
+    assert deviations.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # Ties: ranks x = (0.5, 0.5, 2, 3), y = (0, 1, 2, 3); Pearson of the ranks by hand = 0.9487
+    assert deviations.spearman([1, 1, 2, 3], [1, 2, 3, 4]) == pytest.approx(0.9 / np.sqrt(0.9), rel=1e-6)
+    assert deviations.spearman([1, 1, 1], [1, 2, 3]) == 0.0
+
+
+def test_explained_variance_of_group_means():
+    x = np.array([0.0, 2.0, 10.0, 12.0])
+    # group means 1 and 11: residual variance 1, total variance 26
+    assert deviations.explained(x, [0, 0, 1, 1]) == pytest.approx(1 - 1 / 26)
+    assert deviations.explained(x, [0, 0, 0, 0]) == pytest.approx(0.0)
+    assert deviations.explained(x, [0, 1, 2, 3]) == pytest.approx(1.0)

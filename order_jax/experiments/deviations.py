@@ -6,6 +6,7 @@
         [--seeds 0,1,2] [--episodes 10] [--ratios 0,0.5]
     python -m order_jax.experiments.deviations positions DIR [DIR ...] --out FILE.json
     python -m order_jax.experiments.deviations final-metrics DIR [DIR ...] --phase vq --out FILE.json
+    python -m order_jax.experiments.deviations inputs DIR [DIR ...] --out FILE.json
 
 VARIANT is a quick-preset config with some of the paper's choices reverted (`VARIANTS`):
   faithful     the preset as it is: head on z (standardised code vectors), Eq. (3) summed,
@@ -31,8 +32,8 @@ ways on the same policies (methods "order" and "order_argmax") and the oracle.
 `eval` writes, per run directory, mean ± s.e. over training seeds of each method on both
 scenarios (same episodes for every method of a training seed, reproduce.evaluate_run's rule);
 `positions` writes the proxy's masked-code accuracy by position in the episode (whole dataset
-episodes from their first step, η = 0.5, both scenarios). Both record the command and the git
-revision.
+episodes from their first step, η = 0.5, both scenarios); `inputs` describes what each run's
+decision head reads, per factor (`input_stats`). All record the command and the git revision.
 """
 
 from __future__ import annotations
@@ -288,6 +289,92 @@ def cmd_final_metrics(a) -> int:
     return 0
 
 
+def rank_average(x):
+    """Ranks 0..n-1 of x [n], tied values sharing the mean of their ranks."""
+    import numpy as np
+
+    x = np.asarray(x)
+    ranks = np.empty(len(x))
+    ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
+    _, inv = np.unique(x, return_inverse=True)
+    return (np.bincount(inv, ranks) / np.bincount(inv))[inv]
+
+
+def spearman(a, b) -> float:
+    """Rank correlation of a and b [n] with ties averaged (0 where either is constant)."""
+    import numpy as np
+
+    ra, rb = rank_average(a), rank_average(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = np.sqrt((ra**2).sum() * (rb**2).sum())
+    return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def explained(x, groups) -> float:
+    """Share of the variance of x [n] explained by the group means of `groups` [n] (ints):
+    how much of a factor's value its code alone carries."""
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    _, inv = np.unique(np.asarray(groups), return_inverse=True)
+    means = np.bincount(inv, x) / np.bincount(inv)
+    var = x.var()
+    return float(1.0 - ((x - means[inv]) ** 2).mean() / var) if var > 0 else 1.0
+
+
+def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
+    """Per training seed and factor i, on every `every`-th dataset state: codes used, the
+    share of the most used code, max over the code dimensions of |Spearman(z_i[d], s_i)| (how
+    ordered the codes are along the state value), the share of Var(s_i) that factor i's code
+    explains (its resolution) and that Σ(z)_i explains (the decoder reads every factor's code),
+    and the data std of what the head reads for factor i (mean over its coordinates) beside
+    s_i's. Means over the seeds in "mean"."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from order_jax import pipeline, policy_io, vq
+
+    cfg, _ = pipeline.read_run_config(run_dir)
+    data, *_ = pipeline.load_data(cfg)
+    obs = np.asarray(data.observations)[::every]
+    per = []
+    for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
+        vp = policy_io.load_policy(d, "oracle", env=cfg.env)[1]["vq"]
+        idx = vq.encode_indices(vp, cfg.vq, jnp.asarray(obs))
+        z = np.asarray(vq.lookup(vp, idx))                                     # [n, M, D]
+        dec = np.asarray(vq.decode(vp, cfg.vq, vq.lookup(vp, idx)))             # [n, M]
+        feats = np.asarray(vq.head_features(vp, cfg.vq, idx))
+        feats = feats.reshape(len(obs), obs.shape[1], -1)                       # [n, M, D or 1]
+        idx = np.asarray(idx)
+        rows = []
+        for i in range(obs.shape[1]):
+            counts = np.bincount(idx[:, i])
+            rows.append({
+                "codes_used": int((counts > 0).sum()),
+                "top_code_share": float(counts.max() / counts.sum()),
+                "spearman_abs_max": max(abs(spearman(z[:, i, k], obs[:, i])) for k in range(z.shape[-1])),
+                "code_explains": explained(obs[:, i], idx[:, i]),
+                "decoded_explains": float(1 - ((dec[:, i] - obs[:, i]) ** 2).mean() / obs[:, i].var()),
+                "head_input_std": float(feats[:, i].std(0).mean()),
+                "state_std": float(obs[:, i].std()),
+            })
+        per.append(rows)
+    keys = per[0][0].keys()
+    mean = [{k: float(np.mean([p[i][k] for p in per])) for k in keys} for i in range(obs.shape[1])]
+    return {"head_input": cfg.vq.head_input, "states": int(len(obs)), "per_seed": per, "mean": mean}
+
+
+def cmd_inputs(a) -> int:
+    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+           "git_revision": git_revision(), "runs": {}}
+    for d in a.run_dirs:
+        r = out["runs"][Path(d).name] = input_stats(Path(d), a.seeds)
+        atomic.write_json(Path(a.out), out)
+        for i, m in enumerate(r["mean"]):
+            print(f"[deviations] {Path(d).name} factor {i}: " + " ".join(f"{k}={v:.3g}" for k, v in m.items()))
+    return 0
+
+
 def _methods(text):
     ms = tuple(m for m in text.split(",") if m.strip())
     bad = [m for m in ms if m not in EVAL_METHODS]
@@ -328,11 +415,15 @@ def main(argv=None) -> int:
     f.add_argument("run_dirs", nargs="+")
     f.add_argument("--phase", default="vq")
     f.add_argument("--out", required=True)
+    n = sub.add_parser("inputs")
+    n.add_argument("run_dirs", nargs="+")
+    n.add_argument("--out", required=True)
+    n.add_argument("--seeds", type=_ints, default=[0, 1, 2])
     a = p.parse_args(argv)
     if a.cmd == "train" and bool(a.source) != bool(a.reuse):
         p.error("--from and --reuse go together")
     return {"train": cmd_train, "eval": cmd_eval, "positions": cmd_positions,
-            "final-metrics": cmd_final_metrics}[a.cmd](a)
+            "final-metrics": cmd_final_metrics, "inputs": cmd_inputs}[a.cmd](a)
 
 
 if __name__ == "__main__":
