@@ -322,7 +322,11 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool, fp: dict, log) 
             raise CheckpointError(f"{path}: not valid JSON ({e})") from e
         saved_fp = saved.pop(FINGERPRINT_KEY, None)
         now = cfg.to_dict()
-        diff = _config_diff({k: v for k, v in saved.items() if k != "dataset"},
+        try:  # a field added since the run was written takes its default, as read_run_config does
+            full = TrainConfig.from_dict(saved).to_dict()
+        except (TypeError, ValueError):
+            full = saved
+        diff = _config_diff({k: v for k, v in full.items() if k != "dataset"},
                             {k: v for k, v in now.items() if k != "dataset"})
         if saved_fp is None and saved.get("dataset") != now["dataset"]:
             # A run from before fingerprints: the path as typed is all there is to compare.

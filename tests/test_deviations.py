@@ -1,7 +1,9 @@
 """The deviation experiments' head-training options: LayerNorm in the first hidden layer
-(nets.MLP / IQLConfig.layer_norm), the head-only variants and their reuse rule, and
-`deviations eval --methods`."""
+(nets.MLP / IQLConfig.layer_norm) and resuming runs written before it existed, the "state_scaled"
+head input, the head-only variants and their reuse rule, `deviations eval --methods`, and the
+rank and variance statistics of `deviations inputs`."""
 
+import dataclasses
 import json
 
 import jax
@@ -142,3 +144,23 @@ def test_explained_variance_of_group_means():
     assert deviations.explained(x, [0, 0, 1, 1]) == pytest.approx(1 - 1 / 26)
     assert deviations.explained(x, [0, 0, 0, 0]) == pytest.approx(0.0)
     assert deviations.explained(x, [0, 1, 2, 3]) == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_a_run_written_before_the_layer_norm_field_resumes(tmp_path):
+    # config.json of a run trained before IQLConfig.layer_norm existed lacks the field; the
+    # default (False) is the behaviour that run had, so resuming it is accepted, while a
+    # run that does differ in the field is still refused, showing both values.
+    from order_jax import config, pipeline
+
+    cfg = config.preset("tiny", seeds=(0,))
+    run = tmp_path / "run"
+    pipeline.train(cfg, run, log=lambda _: None, phases=("vq",))
+    saved = json.loads((run / "config.json").read_text())
+    for part in ("head", "raw"):
+        del saved[part]["layer_norm"]
+    (run / "config.json").write_text(json.dumps(saved))
+    pipeline.train(cfg, run, resume=True, log=lambda _: None, phases=("vq",))
+    other = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, layer_norm=True))
+    with pytest.raises(pipeline.CheckpointError, match=r"head\.layer_norm \(run: False, now: True\)"):
+        pipeline.train(other, run, resume=True, log=lambda _: None, phases=("vq",))
