@@ -164,3 +164,10 @@ def test_a_run_written_before_the_layer_norm_field_resumes(tmp_path):
     other = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, layer_norm=True))
     with pytest.raises(pipeline.CheckpointError, match=r"head\.layer_norm \(run: False, now: True\)"):
         pipeline.train(other, run, resume=True, log=lambda _: None, phases=("vq",))
+
+
+def test_linear_explains_on_hand_cases():
+    x = np.array([0.0, 1.0, 2.0, 3.0])
+    assert deviations.linear_explains(x, np.stack([2 * x + 1], 1)) == pytest.approx(1.0)
+    # x on f = x² over x = 0..3: R² = cov(x, f)² / (var x · var f) = 15² / (5 · 49) by hand
+    assert deviations.linear_explains(x, np.stack([x**2], 1)) == pytest.approx(225 / 245)

@@ -322,12 +322,24 @@ def explained(x, groups) -> float:
     return float(1.0 - ((x - means[inv]) ** 2).mean() / var) if var > 0 else 1.0
 
 
+def linear_explains(x, feats) -> float:
+    """R² of the least-squares affine fit of x [n] on feats [n, F]: how close to a linear
+    function of the state value a factor's head input is."""
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    a = np.concatenate([np.asarray(feats, np.float64), np.ones((len(x), 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(a, x, rcond=None)
+    var = x.var()
+    return float(1.0 - ((a @ coef - x) ** 2).mean() / var) if var > 0 else 1.0
+
+
 def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
     """Per training seed and factor i, on every `every`-th dataset state: codes used, the
     share of the most used code, max over the code dimensions of |Spearman(z_i[d], s_i)| (how
     ordered the codes are along the state value), the share of Var(s_i) that factor i's code
     explains (its resolution) and that Σ(z)_i explains (the decoder reads every factor's code),
-    and the data std of what the head reads for factor i (mean over its coordinates) beside
+    the R² of an affine fit of s_i on the head's input for factor i, and the data std of what the head reads for factor i (mean over its coordinates) beside
     s_i's. Means over the seeds in "mean"."""
     import jax.numpy as jnp
     import numpy as np
@@ -355,6 +367,7 @@ def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
                 "spearman_abs_max": max(abs(spearman(z[:, i, k], obs[:, i])) for k in range(z.shape[-1])),
                 "code_explains": explained(obs[:, i], idx[:, i]),
                 "decoded_explains": float(1 - ((dec[:, i] - obs[:, i]) ** 2).mean() / obs[:, i].var()),
+                "linear_explains": linear_explains(obs[:, i], feats[:, i]),
                 "head_input_std": float(feats[:, i].std(0).mean()),
                 "state_std": float(obs[:, i].std()),
             })
