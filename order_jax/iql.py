@@ -38,8 +38,8 @@ class IQLConfig:
     steps: int = 1_000_000         # length of the actor's cosine schedule
     exp_adv_max: float = 100.0
     # LayerNorm on the first hidden layer of the actor, critics and value (nets.MLP); off in
-    # the reference IQL. An option for inputs whose scale differs from raw states (the
-    # decision head's z; docs/RESULTS.md "Deviations from the paper" measures it).
+    # the reference IQL. An option for the decision head on z (experiments.deviations
+    # variant head_layernorm).
     layer_norm: bool = False
 
 
