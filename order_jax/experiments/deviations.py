@@ -6,6 +6,7 @@
         [--seeds 0,1,2] [--episodes 10] [--ratios 0,0.5]
     python -m order_jax.experiments.deviations positions DIR [DIR ...] --out FILE.json
     python -m order_jax.experiments.deviations final-metrics DIR [DIR ...] --phase vq --out FILE.json
+    python -m order_jax.experiments.deviations inputs DIR [DIR ...] --out FILE.json
 
 VARIANT is a quick-preset config with some of the paper's choices reverted (`VARIANTS`):
   faithful     the preset as it is: head on z (standardised code vectors), Eq. (3) summed,
@@ -14,16 +15,25 @@ VARIANT is a quick-preset config with some of the paper's choices reverted (`VAR
   windows      the proxy trains on mid-episode windows (reuse vq and head);
   recon_mean   Eq. (3)'s reconstruction averaged over factors (everything retrains);
   old          all four reverted at once (the earlier defaults).
+Head-only training variants of `faithful` (the head still reads z; reuse vq and proxy), the
+candidates for closing the gap between the head on z and the head on Σ(z) (`HEAD_VARIANTS`):
+  head_layernorm  LayerNorm on the first hidden layer of the head's actor, critics and value;
+  head_lr_high    the head's three learning rates 1e-3 (reference IQL: 3e-4);
+  head_lr_low     the head's three learning rates 1e-4;
+  head_state_scale  z of factor i times the data std of s_i (VQConfig.head_input
+                  "state_scaled": the per-factor scale the raw state and Σ(z) have).
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
 trains them identically (checked: the phase configs must be equal), so only the rest trains.
 The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
 ways on the same policies (methods "order" and "order_argmax") and the oracle.
 
+`eval --methods oracle` scores only the head on the full state (no proxy phase needed).
+
 `eval` writes, per run directory, mean ± s.e. over training seeds of each method on both
 scenarios (same episodes for every method of a training seed, reproduce.evaluate_run's rule);
 `positions` writes the proxy's masked-code accuracy by position in the episode (whole dataset
-episodes from their first step, η = 0.5, both scenarios). Both record the command and the git
-revision.
+episodes from their first step, η = 0.5, both scenarios); `inputs` describes what each run's
+decision head reads, per factor (`input_stats`). All record the command and the git revision.
 """
 
 from __future__ import annotations
@@ -47,6 +57,14 @@ VARIANTS = {
     "old": {"vq": {"head_input": "decoded", "recon": "mean"},
             "proxy": {"sequences": "windows", "execution": "argmax"}},
 }
+HEAD_VARIANTS = {
+    "head_layernorm": {"head": {"layer_norm": True}},
+    "head_lr_high": {"head": {"actor_lr": 1e-3, "critic_lr": 1e-3, "value_lr": 1e-3}},
+    "head_lr_low": {"head": {"actor_lr": 1e-4, "critic_lr": 1e-4, "value_lr": 1e-4}},
+    "head_state_scale": {"vq": {"head_input": "state_scaled"}},
+}
+VARIANTS.update(HEAD_VARIANTS)
+EVAL_METHODS = ("oracle", "order", "order_argmax")
 # Bins of the position in the episode for `positions`: [e_j, e_{j+1}).
 POSITION_EDGES = (0, 32, 100, 300, 1000)
 
@@ -128,19 +146,25 @@ def _order_variants(spec_cfgs):
             "order_argmax": policies.order_policy(vq_cfg, dataclasses.replace(pc, execution="argmax"), ic)}
 
 
-def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print) -> dict:
-    """{method: curve} for oracle, order (sampled), order_argmax on every training seed."""
+def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print, methods=EVAL_METHODS) -> dict:
+    """{method: curve} for oracle, order (sampled), order_argmax (those in `methods`) on
+    every training seed."""
     from order_jax import evaluate, pipeline, policy_io
     from order_jax.experiments.reproduce import aggregate
 
-    per = {"oracle": {}, "order": {}, "order_argmax": {}}
+    per = {m: {} for m in methods}
     for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
-        oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
-        cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
-        log(f"[deviations] eval oracle seed {seed} ({d})")
-        per["oracle"][seed] = evaluate.evaluate("hopper", oracle, params, cfg, env=env, full_state=True, log=log)
+        if "oracle" in methods:
+            oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
+            cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
+            log(f"[deviations] eval oracle seed {seed} ({d})")
+            per["oracle"][seed] = evaluate.evaluate("hopper", oracle, params, cfg, env=env, full_state=True, log=log)
+        if not set(methods) - {"oracle"}:
+            continue
         _, params, spec = policy_io.load_policy(d, "order", env="hopper")
         for m, pol in _order_variants(spec["configs"]).items():
+            if m not in methods:
+                continue
             log(f"[deviations] eval {m} seed {seed} ({d})")
             cfg = evaluate.SweepConfig(seeds=(seed,), **sweep_kw)
             per[m][seed] = evaluate.evaluate("hopper", pol, params, cfg, env=env, log=log)
@@ -159,7 +183,7 @@ def cmd_eval(a) -> int:
         d = Path(d)
         t0 = time.time()
         out["runs"][d.name] = {"config": json.loads((d / "config.json").read_text()),
-                               "curves": evaluate_dir(d, a.seeds, sweep_kw, env),
+                               "curves": evaluate_dir(d, a.seeds, sweep_kw, env, methods=a.methods),
                                "eval_wall_s": round(time.time() - t0, 1)}
         atomic.write_json(Path(a.out), out)
     print(summary_table(out))
@@ -265,6 +289,113 @@ def cmd_final_metrics(a) -> int:
     return 0
 
 
+def rank_average(x):
+    """Ranks 0..n-1 of x [n], tied values sharing the mean of their ranks."""
+    import numpy as np
+
+    x = np.asarray(x)
+    ranks = np.empty(len(x))
+    ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
+    _, inv = np.unique(x, return_inverse=True)
+    return (np.bincount(inv, ranks) / np.bincount(inv))[inv]
+
+
+def spearman(a, b) -> float:
+    """Rank correlation of a and b [n] with ties averaged (0 where either is constant)."""
+    import numpy as np
+
+    ra, rb = rank_average(a), rank_average(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = np.sqrt((ra**2).sum() * (rb**2).sum())
+    return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def explained(x, groups) -> float:
+    """Share of the variance of x [n] explained by the group means of `groups` [n] (ints):
+    how much of a factor's value its code alone carries."""
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    _, inv = np.unique(np.asarray(groups), return_inverse=True)
+    means = np.bincount(inv, x) / np.bincount(inv)
+    var = x.var()
+    return float(1.0 - ((x - means[inv]) ** 2).mean() / var) if var > 0 else 1.0
+
+
+def linear_explains(x, feats) -> float:
+    """R² of the least-squares affine fit of x [n] on feats [n, F]: how close to a linear
+    function of the state value a factor's head input is."""
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    a = np.concatenate([np.asarray(feats, np.float64), np.ones((len(x), 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(a, x, rcond=None)
+    var = x.var()
+    return float(1.0 - ((a @ coef - x) ** 2).mean() / var) if var > 0 else 1.0
+
+
+def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
+    """Per training seed and factor i, on every `every`-th dataset state: codes used, the
+    share of the most used code, max over the code dimensions of |Spearman(z_i[d], s_i)| (how
+    ordered the codes are along the state value), the share of Var(s_i) that factor i's code
+    explains (its resolution) and that Σ(z)_i explains (the decoder reads every factor's code),
+    the R² of an affine fit of s_i on the head's input for factor i, and the data std of what the head reads for factor i (mean over its coordinates) beside
+    s_i's. Means over the seeds in "mean"."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from order_jax import pipeline, policy_io, vq
+
+    cfg, _ = pipeline.read_run_config(run_dir)
+    data, *_ = pipeline.load_data(cfg)
+    obs = np.asarray(data.observations)[::every]
+    per = []
+    for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
+        vp = policy_io.load_policy(d, "oracle", env=cfg.env)[1]["vq"]
+        idx = vq.encode_indices(vp, cfg.vq, jnp.asarray(obs))
+        z = np.asarray(vq.lookup(vp, idx))                                     # [n, M, D]
+        dec = np.asarray(vq.decode(vp, cfg.vq, vq.lookup(vp, idx)))             # [n, M]
+        feats = np.asarray(vq.head_features(vp, cfg.vq, idx))
+        feats = feats.reshape(len(obs), obs.shape[1], -1)                       # [n, M, D or 1]
+        idx = np.asarray(idx)
+        rows = []
+        for i in range(obs.shape[1]):
+            counts = np.bincount(idx[:, i])
+            rows.append({
+                "codes_used": int((counts > 0).sum()),
+                "top_code_share": float(counts.max() / counts.sum()),
+                "spearman_abs_max": max(abs(spearman(z[:, i, k], obs[:, i])) for k in range(z.shape[-1])),
+                "code_explains": explained(obs[:, i], idx[:, i]),
+                "decoded_explains": float(1 - ((dec[:, i] - obs[:, i]) ** 2).mean() / obs[:, i].var()),
+                "linear_explains": linear_explains(obs[:, i], feats[:, i]),
+                "head_input_std": float(feats[:, i].std(0).mean()),
+                "state_std": float(obs[:, i].std()),
+            })
+        per.append(rows)
+    keys = per[0][0].keys()
+    mean = [{k: float(np.mean([p[i][k] for p in per])) for k in keys} for i in range(obs.shape[1])]
+    return {"head_input": cfg.vq.head_input, "states": int(len(obs)), "per_seed": per, "mean": mean}
+
+
+def cmd_inputs(a) -> int:
+    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+           "git_revision": git_revision(), "runs": {}}
+    for d in a.run_dirs:
+        r = out["runs"][Path(d).name] = input_stats(Path(d), a.seeds)
+        atomic.write_json(Path(a.out), out)
+        for i, m in enumerate(r["mean"]):
+            print(f"[deviations] {Path(d).name} factor {i}: " + " ".join(f"{k}={v:.3g}" for k, v in m.items()))
+    return 0
+
+
+def _methods(text):
+    ms = tuple(m for m in text.split(",") if m.strip())
+    bad = [m for m in ms if m not in EVAL_METHODS]
+    if bad or not ms:
+        raise argparse.ArgumentTypeError(f"expected methods from {','.join(EVAL_METHODS)}, got {text!r}")
+    return ms
+
+
 def _ints(text):
     return [int(t) for t in text.split(",") if t.strip()]
 
@@ -287,6 +418,8 @@ def main(argv=None) -> int:
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--ratios", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.5])
     e.add_argument("--max-steps", type=int, default=None, help="episode length (default: the env's); smoke tests")
+    e.add_argument("--methods", type=_methods, default=EVAL_METHODS,
+                   help=f"comma-separated, from {','.join(EVAL_METHODS)} (default: all)")
     q = sub.add_parser("positions")
     q.add_argument("run_dirs", nargs="+")
     q.add_argument("--out", required=True)
@@ -295,11 +428,15 @@ def main(argv=None) -> int:
     f.add_argument("run_dirs", nargs="+")
     f.add_argument("--phase", default="vq")
     f.add_argument("--out", required=True)
+    n = sub.add_parser("inputs")
+    n.add_argument("run_dirs", nargs="+")
+    n.add_argument("--out", required=True)
+    n.add_argument("--seeds", type=_ints, default=[0, 1, 2])
     a = p.parse_args(argv)
     if a.cmd == "train" and bool(a.source) != bool(a.reuse):
         p.error("--from and --reuse go together")
     return {"train": cmd_train, "eval": cmd_eval, "positions": cmd_positions,
-            "final-metrics": cmd_final_metrics}[a.cmd](a)
+            "final-metrics": cmd_final_metrics, "inputs": cmd_inputs}[a.cmd](a)
 
 
 if __name__ == "__main__":

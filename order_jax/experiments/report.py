@@ -174,23 +174,51 @@ def deviations_vq(read) -> str:
                      "perplexity (of K = 40)", "codes unused in a batch"], rows)
 
 
+DEVIATION_SCORE_RUNS = (
+    ("faithful", "deviations-hopper-quick-faithful.json",
+     {"order": "`faithful`: head on z (standardised); masked codes sampled",
+      "order_argmax": "the same policies, masked codes argmax"}),
+    ("decoded", "deviations-hopper-quick-decoded.json",
+     {"order": "`decoded`: head on Σ(z), same VQ and proxy; sampled",
+      "order_argmax": "the same policies, masked codes argmax"}),
+)
+HEAD_VARIANT_RUNS = (
+    ("faithful", "deviations-hopper-quick-faithful.json", "reference IQL, z standardised per factor"),
+    ("head_state_scale", "deviations-hopper-quick-head_state_scale-oracle.json",
+     "z of factor i standardised, then × the data std of s_i (`VQConfig.head_input=\"state_scaled\"`)"),
+)
+
+
+def _run_curves(read, run: str, name: str) -> dict:
+    src = str(RESULTS / name)
+    return _field(read(src), "runs", run, "curves", where=src)
+
+
+def _cell(curves: dict, method: str, scenario: str, eta: float) -> str:
+    c = curves[method]
+    i, j = c["scenarios"].index(scenario), c["ratios"].index(eta)
+    return _pm(c["score_mean"][i][j], c["score_se"][i][j])
+
+
 def deviations_scores(read) -> str:
-    src = str(RESULTS / "deviations-hopper-quick-faithful.json")
-    curves = _field(read(src), "runs", "faithful", "curves", where=src)
-
-    def cell(method, scenario, eta):
-        c = curves[method]
-        i, j = c["scenarios"].index(scenario), c["ratios"].index(eta)
-        return _pm(c["score_mean"][i][j], c["score_se"][i][j])
-
-    oracle = cell("oracle", "dynamic", 0.0)
-    labels = {"order": "now: z standardised, sequences from episode starts, Eq. (3) summed; "
-                       "masked codes sampled",
-              "order_argmax": "the same policies, masked codes argmax"}
-    rows = [[label, oracle, cell(m, "dynamic", 0.0), cell(m, "dynamic", 0.5), cell(m, "reduction", 0.5)]
-            for m, label in labels.items()]
+    rows = []
+    for run, name, labels in DEVIATION_SCORE_RUNS:
+        curves = _run_curves(read, run, name)
+        oracle = _cell(curves, "oracle", "dynamic", 0.0)
+        rows += [[label, oracle, _cell(curves, m, "dynamic", 0.0), _cell(curves, m, "dynamic", 0.5),
+                  _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
     return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
                      "reduction η = 0.5"], rows)
+
+
+def deviations_head(read) -> str:
+    rows = []
+    for run, name, option in HEAD_VARIANT_RUNS:
+        curves = _run_curves(read, run, name)
+        seeds = curves["oracle"]["per_seed_mean"]
+        per_seed = " / ".join(f"{seeds[k][0][0]:.1f}" for k in sorted(seeds, key=int))
+        rows.append([f"`{run}`", option, f"{_cell(curves, 'oracle', 'dynamic', 0.0)} (seeds {per_seed})"])
+    return markdown(["head variant", "option", "oracle (full state)"], rows)
 
 
 TABLES: dict[str, Table] = {
@@ -207,8 +235,11 @@ TABLES: dict[str, Table] = {
                               physics_fidelity),
     "deviations-vq": Table("docs/RESULTS.md", (str(RESULTS / "deviations-vq-hopper-quick.json"),),
                            deviations_vq),
-    "deviations-scores": Table("docs/RESULTS.md", (str(RESULTS / "deviations-hopper-quick-faithful.json"),),
+    "deviations-scores": Table("docs/RESULTS.md",
+                               tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                                deviations_scores),
+    "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
+                             deviations_head),
 }
 
 
