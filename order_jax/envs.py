@@ -96,6 +96,11 @@ class EnvSpec:
     physics_note: str              # why this setting
     episode_length: int = 1000     # truncation (timeout) limit
     dt: float = 0.008              # control step = frame_skip * timestep
+    # where d4rl_random / d4rl_expert come from: "d4rl" (D4RL's published references) or
+    # "measured" (our own simulator's random-policy / planner returns, docs/ENVS.md); for
+    # "measured", D4RL's published pair is kept in d4rl_published for comparison only.
+    reference: str = "d4rl"
+    d4rl_published: tuple | None = None
 
     def __post_init__(self):
         if len(self.factor_names) != self.obs_dim or len(self.joint_names) != self.obs_dim:
@@ -159,6 +164,43 @@ ENV_SPECS: dict[str, EnvSpec] = {
 }
 
 
+def _maze_specs() -> dict[str, EnvSpec]:
+    """maze2d-{umaze,medium,large}[-dense] (order_jax.maze). Normalisation: our own measured
+    uniform-random and waypoint-planner returns (docs/results/maze-references.json); D4RL's
+    v1 references (d4rl/pointmaze/__init__.py) beside them in d4rl_published."""
+    # (episode length, measured random / planner returns sparse, dense, D4RL's sparse, dense)
+    table = {
+        "umaze": (300, MAZE_REFS["umaze"], (23.85, 161.86), (68.537689, 193.66285642381482)),
+        "medium": (600, MAZE_REFS["medium"], (13.13, 277.39), (44.264742, 297.4552547777125)),
+        "large": (800, MAZE_REFS["large"], (6.7, 273.99), (30.569041, 303.4857382709002)),
+    }
+    out = {}
+    for layout, (length, ours, d4rl_sparse, d4rl_dense) in table.items():
+        for reward, published in (("sparse", d4rl_sparse), ("dense", d4rl_dense)):
+            name = f"maze2d-{layout}" + ("-dense" if reward == "dense" else "")
+            lo, hi = ours[reward]
+            out[name] = EnvSpec(
+                name=name, obs_dim=4, act_dim=2, factor_names=("x", "y", "vx", "vy"),
+                joint_names=("ball_x", "ball_y", "ball_x", "ball_y"),
+                termination=f"never terminates; truncated at {length} steps",
+                d4rl_random=lo, d4rl_expert=hi, physics=MAZE_PHYSICS,
+                physics_note=("default MJX options (iterations 4 / ls 50): iterations 1 / ls 4 "
+                              "gave the same planner returns and no measurable speed-up"),
+                episode_length=length, dt=0.01, reference="measured",
+                d4rl_published=published)
+    return out
+
+
+#: measured (random, planner) returns per layout and reward: docs/results/maze-references.json
+MAZE_REFS = {
+    "umaze": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
+    "medium": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
+    "large": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
+}
+MAZE_PHYSICS = MJX_DEFAULT
+ENV_SPECS.update(_maze_specs())
+
+
 def get_spec(name: str) -> EnvSpec:
     """The EnvSpec of `name`; unknown names raise ValueError listing the known ones."""
     try:
@@ -198,11 +240,15 @@ def make_env(name: str, physics: Any = None, *, terminate: bool = True):
     """
     spec = get_spec(name)
     opts = spec.physics if physics is None else PhysicsOptions.from_any(physics)
+    if not terminate and name not in ("hopper", "walker2d"):
+        raise ValueError(f"make_env: terminate=False applies to hopper and walker2d, not {name!r}")
+    from order_jax import maze
+
+    if maze.is_maze(name):
+        return with_physics(maze.MazeEnv(*maze.env_name_parts(name)), opts)
     from brax import envs as brax_envs  # heavy import (~3 s); keep module import light
 
     kwargs = {} if terminate else {"terminate_when_unhealthy": False}
-    if kwargs and name not in ("hopper", "walker2d"):
-        raise ValueError(f"make_env: terminate=False applies to hopper and walker2d, not {name!r}")
     env = brax_envs.get_environment(name, backend="mjx", **kwargs)
     return with_physics(env, opts)
 

@@ -17,7 +17,7 @@ def hopper():
     return envs.make_env("hopper")
 
 
-@pytest.mark.parametrize("name", sorted(envs.ENV_SPECS))
+@pytest.mark.parametrize("name", sorted(n for n in envs.ENV_SPECS if not n.startswith("maze2d")))
 def test_spec_matches_brax_env(name):
     spec = envs.get_spec(name)
     env = envs.make_env(name)

@@ -1053,6 +1053,10 @@ def stats_main(argv: Sequence[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from order_jax.data import maze_planner
+
+    if maze_planner.wants(argv):  # --env maze2d-*: the waypoint-planner data and scores
+        return maze_planner.main(argv)
     if argv and argv[0] == "stats":
         return stats_main(argv[1:])
     if argv and argv[0] == "train":
