@@ -88,8 +88,36 @@ def _sub_from_dict(cls, d):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
+#: Environment-specific defaults, applied by `preset` when env= names such an env (explicit
+#: overrides still win). maze2d (sparse "near the goal" reward paid every step, 300-800-step
+#: episodes): the IQL settings of CORL's published IQL maze2d-v1 configs, expectile 0.7 and
+#: inverse temperature 3 (the locomotion values; the IQL paper's antmaze 0.9 / 10 are tuned
+#: for antmaze's one-shot goal reward with r - 1 shaping), and rewards left unscaled
+#: (CORL: normalize_reward false; the locomotion scaling 1000 / (max - min return) is a
+#: locomotion reference, docs/ENVS.md).
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "maze2d": {"scale_rewards": False, "expectile": 0.7, "beta": 3.0},
+}
+
+
+def env_defaults(env: str) -> dict[str, Any]:
+    """The ENV_DEFAULTS entry whose key prefixes `env` ({} for the locomotion envs)."""
+    return next((d for k, d in ENV_DEFAULTS.items() if str(env).startswith(k)), {})
+
+
+def _with_env_defaults(cfg: "TrainConfig", env: str) -> "TrainConfig":
+    d = env_defaults(env)
+    if not d:
+        return cfg
+    iql_kw = {k: d[k] for k in ("expectile", "beta") if k in d}
+    return dataclasses.replace(
+        cfg, scale_rewards=d.get("scale_rewards", cfg.scale_rewards),
+        head=dataclasses.replace(cfg.head, **iql_kw), raw=dataclasses.replace(cfg.raw, **iql_kw))
+
+
 def preset(name: str, **overrides) -> TrainConfig:
-    """The named preset with field overrides (e.g. env=, dataset=, seeds=)."""
+    """The named preset with field overrides (e.g. env=, dataset=, seeds=); an env with
+    ENV_DEFAULTS gets those first."""
     if name == "quick":
         cfg = TrainConfig(
             vq=VQConfig(num_codes=40, code_dim=2, batch_size=512, steps=3000, head_input="standardized"),
@@ -118,6 +146,7 @@ def preset(name: str, **overrides) -> TrainConfig:
             chunk=20, checkpoint_every=1, preset="tiny")
     else:
         raise ValueError(f"unknown preset {name!r}; expected one of: quick, paper, tiny")
+    cfg = _with_env_defaults(cfg, overrides.get("env", cfg.env))
     return dataclasses.replace(cfg, **overrides)
 
 

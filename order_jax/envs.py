@@ -193,7 +193,7 @@ def _maze_specs() -> dict[str, EnvSpec]:
 
 #: measured (random, planner) returns per layout and reward: docs/results/maze-references.json
 MAZE_REFS = {
-    "umaze": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
+    "umaze": {"sparse": (27.678, 222.718), "dense": (72.190611, 235.036385)},
     "medium": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
     "large": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
 }
