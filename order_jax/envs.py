@@ -1,11 +1,12 @@
-"""MJX locomotion environments (brax, backend="mjx"): specs, physics options, D4RL scores.
+"""MJX environments (brax, backend="mjx"): specs, physics options, normalised scores.
 
 Holds:
   PhysicsOptions   solver iterations / line-search iterations of the MJX constraint solver.
   EnvSpec          one environment's identity: sizes, factor names (one factor per
                    observation dimension), episode length, termination rule, D4RL reference
                    returns and the physics options used for data collection AND evaluation.
-  ENV_SPECS        hopper, walker2d, halfcheetah.
+  ENV_SPECS        hopper, walker2d, halfcheetah; maze2d-{umaze,medium,large}[-dense]
+                   (order_jax.maze, normalised by our own measured references).
   get_spec(name), make_env(name, physics=None), make_training_env(...), physics_of(env),
   normalized_score(name, returns), reset_step_fns(env).
 
@@ -194,8 +195,8 @@ def _maze_specs() -> dict[str, EnvSpec]:
 #: measured (random, planner) returns per layout and reward: docs/results/maze-references.json
 MAZE_REFS = {
     "umaze": {"sparse": (27.678, 222.718), "dense": (72.190611, 235.036385)},
-    "medium": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
-    "large": {"sparse": (0.0, 1.0), "dense": (0.0, 1.0)},
+    "medium": {"sparse": (19.207, 421.897), "dense": (45.036082, 436.784733)},
+    "large": {"sparse": (13.477, 557.758), "dense": (41.48772, 578.076541)},
 }
 MAZE_PHYSICS = MJX_DEFAULT
 ENV_SPECS.update(_maze_specs())

@@ -404,6 +404,7 @@ def _score_main(argv: Sequence[str]) -> int:
     spec = _check_env(p, a.env)
     if a.episodes < 2:
         p.error(f"--episodes must be >= 2 (a standard error needs two), got {a.episodes}")
+    revision = collect.git_revision()
     t0 = time.time()
     rets, _ = score(a.env, a.level, a.episodes, a.seed)
     summary = behaviour.score_summary(a.env, rets)
@@ -418,7 +419,7 @@ def _score_main(argv: Sequence[str]) -> int:
                    normalized_d4rl_stderr=float(d4rl.std(ddof=1) / np.sqrt(len(d4rl))),
                    wall_s=round(time.time() - t0, 1),
                    command=" ".join(["python -m order_jax.data.collect score"] + list(argv)),
-                   git_revision=collect.git_revision(), returns=[float(r) for r in rets])
+                   git_revision=revision, returns=[float(r) for r in rets])
     if a.json:
         atomic.write_json(a.json, summary, indent=1)
     print(f"[score] {a.env}-{a.level}: with D4RL's published references "
@@ -440,6 +441,7 @@ def _references_main(argv: Sequence[str]) -> int:
     a = p.parse_args(argv)
     from order_jax import envs
 
+    revision = collect.git_revision()    # of the code that runs, before anything can change
     rows = []
     for layout in a.layouts.split(","):
         name = f"maze2d-{layout}"
@@ -463,7 +465,7 @@ def _references_main(argv: Sequence[str]) -> int:
                                  "dense": envs.get_spec(name + "-dense").d4rl_published}
         rows.append(row)
     out = {"command": " ".join(["python -m order_jax.data.maze_planner references"] + list(argv)),
-           "git_revision": collect.git_revision(), "episodes": a.episodes, "seed": a.seed,
+           "git_revision": revision, "episodes": a.episodes, "seed": a.seed,
            "physics": {r["layout"]: envs.get_spec(f"maze2d-{r['layout']}").physics.as_dict()
                        for r in rows}, "rows": rows}
     if a.json:
