@@ -76,6 +76,22 @@ def test_cut_streams_hand_checked():
     assert a["infos/goal"].shape == (8, 2)
 
 
+def test_dataset_stats_hand_checked(tmp_path):
+    ends = np.zeros((2, 5), bool)
+    ends[0, 1] = ends[1, 3] = True
+    out = {"observations": np.zeros((2, 5, 4)), "actions": np.zeros((2, 5, 2)),
+           "rewards": np.arange(10, dtype=np.float32).reshape(2, 5),
+           "next_observations": np.zeros((2, 5, 4)), "ends": ends, "goals": np.zeros((2, 5, 2))}
+    path = tmp_path / "d.hdf5"
+    formats.write_dataset(path, mp.cut_streams(out, 8), {"env": "maze2d-umaze", "episode_length": 2,
+                                                         "collection": {"num_envs": 2}})
+    s = mp.dataset_stats(str(path))
+    # episodes rows [0, 1], [2, 4], [5, 7]: lengths 2, 3, 3; returns 1, 9, 18
+    assert (s["transitions"], s["episodes"], s["episodes_at_limit"]) == (8, 3, 2)
+    assert s["mean_length"] == pytest.approx(8 / 3) and s["mean_return"] == pytest.approx(28 / 3)
+    assert s["reward_mean"] == pytest.approx(3.5) and s["num_envs"] == 2
+
+
 def test_wants_and_cli_errors(tmp_path, capsys):
     assert mp.wants(["--env", "maze2d-umaze", "--out", "x"])
     assert mp.wants(["score", "--env=maze2d-large"])
