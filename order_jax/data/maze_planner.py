@@ -493,6 +493,7 @@ def dataset_stats(path: str) -> dict:
             "episodes_at_limit": int(np.sum(lens >= full)),
             "mean_return": float(np.mean(rets)),
             "stderr_return": float(np.std(rets, ddof=1) / np.sqrt(len(rets))),
+            "max_return": float(np.max(rets)), "zero_return_share": float(np.mean(rets == 0)),
             "reward_mean": float(np.mean(arrays["rewards"])),
             "num_envs": col.get("num_envs"), "seed": col.get("seed"),
             "action_noise_std": meta.get("behaviour", {}).get("action_noise_std"),
