@@ -8,6 +8,7 @@ Holds:
   MazeEnv(name, reward)    a brax PipelineEnv (backend "mjx"): reset(key) / step(state, action),
                            obs (x, y, vx, vy), no termination.
   reward_of(xy, goal, reward)   sparse 1[|xy - goal| <= 0.5] or dense exp(-|xy - goal|).
+  env_name_parts(name), is_maze(name)   'maze2d-medium-dense' -> ('medium', 'dense').
 
 Facts taken from D4RL (d4rl/pointmaze/maze_model.py, __init__.py): a sphere of radius 0.1 and
 density 1000 (mass 4.19) on two slide joints with damping 1, no gravity, motors of gear 100

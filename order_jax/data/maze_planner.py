@@ -158,7 +158,7 @@ def _start_cell(tables: PathTables, loc):
     return jnp.where(i_r >= 0, i_r, jnp.maximum(i_g, 0))
 
 
-def _plan(tables: PathTables, c: Controller, loc, target_cell, key) -> Controller:
+def _plan(tables: PathTables, loc, target_cell, key) -> Controller:
     import jax
     import jax.numpy as jnp
 
@@ -185,7 +185,7 @@ def controller_act(tables: PathTables, c: Controller, loc, vel, target, key):
     target_cell = jnp.round(target)
     replan = jnp.linalg.norm(c.target - target_cell) > 1e-3
     c = jax.tree_util.tree_map(lambda a, b: jnp.where(replan, a, b),
-                               _plan(tables, c, loc, target_cell, key), c)
+                               _plan(tables, loc, target_cell, key), c)
     dist = jnp.linalg.norm(loc - c.target)
     moved = jnp.linalg.norm(c.prev_loc - loc)
     not_solved = (dist >= SOLVE_THRESH) | (moved >= VEL_THRESH)
