@@ -185,8 +185,8 @@ def _maze_specs() -> dict[str, EnvSpec]:
                 joint_names=("ball_x", "ball_y", "ball_x", "ball_y"),
                 termination=f"never terminates; truncated at {length} steps",
                 d4rl_random=lo, d4rl_expert=hi, physics=MAZE_PHYSICS,
-                physics_note=("default MJX options (iterations 4 / ls 50): iterations 1 / ls 4 "
-                              "gave the same planner returns and no measurable speed-up"),
+                physics_note=("default MJX options (iterations 4 / ls 50): the conservative "
+                              "choice (D4RL asks for 20 iterations); 1 / 4 not measured here"),
                 episode_length=length, dt=0.01, reference="measured",
                 d4rl_published=published)
     return out
