@@ -85,7 +85,7 @@ def test_dataset_stats_hand_checked(tmp_path):
     path = tmp_path / "d.hdf5"
     formats.write_dataset(path, mp.cut_streams(out, 8), {"env": "maze2d-umaze", "episode_length": 2,
                                                          "collection": {"num_envs": 2}})
-    s = mp.dataset_stats(str(path))
+    s = collect.dataset_stats(str(path))
     # episodes rows [0, 1], [2, 4], [5, 7]: lengths 2, 3, 3; returns 1, 9, 18
     assert (s["transitions"], s["episodes"], s["episodes_at_limit"]) == (8, 3, 2)
     assert s["mean_length"] == pytest.approx(8 / 3) and s["mean_return"] == pytest.approx(28 / 3)

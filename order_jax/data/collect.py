@@ -1012,6 +1012,12 @@ def dataset_stats(path: str) -> dict:
 
     arrays, meta = read_dataset(path)
     env = meta.get("env")
+    from order_jax import maze
+
+    if maze.is_maze(env):  # planner data: episodes are goal segments (order_jax.data.maze_planner)
+        from order_jax.data import maze_planner
+
+        return maze_planner.dataset_stats(path, arrays, meta)
     spec = get_spec(env)
     rets, lens = episode_returns(arrays["rewards"], arrays["terminals"], arrays["timeouts"],
                                  spec.episode_length)

@@ -8,8 +8,8 @@ CLI (reached through `python -m order_jax.data.collect` when --env names a maze2
                          policy; last line as for locomotion: `normalised score X ± Y (...)`.
   references [--episodes N] [--json OUT]   random and planner returns of every maze2d env
                          (the normalisation references in order_jax/envs.py).
-  stats FILE... [--json OUT]   planner datasets' statistics (episodes = goal segments).
-  (`references` and `stats`: python -m order_jax.data.maze_planner ...)
+  (`references`: python -m order_jax.data.maze_planner references ...; `collect stats` hands
+  maze2d files to dataset_stats here: their episodes are goal segments.)
 
 Holds:
   PathTables, path_tables(layout)   BFS shortest paths between every pair of free cells.
@@ -475,14 +475,13 @@ def _references_main(argv: Sequence[str]) -> int:
     return 0
 
 
-def dataset_stats(path: str) -> dict:
-    """A maze2d dataset's row for docs/DATASETS.md, recomputed from its arrays: episodes
-    (segments between goal re-draws), their lengths and returns, the share of rows at the
-    goal, plus what the metadata says about how it was made."""
+def dataset_stats(path: str, arrays: dict, meta: dict) -> dict:
+    """A maze2d dataset's row for docs/DATASETS.md (`collect stats` calls this for maze2d
+    files), recomputed from its arrays: episodes (segments between goal re-draws), their
+    lengths and returns, the share of rows at the goal, plus what the metadata says about how
+    it was made."""
     from order_jax.data import collect
-    from order_jax.data.formats import read_dataset
 
-    arrays, meta = read_dataset(path)
     rets, lens = collect.episode_returns(arrays["rewards"], arrays["terminals"],
                                          arrays["timeouts"], 1)
     col = meta.get("collection", {})
@@ -501,33 +500,9 @@ def dataset_stats(path: str) -> dict:
             "command": meta.get("command")}
 
 
-def _stats_main(argv: Sequence[str]) -> int:
-    from order_jax.data import collect
-
-    p = argparse.ArgumentParser(prog="python -m order_jax.data.maze_planner stats",
-                                description="Statistics of maze2d planner datasets (JSON).")
-    p.add_argument("files", nargs="+")
-    p.add_argument("--json", default=None)
-    a = p.parse_args(argv)
-    try:
-        rows = [dataset_stats(f) for f in a.files]
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    out = {"command": " ".join(["python -m order_jax.data.maze_planner stats"] + list(argv)),
-           "git_revision": collect.git_revision(), "datasets": rows}
-    if a.json:
-        atomic.write_json(a.json, out, indent=1)
-    print(json.dumps(out, indent=1))
-    return 0
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """`collect --env maze2d-...` (record), `collect score --env maze2d-...`, `references`,
-    `stats`."""
+    """`collect --env maze2d-...` (record), `collect score --env maze2d-...`, `references`."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "stats":
-        return _stats_main(argv[1:])
     if argv and argv[0] == "score":
         return _score_main(argv[1:])
     if argv and argv[0] == "references":
