@@ -221,6 +221,43 @@ def deviations_head(read) -> str:
     return markdown(["head variant", "option", "oracle (full state)"], rows)
 
 
+def maze_references(read) -> str:
+    src = str(RESULTS / "maze-references.json")
+    rows = []
+    for r in _field(read(src), "rows", where=src):
+        for reward in ("sparse", "dense"):
+            name = f"maze2d-{r['layout']}" + ("-dense" if reward == "dense" else "")
+            rnd, exp = r[f"random_{reward}"], r[f"expert_{reward}"]
+            lo, hi = r["d4rl_published"][reward]
+            scale = lambda x: 100 * (x - lo) / (hi - lo)  # noqa: E731  D4RL's normalisation
+            rows.append([name, r["episode_length"], _pm(rnd["mean"], rnd["stderr"], 2),
+                         _pm(exp["mean"], exp["stderr"], 2), f"{lo:.2f} / {hi:.2f}",
+                         f"{scale(rnd['mean']):.1f} / {scale(exp['mean']):.1f}"])
+    return markdown(["env", "episode length", "random (ours)", "planner (ours)",
+                     "D4RL random / expert (v1)", "ours under D4RL's refs: random / planner"], rows)
+
+
+def maze_planner_score(read) -> str:
+    src = str(RESULTS / "maze-score-umaze-expert.json")
+    d = read(src)
+    return markdown(["env", "policy", "episodes", "normalised (our references)",
+                     "normalised (D4RL's published references)", "mean return"],
+                    [[d["env"], d["policy"], d["episodes"],
+                      f"**{_pm(d['normalized'], d['normalized_stderr'])}**",
+                      _pm(d["normalized_d4rl"], d["normalized_d4rl_stderr"]), f"{d['mean_return']:.1f}"]])
+
+
+def maze_datasets(read) -> str:
+    src = str(RESULTS / "maze-datasets.json")
+    rows = [[d["file"], d["env"], f"{d['transitions']:,}", f"{d['episodes']:,}", f"{d['mean_length']:.1f}",
+             d["episodes_at_limit"], _pm(d["mean_return"], d["stderr_return"], 2),
+             _pct(d["reward_mean"]), f"{d['recording_wall_s']:.1f}"]
+            for d in _field(read(src), "datasets", where=src)]
+    return markdown(["file", "env", "transitions", "episodes", "mean length",
+                     "episodes at the 301/601-row limit", "return per episode (sparse, mean ± s.e.)",
+                     "rows at the goal", "recording wall (s)"], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -240,6 +277,10 @@ TABLES: dict[str, Table] = {
                                deviations_scores),
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
                              deviations_head),
+    "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
+    "maze-datasets": Table("docs/DATASETS.md", (str(RESULTS / "maze-datasets.json"),), maze_datasets),
+    "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
+                                maze_planner_score),
 }
 
 
