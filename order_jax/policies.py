@@ -26,6 +26,10 @@ Constructors:
       -> IQL decision head.
       params = {"vq": ..., "proxy": ..., "actor": ...}.
 
+Saved-policy kinds registered here with order_jax.policy_spec (policy_io builds them):
+  "raw"    spec["fill"] in FILLS, configs {"iql"}          -> iql_raw_policy
+  "order"  configs {"vq", "proxy", "iql"}                  -> order_policy
+
 Constructors are memoised, so the same arguments give the same function objects and the
 evaluator's compiled program is reused (jit caches on function identity).
 """
@@ -38,6 +42,7 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 
 from order_jax import masks as masks_lib
+from order_jax import policy_spec
 
 FILLS = ("none", "zero", "last")
 
@@ -132,3 +137,36 @@ def order_policy(vq_cfg, proxy_cfg, iql_cfg) -> Policy:
         return iql.act(iql_cfg, params["actor"], z), carry
 
     return Policy(init_carry, act)
+
+
+# ----------------------------------------------------------------- saved-policy kinds
+
+
+def build_raw(spec: dict, where: str) -> Policy:
+    """The "raw" kind: an IQL actor on raw states with spec["fill"]."""
+    from order_jax import iql
+
+    fill = spec.get("fill")
+    if fill not in FILLS:
+        raise policy_spec.PolicyFileError(f"{where}: field 'fill' must be one of {FILLS}, got {fill!r}")
+    cfg = policy_spec.spec_config(spec, where, iql.IQLConfig, "iql", ("iql",))
+    return iql_raw_policy(cfg, fill, int(spec["obs_dim"]))
+
+
+def build_order(spec: dict, where: str) -> Policy:
+    """The "order" kind: ORDER's proxy policy from configs {"vq", "proxy", "iql"}."""
+    from order_jax import iql, proxy, vq
+
+    names = ("vq", "proxy", "iql")
+    c = policy_spec.spec_configs(spec, where, names)
+    proxy_c = c["proxy"]
+    if isinstance(proxy_c, dict) and "execution" not in proxy_c:
+        # Specs written before `execution` existed acted by the argmax: keep them doing so.
+        proxy_c = {**proxy_c, "execution": "argmax"}
+    return order_policy(policy_spec.spec_config(spec, where, vq.VQConfig, "vq", names),
+                        policy_spec.config_from_json(proxy.ProxyConfig, proxy_c, f"{where}: configs.proxy"),
+                        policy_spec.spec_config(spec, where, iql.IQLConfig, "iql", names))
+
+
+policy_spec.register_kind("raw", build_raw)
+policy_spec.register_kind("order", build_order)

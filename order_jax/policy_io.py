@@ -11,8 +11,9 @@ Both files are written atomically (temp file in the same folder, then os.replace
 go first and the spec records their sha256, so a spec always points at complete params and a
 truncated or swapped params file is reported, not silently loaded.
 
-Kinds (a registry; `register_kind` adds more; the baselines' "iql_r", "continuous" and
-"raw_proxy" from order_jax.baselines.policy_kinds are registered on first need):
+Kinds (order_jax.policy_spec's registry; `register_kind` adds more; the baselines' "iql_r",
+"continuous" and "raw_proxy" are registered by importing order_jax.baselines, which train.py,
+eval.py and order_jax.experiments do):
   "raw"    an IQL actor on raw states; spec["fill"] in {"none", "zero", "last"}
            ("none" = oracle, evaluated on the full state); configs {"iql": IQLConfig fields}.
   "order"  ORDER's proxy policy; params {"vq", "proxy", "actor"};
@@ -32,96 +33,27 @@ import hashlib
 import json
 import re
 from pathlib import Path
-from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 from flax import serialization
 
-from order_jax import atomic, policies
+# policies registers the "raw" and "order" kinds; policy_io knows kinds only from the registry.
+from order_jax import atomic, policies, policy_spec
 
 FORMAT, VERSION = "order-jax-policy", 1
 PARAMS_FILE, SPEC_FILE = "params.msgpack", "spec.json"
 _METHOD_RE = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
 
 
-class PolicyFileError(ValueError):
-    """A policy folder is missing, corrupt, or does not fit the requested env/config."""
+# Re-exported: callers read policies through this module.
+PolicyFileError, config_dict, register_kind = (policy_spec.PolicyFileError, policy_spec.config_dict,
+                                               policy_spec.register_kind)
 
 
-def _config(cls, fields: Any, where: str):
-    """Rebuilds a frozen config dataclass from JSON; lists become tuples (hashable)."""
-    if not isinstance(fields, dict):
-        raise PolicyFileError(f"{where}: expected an object of {cls.__name__} fields, got {type(fields).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(fields) - known)
-    if unknown:
-        raise PolicyFileError(f"{where}: unknown {cls.__name__} field(s) {unknown}; expected some of {sorted(known)}")
-    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
-    try:
-        return cls(**clean)
-    except (TypeError, ValueError) as e:
-        raise PolicyFileError(f"{where}: invalid {cls.__name__}: {e}") from None
-
-
-def config_dict(cfg) -> dict:
-    """A config dataclass as JSON-ready fields (for spec["configs"])."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
-
-
-def _configs(spec: dict, where: str, names: tuple) -> dict:
-    configs = spec.get("configs")
-    if not isinstance(configs, dict):
-        raise PolicyFileError(f"{where}: field 'configs' must be an object with {list(names)}")
-    missing = [n for n in names if n not in configs]
-    if missing:
-        raise PolicyFileError(f"{where}: field 'configs' lacks {missing}")
-    return configs
-
-
-def _build_raw(spec: dict, where: str):
-    from order_jax import iql
-
-    fill = spec.get("fill")
-    if fill not in policies.FILLS:
-        raise PolicyFileError(f"{where}: field 'fill' must be one of {policies.FILLS}, got {fill!r}")
-    cfg = _config(iql.IQLConfig, _configs(spec, where, ("iql",))["iql"], f"{where}: configs.iql")
-    return policies.iql_raw_policy(cfg, fill, int(spec["obs_dim"]))
-
-
-def _build_order(spec: dict, where: str):
-    from order_jax import iql, proxy, vq
-
-    c = _configs(spec, where, ("vq", "proxy", "iql"))
-    proxy_c = c["proxy"]
-    if isinstance(proxy_c, dict) and "execution" not in proxy_c:
-        # Specs written before `execution` existed acted by the argmax: keep them doing so.
-        proxy_c = {**proxy_c, "execution": "argmax"}
-    return policies.order_policy(_config(vq.VQConfig, c["vq"], f"{where}: configs.vq"),
-                                 _config(proxy.ProxyConfig, proxy_c, f"{where}: configs.proxy"),
-                                 _config(iql.IQLConfig, c["iql"], f"{where}: configs.iql"))
-
-
-# kind -> builder(spec, where) -> Policy
-KINDS: dict[str, Callable[[dict, str], policies.Policy]] = {"raw": _build_raw, "order": _build_order}
-
-
-def register_kind(kind: str, builder: Callable[[dict, str], policies.Policy]) -> None:
-    """Adds a policy kind: builder(spec, where) -> Policy, raising PolicyFileError on bad specs."""
-    KINDS[kind] = builder
-
-
-def _known_kind(kind) -> bool:
-    """True if `kind` is registered; the baselines' kinds (order_jax.baselines.policy_kinds:
-    iql_r, continuous, raw_proxy) are registered on first need, so eval.py loads them too."""
-    if kind not in KINDS:
-        try:
-            from order_jax.baselines import policy_kinds
-        except ImportError:
-            return False
-        for k, builder in policy_kinds().items():
-            KINDS.setdefault(k, builder)
-    return kind in KINDS
+def _registered() -> str:
+    return (f"registered kinds: {policy_spec.kinds()} (the baselines' kinds are registered by "
+            "importing order_jax.baselines)")
 
 
 def full_state(spec: dict) -> bool:
@@ -143,8 +75,8 @@ def save_policy(run_dir, method: str, kind: str, params, spec: dict) -> Path:
     """
     if not isinstance(method, str) or not _METHOD_RE.match(method):
         raise ValueError(f"method name {method!r}: expected lowercase letters, digits, '_' or '-'")
-    if not _known_kind(kind):
-        raise ValueError(f"unknown policy kind {kind!r}; registered kinds: {sorted(KINDS)}")
+    if policy_spec.builder_for(kind) is None:
+        raise ValueError(f"unknown policy kind {kind!r}; {_registered()}")
     full = dict(spec)
     for k in ("env", "obs_dim", "act_dim", "configs"):
         if k not in full:
@@ -175,12 +107,13 @@ def _json_default(o):
 
 def _build(spec: dict, where: str) -> policies.Policy:
     kind = spec.get("kind")
-    if not isinstance(kind, str) or not _known_kind(kind):
-        raise PolicyFileError(f"{where}: field 'kind' is {kind!r}; registered kinds: {sorted(KINDS)}")
+    builder = policy_spec.builder_for(kind) if isinstance(kind, str) else None
+    if builder is None:
+        raise PolicyFileError(f"{where}: field 'kind' is {kind!r}; {_registered()}")
     for k in ("obs_dim", "act_dim"):
         if not isinstance(spec.get(k), int) or spec[k] < 1:
             raise PolicyFileError(f"{where}: field {k!r} must be a positive int, got {spec.get(k)!r}")
-    return KINDS[kind](spec, where)
+    return builder(spec, where)
 
 
 def _check_traces(policy, params, spec: dict, where: str) -> None:

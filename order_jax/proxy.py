@@ -77,7 +77,7 @@ class ProxyConfig:
                              f"got {self.execution!r}")
 
 
-class _Nets:
+class Nets:
     """The proxy's three Flax modules, built from the config and the data sizes."""
 
     def __init__(self, cfg: ProxyConfig, num_factors: int, num_codes: int):
@@ -94,7 +94,7 @@ def _sizes(vq_params):
 
 
 def init(key, cfg: ProxyConfig, num_factors: int, num_codes: int, code_dim: int, act_dim: int):
-    nets = _Nets(cfg, num_factors, num_codes)
+    nets = Nets(cfg, num_factors, num_codes)
     k_tok, k_emb, k_gru, k_head = jax.random.split(key, 4)
     in_dim = num_factors * code_dim + act_dim
     emb_params = nets.embed.init(k_emb, jnp.zeros((1, in_dim)))
@@ -128,7 +128,8 @@ def step_inputs(params, cfg: ProxyConfig, vq_params, vq_cfg, obs, mask, prev_act
     return inputs_from_indices(params, cfg, vq_params, idx, mask, prev_action)
 
 
-def _head_logits(nets: _Nets, params, h):
+def head_logits(nets: Nets, params, h):
+    """The head's output for GRU outputs h [..., hidden], as logits [..., M, K]."""
     out = nets.head.apply(params["head"], h)
     return out.reshape(*out.shape[:-1], nets.num_factors, nets.num_codes)
 
@@ -136,11 +137,11 @@ def _head_logits(nets: _Nets, params, h):
 def run_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None, h0=None):
     """(final carry [B, H], logits [B, T, M, K]) from code indices idx [B, T, M], starting
     from carry h0 [B, H] (zeros by default)."""
-    nets = _Nets(cfg, *_sizes(vq_params))
+    nets = Nets(cfg, *_sizes(vq_params))
     x = nets.embed.apply(params["embed"], inputs_from_indices(params, cfg, vq_params, idx, mask, prev_actions))
     h0 = jnp.zeros((idx.shape[0], cfg.hidden)) if h0 is None else h0
     carry, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
-    return carry, _head_logits(nets, params, hs)
+    return carry, head_logits(nets, params, hs)
 
 
 def logits_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_actions, resets=None):
@@ -192,7 +193,8 @@ def accuracy_by_position(logits_, target_idx, mask, valid, edges):
     return (jnp.einsum("jt,btm->j", bins, correct), jnp.einsum("jt,btm->j", bins, w))
 
 
-def _field(batch, name):
+def batch_field(batch, name):
+    """A window batch's field, whether the batch is a dict or a NamedTuple (Windows)."""
     return batch[name] if isinstance(batch, dict) else getattr(batch, name)
 
 
@@ -204,11 +206,11 @@ def loss(params, cfg: ProxyConfig, vq_params, vq_cfg, batch, mask, codes=None):
     since every factor has its own encoder.
     """
     if codes is None:
-        codes = vq.encode_indices(vq_params, vq_cfg, _field(batch, "observations"))
+        codes = vq.encode_indices(vq_params, vq_cfg, batch_field(batch, "observations"))
     codes = jax.lax.stop_gradient(codes)
-    lg = logits_from_indices(params, cfg, vq_params, codes, mask, _field(batch, "prev_actions"),
-                             _field(batch, "starts"))
-    ce, acc = masked_cross_entropy(lg, codes, mask, _field(batch, "valid"))
+    lg = logits_from_indices(params, cfg, vq_params, codes, mask, batch_field(batch, "prev_actions"),
+                             batch_field(batch, "starts"))
+    ce, acc = masked_cross_entropy(lg, codes, mask, batch_field(batch, "valid"))
     return ce, {"proxy/loss": ce, "proxy/masked_acc": acc, "proxy/observed": mask.mean()}
 
 
@@ -323,7 +325,7 @@ def make_window_update(cfg: ProxyConfig, vq_cfg):
 
     def update(state: training.TrainState, batch, key):
         windows, vq_params, *codes = batch
-        obs = _field(windows, "observations")
+        obs = batch_field(windows, "observations")
         B, T, M = obs.shape
         mask = masks_lib.training_masks(key, state.step, B, T, M, cfg.eta_range)
         codes = codes[0] if codes else None
@@ -356,7 +358,7 @@ def make_sampler(sample_windows):
         windows = sample_windows(key, source)
         if not codes:
             return windows, vq_params
-        return windows, vq_params, codes[0][_field(windows, "rows")]
+        return windows, vq_params, codes[0][batch_field(windows, "rows")]
 
     return sample
 
@@ -380,10 +382,10 @@ def init_carry(cfg: ProxyConfig, batch_size: int):
 
 def step_logits(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_action):
     """One GRU step: obs/mask [B, M], prev_action [B, A] -> (logits [B, M, K], carry)."""
-    nets = _Nets(cfg, *_sizes(vq_params))
+    nets = Nets(cfg, *_sizes(vq_params))
     x = nets.embed.apply(params["embed"], step_inputs(params, cfg, vq_params, vq_cfg, obs, mask, prev_action))
     carry, h = nets.gru.apply(params["gru"], carry, x)
-    return _head_logits(nets, params, h), carry
+    return head_logits(nets, params, h), carry
 
 
 def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_action, key=None):

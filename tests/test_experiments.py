@@ -272,7 +272,7 @@ def test_generated_trajectories_record_the_full_state_the_masked_policy_drives()
     """alignment.generate against a numpy loop of ToyEnv: the policy acts on the masked state
     (masked slots 0) and the record holds the full state, the previous action and validity;
     after the terminal step a row is no longer valid."""
-    from order_jax.baselines import Policy
+    from order_jax.policies import Policy
     from order_jax.experiments import alignment
 
     W = np.linspace(-0.5, 0.5, M * A).reshape(M, A)

@@ -19,7 +19,7 @@ VAEConfig.head_input, mirroring ORDER's head (vq.standardized_codes):
   "decoded"      the decoder's reconstruction of the state [..., M] (as VQConfig "decoded").
 
 Phase 3, the Gaussian proxy core (`gaussian_*`, shared with raw_proxy.py): the structure of
-proxy.py (its `ProxyConfig`, `init`, `_Nets`, head reshaping, `make_sampler`, `optimizer` and
+proxy.py (its `ProxyConfig`, `init`, `Nets`, `head_logits`, `make_sampler`, `optimizer` and
 `init_carry` are reused): observed factors enter as their frozen representation, masked ones
 as a learnable mask token, concatenated with a_{t−1}; embed MLP, scanned GRU, and a head that
 gives per factor a mean and a log-std over the D representation dimensions (log-std clipped
@@ -43,7 +43,7 @@ import optax
 
 from order_jax import iql, proxy, training, vq
 from order_jax import masks as masks_lib
-from order_jax.baselines import Policy, memo
+from order_jax.policies import Policy, memo
 from order_jax.data import dataset
 from order_jax.nets import MLP, gru_scan
 
@@ -228,7 +228,7 @@ _jit_proxy_init = jax.jit(proxy.init, static_argnums=(1, 2, 3, 4, 5))
 
 
 def _nets(cfg: proxy.ProxyConfig, params, num_factors: int):
-    return proxy._Nets(cfg, num_factors, 2 * params["mask_token"].shape[-1])
+    return proxy.Nets(cfg, num_factors, 2 * params["mask_token"].shape[-1])
 
 
 def gaussian_inputs(params, reps, mask, prev_action):
@@ -251,7 +251,7 @@ def gaussian_outputs(params, cfg: proxy.ProxyConfig, reps, mask, prev_actions, r
     x = nets.embed.apply(params["embed"], gaussian_inputs(params, reps, mask, prev_actions))
     h0 = jnp.zeros((reps.shape[0], cfg.hidden), x.dtype)
     _, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
-    return _split(proxy._head_logits(nets, params, hs), D)
+    return _split(proxy.head_logits(nets, params, hs), D)
 
 
 def gaussian_step(params, cfg: proxy.ProxyConfig, carry, reps, mask, prev_action):
@@ -260,7 +260,7 @@ def gaussian_step(params, cfg: proxy.ProxyConfig, carry, reps, mask, prev_action
     nets = _nets(cfg, params, M)
     x = nets.embed.apply(params["embed"], gaussian_inputs(params, reps, mask, prev_action))
     carry, h = nets.gru.apply(params["gru"], carry, x)
-    return _split(proxy._head_logits(nets, params, h), D), carry
+    return _split(proxy.head_logits(nets, params, h), D), carry
 
 
 def gaussian_nll(mean, log_std, target, mask, valid=None):
@@ -288,7 +288,7 @@ def gaussian_proxy_loss(params, cfg: proxy.ProxyConfig, represent_fn: Callable, 
     """NLL on a window batch; `represent_fn(enc_params, obs [..., M]) -> reps [..., M, D]` is the
     frozen per-factor encoder (a factor's representation depends on that factor alone, so the
     inputs of observed factors are the targets themselves)."""
-    get = proxy._field
+    get = proxy.batch_field
     target = jax.lax.stop_gradient(represent_fn(enc_params, get(windows, "observations")))
     mean, log_std = gaussian_outputs(params, cfg, target, mask, get(windows, "prev_actions"),
                                      get(windows, "starts"))
@@ -304,7 +304,7 @@ def make_gaussian_proxy_update(cfg: proxy.ProxyConfig, represent_fn: Callable):
 
     def update(state: training.TrainState, batch, key):
         windows, enc_params = batch
-        B, T, M = proxy._field(windows, "observations").shape
+        B, T, M = proxy.batch_field(windows, "observations").shape
         mask = masks_lib.training_masks(key, state.step, B, T, M, cfg.eta_range)
         grads, metrics = jax.grad(gaussian_proxy_loss, has_aux=True)(
             state.params, cfg, represent_fn, enc_params, windows, mask)

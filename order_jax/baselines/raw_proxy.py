@@ -22,7 +22,8 @@ import jax.numpy as jnp
 
 from order_jax import iql, proxy, training, vq
 from order_jax import masks as masks_lib
-from order_jax.baselines import Policy, continuous, memo
+from order_jax.baselines import continuous
+from order_jax.policies import Policy, memo
 
 
 def encoder_from_data(obs):

@@ -37,14 +37,13 @@ from typing import Any, NamedTuple, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from order_jax import iql
 from order_jax import masks as masks_lib
 from order_jax import training
-from order_jax.baselines import Policy, memo
+from order_jax.policies import Policy, memo
 from order_jax.data import dataset
-from order_jax.nets import MLP, GaussianActor, TwinQ, ValueNet, gaussian_log_prob, gru_scan
+from order_jax.nets import MLP, GaussianActor, TwinQ, ValueNet, gru_scan
 
 
 @dataclass(frozen=True)
@@ -105,11 +104,6 @@ def input_dim(cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int) -> int:
     return 2 * obs_dim + act_dim + int(cfg.prev_reward)
 
 
-def _optimizers(cfg: RecurrentIQLConfig):
-    actor_opt = optax.adam(optax.cosine_decay_schedule(cfg.actor_lr, max(cfg.steps, 1)))
-    return actor_opt, optax.adam(cfg.critic_lr), optax.adam(cfg.value_lr)
-
-
 def _check_obs_dim(cfg: RecurrentIQLConfig, obs_dim: int) -> None:
     if cfg.fixed_mask is not None and len(cfg.fixed_mask) != obs_dim:
         raise ValueError(f"RecurrentIQLConfig.fixed_mask: expected {obs_dim} entries (one per "
@@ -143,7 +137,7 @@ def init(key, cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int, obs_mean=None
     `prev_reward=True`, to put environment rewards on the training scale)."""
     _check_obs_dim(cfg, obs_dim)
     actor, critic, value = _init_params(key, cfg, obs_dim, act_dim)
-    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+    actor_opt, critic_opt, value_opt = iql.optimizers(cfg)
     mean = jnp.zeros(obs_dim) if obs_mean is None else jnp.asarray(obs_mean, jnp.float32)
     std = jnp.ones(obs_dim) if obs_std is None else jnp.maximum(jnp.asarray(obs_std, jnp.float32), 1e-6)
     norm = {"mean": mean, "std": std, "reward_scale": jnp.asarray(reward_scale, jnp.float32)}
@@ -243,7 +237,7 @@ def update(cfg: RecurrentIQLConfig, state: RecurrentIQLState, windows, key):
     B, T, M = obs.shape
     actions = _field(windows, "actions")
     nets = _Nets(cfg, actions.shape[-1])
-    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+    actor_opt, critic_opt, value_opt = iql.optimizers(cfg)
     mask = _masks(cfg, key, state.step, B, T + 1, M)
     x, resets = sequence_inputs(state.norm, cfg, windows, mask)
     valid = _field(windows, "valid")
@@ -268,19 +262,19 @@ def update(cfg: RecurrentIQLConfig, state: RecurrentIQLState, windows, key):
     def actor_critic_loss(pa, pc):
         h_actor, h_critic, h_value = stacked_features([pa, pc, const(new_value.params)], cfg, x, resets)
         v_new = jax.lax.stop_gradient(nets.value.apply(new_value.params["head"], h_value))  # [B, T+1]
-        weights = jnp.minimum(jnp.exp(cfg.beta * (target_q - v_new[:, :T])), cfg.exp_adv_max)
+        weights = iql.awr_weights(cfg, target_q, v_new[:, :T])
         mean, log_std = nets.actor.apply(pa["head"], h_actor[:, :T])
-        a_loss = -_wmean(weights * gaussian_log_prob(mean, log_std, actions), valid)
-        td_target = rewards + cfg.discount * (1.0 - dones) * v_new[:, 1:]
+        a_loss = -_wmean(iql.awr_terms(weights, mean, log_std, actions), valid)
+        td_target = iql.td_target(cfg, rewards, dones, v_new[:, 1:])
         q1, q2 = nets.critic.apply(pc["head"], h_critic[:, :T], actions)
-        q_loss = _wmean((q1 - td_target) ** 2 + (q2 - td_target) ** 2, td_w)
+        q_loss = _wmean(iql.td_terms(q1, q2, td_target), td_w)
         return a_loss + q_loss, (a_loss, q_loss, q1, weights)
 
     (_, (a_loss, q_loss, q1, weights)), (a_grads, q_grads) = jax.value_and_grad(
         actor_critic_loss, argnums=(0, 1), has_aux=True)(state.actor.params, state.critic.params)
     new_actor = training.apply_gradients(state.actor, a_grads, actor_opt)
     new_critic = training.apply_gradients(state.critic, q_grads, critic_opt)
-    new_target = optax.incremental_update(new_critic.params, state.target_critic, cfg.tau)
+    new_target = iql.polyak(cfg, new_critic.params, state.target_critic)
 
     metrics = {"iql_r/value_loss": v_loss, "iql_r/actor_loss": a_loss, "iql_r/critic_loss": q_loss,
                "iql_r/v": _wmean(v, valid), "iql_r/q": _wmean(q1, td_w),

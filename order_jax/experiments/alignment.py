@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from order_jax import masks as masks_lib
-from order_jax import policy_io, proxy, vq
+from order_jax import policy_io, policy_spec, proxy, vq
 from order_jax.baselines import continuous as C
 from order_jax.baselines import raw_proxy as RP
 from order_jax.data import dataset as ds
@@ -59,7 +59,7 @@ TSNE_SOURCES = ("generated", "dataset")
 
 
 def _cfg(spec, name, cls):
-    return policy_io._config(cls, spec["configs"][name], f"spec configs.{name}")
+    return policy_spec.config_from_json(cls, spec["configs"][name], f"spec configs.{name}")
 
 
 def _data(run_dir: Path):
