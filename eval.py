@@ -146,15 +146,13 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
 
 
 def set_xla_flags(host_devices: int | None) -> None:
-    """Before JAX starts: N host devices, and single-threaded Eigen per device so results are
-    bitwise the same whatever N (multi-threaded Eigen kernels change summation order)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = host_devices or os.cpu_count() or 1
-        flags += f" --xla_force_host_platform_device_count={n}"
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        flags += " --xla_cpu_multi_thread_eigen=false"
-    os.environ["XLA_FLAGS"] = flags.strip()
+    """Before JAX starts: N host devices (--host-devices, else a count already in XLA_FLAGS,
+    else one per core), and single-threaded Eigen per device so results are bitwise the same
+    whatever N (multi-threaded Eigen kernels change summation order)."""
+    from order_jax import xla_flags
+
+    xla_flags.set_host_devices(host_devices or os.cpu_count() or 1, override=host_devices is not None)
+    xla_flags.single_thread_eigen()
 
 
 def format_table(env: str, results: dict, scenarios, ratios, full_state=()) -> str:
@@ -205,6 +203,8 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
 
     import jax  # noqa: E402 — XLA_FLAGS must be set first
+
+    import order_jax.baselines  # noqa: F401  (registers the baselines' policy kinds)
     from order_jax import (compile_cache, envs, evaluate, native_eval, plots, policy_io,
                            sweep_programs)
 

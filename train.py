@@ -120,9 +120,11 @@ def chunk_eval_config(args):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from order_jax import xla_flags  # imports no JAX
+
     if args.host_devices is not None:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   f" --xla_force_host_platform_device_count={args.host_devices}")
+        xla_flags.set_host_devices(args.host_devices)
+    import order_jax.baselines  # noqa: F401  (registers the baselines' policy kinds)
     from order_jax import config, pipeline  # after XLA_FLAGS: JAX reads them at start
     from order_jax.data.formats import DatasetError
     from order_jax.envs import get_spec

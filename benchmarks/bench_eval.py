@@ -37,18 +37,18 @@ import time
 from pathlib import Path
 
 N_CORES = os.cpu_count() or 1
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={N_CORES}"
-                               " --xla_cpu_multi_thread_eigen=false").strip()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from order_jax import xla_flags  # noqa: E402  (imports no JAX)
+
+xla_flags.set_host_devices(N_CORES, override=False)
+xla_flags.single_thread_eigen()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import _common  # noqa: E402
 from order_jax import atomic, envs, evaluate, iql, policies  # noqa: E402
 
@@ -159,7 +159,7 @@ def main(argv=None):
     spec = envs.get_spec("hopper")
     env = envs.make_env("hopper", terminate=False)
     m = native_model(env, spec)
-    n_frames = int(env._n_frames)
+    n_frames = envs.frame_skip(env)
     cfg = iql.IQLConfig()
     params = iql.init(jax.random.PRNGKey(0), cfg, spec.obs_dim, spec.act_dim).actor.params
     act = jax.jit(lambda p_, x: iql.act(cfg, p_, x))

@@ -8,13 +8,15 @@ odd slots, and prints how many of the kept rows change. One host device, single-
 
     python benchmarks/slot_dependence.py
 """
-import os
-os.environ["XLA_FLAGS"]="--xla_force_host_platform_device_count=1 --xla_cpu_multi_thread_eigen=false"
-import jax, jax.numpy as jnp, numpy as np
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from order_jax import xla_flags  # noqa: E402  (imports no JAX)
+
+xla_flags.set_host_devices(1)
+xla_flags.single_thread_eigen()
+import jax, jax.numpy as jnp, numpy as np  # noqa: E402, E401
 from order_jax import envs  # noqa: E402
 env = envs.make_env("hopper")
 B = 64

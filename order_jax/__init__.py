@@ -6,15 +6,9 @@ envs / evaluate / policies (MJX environments and the batched sweep), data (datas
 pipeline (the three phases chained).
 """
 
-import os as _os
+from order_jax import xla_flags as _xla_flags
 
-# XLA:CPU's concurrency-optimised scheduler deadlocks on some of our programs (measured with
-# jax 0.10.2 on 2 cores: the recurrent IQL update vmapped over 2+ seeds at GRU width 64 hangs
-# in its first call, every thread in a futex wait, 0 % CPU; with the flag off it runs). XLA
-# reads XLA_FLAGS when the CPU backend starts, so this works as long as order_jax is imported
-# before the first computation; tests/test_xla_flags.py runs the program that used to hang.
-_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
-if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
-    _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} {_FLAG}=false".strip()
+# Before the first computation: order_jax must be imported before JAX starts computing.
+_xla_flags.disable_concurrency_scheduler()
 
 __version__ = "0.1.0"

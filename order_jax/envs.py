@@ -218,6 +218,12 @@ def make_training_env(name: str, physics: Any = None, episode_length: int | None
                               action_repeat=1)
 
 
+def frame_skip(env) -> int:
+    """Physics steps per env step (brax's `dt` over the physics timestep)."""
+    base = getattr(env, "unwrapped", env)
+    return int(round(float(base.dt) / float(base.sys.opt.timestep)))
+
+
 def reset_step_fns(env):
     """(reset(key [B,2]) -> State[B], step(State[B], action [B,A]) -> State[B]), vmapped, not
     jitted, so they can be used inside a caller's jit / lax.scan."""

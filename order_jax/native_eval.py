@@ -130,7 +130,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: ev.SweepConfig | None =
     qpos, qvel, ctrl, xpos = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl"), b.bind("xpos")
     qpos[:], qvel[:] = qpos0, qvel0
     b.forward()
-    n_frames = int(env.unwrapped._n_frames)
+    n_frames = envs_lib.frame_skip(env)
     carry = policy.init_carry(params, n)
     prev_a = jnp.zeros((n, env.action_size), jnp.float32)
     prev_r = np.zeros(n, np.float32)

@@ -44,7 +44,7 @@ import sys
 import time
 from pathlib import Path
 
-from order_jax import atomic
+from order_jax import atomic, xla_flags
 
 FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_norew", "iql_r_fixed")
 FIG6BC_METHODS = ("order", "continuous", "raw_proxy")
@@ -461,10 +461,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     check_args(p, a)
     a.argv = argv
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:   # before JAX starts
-        n = a.host_devices or os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    # Before JAX starts: --host-devices, else a count already in XLA_FLAGS, else one per core.
+    xla_flags.set_host_devices(a.host_devices or os.cpu_count() or 1, override=a.host_devices is not None)
     run(a, log=lambda msg: print(msg, flush=True))
     return 0
 
