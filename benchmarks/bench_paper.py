@@ -5,7 +5,7 @@ beside the quick preset's measured in the same run.
     python benchmarks/bench_paper.py                 # hopper-medium (embedded), 1 seed
     python benchmarks/bench_paper.py --quick         # smoke test: the tiny preset on synthetic data
 
-For each phase and preset it builds the pipeline's own chunk program (`pipeline._chunk_fns`,
+For each phase and preset it builds the pipeline's own chunk program (`pipeline.chunk_fns`,
 the same code train.py runs) with `--updates` updates per call, calls it once (compile + run)
 and then times `--repeats` further calls. Initial states come from `pipeline.phase_inits`
 (an untrained encoder for the head and proxy: the cost per update does not depend on the
@@ -16,7 +16,6 @@ logging and compile are left out (compile is printed separately).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import tempfile
 import time
@@ -34,7 +33,7 @@ from _common import machine_info, markdown_table, write_json_atomic  # noqa: E40
 def phase_rates(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, log=print) -> list[dict]:
     data, _meta, _scale, _path = pipeline.load_data(cfg)
     chunks = tuple(updates[p] for p in pipeline.PHASES)
-    fns = pipeline._chunk_fns(cfg.vq, cfg.head, cfg.raw, cfg.proxy, chunks)
+    fns = pipeline.chunk_fns(cfg, chunks)
     inits = pipeline.phase_inits(cfg, data)
     seeds = jax.numpy.asarray(cfg.seeds, jax.numpy.uint32)
     keys = jax.vmap(lambda s: jax.random.PRNGKey(s))(seeds)
@@ -73,11 +72,10 @@ def main(argv=None) -> int:
         p.error("--updates must be >= 4 and --repeats >= 1")
     info = machine_info()
     if a.quick:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-        from test_pipeline import _write_synthetic
+        from order_jax.data.synthetic import write_synthetic
 
         path = Path(tempfile.mkdtemp()) / "synthetic.hdf5"
-        _write_synthetic(path)
+        write_synthetic(path)
         presets = {"tiny": config.preset("tiny", dataset=str(path))}
         updates = {k: 4 for k in pipeline.PHASES}
     else:

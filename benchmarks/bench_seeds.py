@@ -33,10 +33,9 @@ def _shortened(preset: str, dataset: str):
 
 
 def _synthetic(path: Path) -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_pipeline import _write_synthetic
+    from order_jax.data.synthetic import write_synthetic
 
-    _write_synthetic(path)
+    write_synthetic(path)
 
 
 def main(argv=None) -> int:
