@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pytest
 
-from order_jax.data import collect
+from order_jax.data import collect, recording
 from order_jax.data.formats import read_dataset
 
 ASSETS = os.path.join(os.path.dirname(collect.__file__), "..", "assets")
@@ -40,12 +40,12 @@ def test_flatten_streams_marks_stream_ends():
     out = {"rewards": np.ones((b, t), np.float32),
            "terminals": np.zeros((b, t), bool), "timeouts": np.zeros((b, t), bool)}
     out["terminals"][1, 3] = True
-    flat = collect._flatten_streams(out, 7)
+    flat = recording.flatten_streams(out, 7)
     assert flat["rewards"].shape == (7,)
     # stream 0 ends at flat index 3 (timeout), stream 1 is cut at 6 (timeout)
     np.testing.assert_array_equal(np.flatnonzero(flat["timeouts"]), [3, 6])
     assert not flat["terminals"][:7].any()
-    flat8 = collect._flatten_streams(out, 8)
+    flat8 = recording.flatten_streams(out, 8)
     np.testing.assert_array_equal(np.flatnonzero(flat8["timeouts"]), [3])
     assert flat8["terminals"][7]
 

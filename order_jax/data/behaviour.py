@@ -70,11 +70,11 @@ def load_policy_file(path: str, env: str) -> BehaviourPolicy:
                          f"env's), got {info.get('physics')}")
     trainer = info.get("trainer", "ppo")
     if trainer == "ppo":
-        from order_jax.data import collect
+        from order_jax.data import ppo
 
-        settings = collect.PPOSettings.from_dict(info["ppo"])
-        params = collect.load_params(path, env, settings)[:2]
-        return BehaviourPolicy(collect.make_policy(env, settings), params, info)
+        settings = ppo.PPOSettings.from_dict(info["ppo"])
+        params = ppo.load_params(path, env, settings)[:2]
+        return BehaviourPolicy(ppo.make_policy(env, settings), params, info)
     if trainer == "sac":
         from order_jax.data import sac
 
@@ -100,10 +100,10 @@ def export_sac_policy(path: str, actor_params, info: dict) -> None:
 def rollout_returns(env: str, policy: BehaviourPolicy, episodes: int, key,
                     episode_length: int | None = None):
     """(returns [episodes], lengths [episodes]) of full episodes of the stochastic policy in
-    the MJX env (collect.make_evaluator: vmap over episodes, lax.scan over steps)."""
+    the MJX env (recording.make_evaluator: vmap over episodes, lax.scan over steps)."""
     import jax
 
-    from order_jax.data.collect import make_evaluator
+    from order_jax.data.recording import make_evaluator
     from order_jax.envs import get_spec, make_env
 
     length = episode_length or get_spec(env).episode_length

@@ -1,4 +1,4 @@
-"""Behaviour data: brax PPO runs in MJX, D4RL-style recording in batched MJX rollouts, the CLI.
+"""The `collect` command: D4RL-style behaviour datasets recorded in MJX, and its CLI.
 
 CLI (python -m order_jax.data.collect ...):
   --env E --level L --out FILE [--transitions N] [--policies [DIR] | --run-dir DIR] [--minari D]
@@ -10,26 +10,16 @@ CLI (python -m order_jax.data.collect ...):
                                 (last line: `normalised score X ± Y (return R over N episodes)`).
   stats FILE... [--json OUT]    datasets' statistics.
 
-Holds:
-  PPOSettings, default_ppo_settings(env)   the PPO settings measured to work here.
-  train_behaviour(env, run_dir, ...)        resumable brax PPO run; writes a checkpoint and a
-                                            progress line (eval return) every eval interval.
-  list_checkpoints(run_dir), load_params(path, env, settings), save_policy(...)
+The command, its level recipes and the policy sources behind them; training behaviour
+policies is order_jax.data.ppo (PPO) and order_jax.data.sac (SAC), recording and episode
+statistics order_jax.data.recording (whose names used here are importable from this module too).
+
   choose_checkpoints(ckpts, level, ...)     which policies make a level (medium / best / replay).
-  make_policy(env, settings) -> act(params, obs [M], key) -> action [A]  (tanh-Gaussian PPO
-                                            policy; stochastic, as D4RL records its data).
-  record(env, act, params_list, n_per_policy, ...)  vmap over envs x lax.scan over steps;
-                                            D4RL arrays (observations, actions, rewards,
-                                            next_observations, terminals, timeouts).
-  episode_returns(rewards, terminals, timeouts, complete_only=True)
-  make_evaluator / evaluate_policy          returns of full episodes (done-masked scan).
   collect(env, level, transitions, out, ...)  the whole thing; used by the CLI (policies
                                             from files (behaviour.py), a SAC run or a PPO run).
+  dataset_stats(path)                       a dataset file's statistics (the `stats` command).
 
 Design notes:
-  * brax 0.14.2's trainers call `jax.device_put_replicated`, which jax 0.10.2 no longer exports;
-    `_patch_jax()` re-exports jax's own internal implementation before the trainers are used
-    (a one-line shim; no version pin needed).
   * The CLI asks XLA for 2 host devices (before jax initialises its backend): PPO pmaps over
     them, recording shards its env batch over them with `jax.shard_map`. Each env carries its
     own key, so the recorded data do not depend on the number of devices.
@@ -37,20 +27,12 @@ Design notes:
     checkpoint from the start of training up to the medium one, an equal share each (the
     checkpoints are equally spaced in env steps, so each stage of training gets the share of
     data its replay buffer would have held).
-  * Resume: brax PPO can restore network + normaliser params (`restore_params`) but not the
-    optimiser state or its step counter; a resumed run restarts Adam from the last
-    checkpoint's params and we offset the step count ourselves.
-  * Each of the B parallel env streams ends with a partial episode; its last transition is
-    marked `timeouts=1` (truncated by the end of recording), as D4RL marks its final one.
-    Behaviour-return statistics use complete episodes only (terminal, or 1000 steps).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
-import glob
 import json
 import os
 import re
@@ -60,281 +42,14 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from order_jax import atomic
-from order_jax.data.serial import JSONSettings, restore_like
+from order_jax import atomic, xla_flags
+from order_jax.data.ppo import (COLLECT_VERSION, PPOSettings, default_ppo_settings, list_checkpoints,
+                                load_params, make_policy, save_policy, train_behaviour)
+from order_jax.data.recording import episode_returns, random_policy, record
+from order_jax.data.recording import make_evaluator  # noqa: F401  (re-exported)
 
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-COLLECT_VERSION = 1
 _CKPT_RE = re.compile(r"step_(\d{10})\.msgpack$")
-
-
-def _patch_jax():
-    """brax 0.14.2 trainers need `jax.device_put_replicated` (removed from jax's namespace)."""
-    import jax
-
-    if not hasattr(jax, "device_put_replicated"):
-        from jax._src import api as _api
-
-        jax.device_put_replicated = _api.device_put_replicated
-
-
-# ---------------------------------------------------------------------------------------------
-# PPO settings
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOSettings(JSONSettings):
-    """brax PPO settings (~11k env-steps/s on MJX hopper, 2 host devices, measured here)."""
-
-    num_timesteps: int = 3_000_000
-    num_evals: int = 41            # eval + checkpoint every num_timesteps / (num_evals - 1)
-    num_envs: int = 128
-    unroll_length: int = 20
-    batch_size: int = 64
-    num_minibatches: int = 8
-    num_updates_per_batch: int = 4
-    learning_rate: float = 3e-4
-    discounting: float = 0.99
-    entropy_cost: float = 1e-3
-    normalize_observations: bool = True
-    hidden: tuple[int, ...] = (256, 256)
-    num_eval_envs: int = 32
-    episode_length: int = 1000
-
-
-def default_ppo_settings(env: str) -> PPOSettings:
-    if env == "hopper":   # 3169 return at 2.6M steps, measured here
-        return PPOSettings(num_timesteps=3_000_000, num_evals=41)
-    if env == "walker2d":  # ~1600-2000 at 5-6M steps
-        return PPOSettings(num_timesteps=6_000_000, num_evals=41)
-    if env == "halfcheetah":  # trained without NaN only with default physics, discount 0.95
-        return PPOSettings(num_timesteps=2_000_000, num_evals=41, discounting=0.95)
-    from order_jax.envs import get_spec
-
-    get_spec(env)  # raises the unknown-env error
-    raise AssertionError("unreachable")
-
-
-# ---------------------------------------------------------------------------------------------
-# networks, params, checkpoints
-
-
-def _networks(env: str, settings: PPOSettings):
-    from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
-
-    from order_jax.envs import get_spec
-
-    spec = get_spec(env)
-    normalize = running_statistics.normalize if settings.normalize_observations else (
-        lambda x, y: x)
-    return ppo_networks.make_ppo_networks(
-        spec.obs_dim, spec.act_dim, preprocess_observations_fn=normalize,
-        policy_hidden_layer_sizes=settings.hidden, value_hidden_layer_sizes=settings.hidden)
-
-
-def _network_factory(settings: PPOSettings):
-    from brax.training.agents.ppo import networks as ppo_networks
-
-    return functools.partial(ppo_networks.make_ppo_networks,
-                             policy_hidden_layer_sizes=settings.hidden,
-                             value_hidden_layer_sizes=settings.hidden)
-
-
-def _param_template(env: str, settings: PPOSettings, with_value: bool = True):
-    import jax
-    import jax.numpy as jnp
-    from brax.training.acme import running_statistics, specs
-
-    from order_jax.envs import get_spec
-
-    nets = _networks(env, settings)
-    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
-    norm = running_statistics.init_state(specs.Array((get_spec(env).obs_dim,), jnp.float32))
-    policy = nets.policy_network.init(k1)
-    if not with_value:
-        return (norm, policy)
-    return (norm, policy, nets.value_network.init(k2))
-
-
-def params_to_bytes(params) -> bytes:
-    import jax
-    from flax import serialization
-
-    return serialization.to_bytes(jax.device_get(params))
-
-
-def load_params(path: str, env: str, settings: PPOSettings):
-    """(normaliser, policy[, value]) params from a checkpoint or an exported policy file."""
-    from flax import serialization
-
-    with open(path, "rb") as f:
-        data = f.read()
-    raw = serialization.msgpack_restore(data)
-    with_value = len(raw) == 3
-    template = _param_template(env, settings, with_value)
-    try:
-        return restore_like(template, data)
-    except ValueError as e:  # wrong env / sizes: name file + expectation
-        raise ValueError(f"{path}: not a PPO checkpoint for env {env!r} with hidden "
-                         f"{settings.hidden}: {e}") from e
-
-
-def save_policy(path: str, params, info: dict) -> None:
-    """Writes normaliser + policy params (no value net: smaller) and a .json sidecar."""
-    atomic.write_bytes(path, params_to_bytes(tuple(params[:2])))
-    atomic.write_json(os.path.splitext(path)[0] + ".json", info, indent=1)
-
-
-def list_checkpoints(run_dir: str) -> list[dict]:
-    """Checkpoints with their eval returns, sorted by env step: [{step, path, eval_return,
-    eval_return_std, wall_s}]. Only checkpoints with a progress record are listed."""
-    prog = {}
-    ppath = os.path.join(run_dir, "progress.jsonl")
-    if os.path.exists(ppath):
-        with open(ppath) as f:
-            for line in f:
-                line = line.strip()
-                if line:
-                    try:
-                        rec = json.loads(line)
-                    except json.JSONDecodeError:
-                        continue  # a line cut by an interruption: its checkpoint is redone
-                    prog[int(rec["step"])] = rec
-    out = []
-    for p in sorted(glob.glob(os.path.join(run_dir, "ckpt", "step_*.msgpack"))):
-        m = _CKPT_RE.search(p)
-        if m and int(m.group(1)) in prog:
-            rec = dict(prog[int(m.group(1))])
-            rec["path"] = p
-            out.append(rec)
-    return sorted(out, key=lambda r: r["step"])
-
-
-# ---------------------------------------------------------------------------------------------
-# training
-
-
-def train_behaviour(env: str, run_dir: str, settings: PPOSettings | None = None, seed: int = 0,
-                    log: Callable[[str], None] = print) -> list[dict]:
-    """Trains (or resumes, or just returns) a PPO behaviour run in `run_dir`.
-
-    Writes run_dir/config.json, run_dir/ckpt/step_XXXXXXXXXX.msgpack (normaliser, policy,
-    value) and one progress.jsonl line per evaluation; run_dir/DONE when finished.
-    Returns list_checkpoints(run_dir).
-    """
-    import jax
-
-    from order_jax.envs import get_spec, make_env
-
-    spec = get_spec(env)
-    settings = settings or default_ppo_settings(env)
-    os.makedirs(os.path.join(run_dir, "ckpt"), exist_ok=True)
-    cfg = {"env": env, "seed": seed, "ppo": settings.as_dict(),
-           "physics": spec.physics.as_dict(), "collect_version": COLLECT_VERSION}
-    cpath = os.path.join(run_dir, "config.json")
-    if os.path.exists(cpath):
-        with open(cpath) as f:
-            old = json.load(f)
-        if old != cfg:
-            raise ValueError(f"{cpath}: run directory holds a different run ({old}); expected "
-                             f"{cfg}. Use another --run-dir.")
-    else:
-        atomic.write_json(cpath, cfg, indent=1)
-    if os.path.exists(os.path.join(run_dir, "DONE")):
-        log(f"[collect] {run_dir}: training already finished")
-        return list_checkpoints(run_dir)
-
-    _patch_jax()
-    from brax.training.agents.ppo import train as ppo
-
-    env_steps_per_iter = settings.batch_size * settings.unroll_length * settings.num_minibatches
-    n_after_init = max(settings.num_evals - 1, 1)
-    iters_per_eval = -(-settings.num_timesteps // (n_after_init * env_steps_per_iter))
-    interval = iters_per_eval * env_steps_per_iter
-    total = interval * n_after_init
-
-    ckpts = list_checkpoints(run_dir)
-    start = ckpts[-1]["step"] if ckpts else 0
-    restore = load_params(ckpts[-1]["path"], env, settings) if ckpts else None
-    if start >= total:
-        atomic.write_bytes(os.path.join(run_dir, "DONE"), b"")
-        return ckpts
-    remaining_evals = (total - start) // interval
-    if restore is not None:
-        log(f"[collect] resuming {run_dir} from step {start} (optimiser state restarts)")
-
-    t0 = time.time()
-    prev_wall = ckpts[-1].get("wall_s", 0.0) if ckpts else 0.0
-    pending_params: dict[int, Any] = {}
-    pending_metrics: dict[int, dict] = {}
-    done_steps = {c["step"] for c in ckpts}
-
-    def _flush(local_step: int):
-        step = start + local_step
-        if local_step not in pending_params or local_step not in pending_metrics:
-            return
-        params = pending_params.pop(local_step)
-        m = pending_metrics.pop(local_step)
-        if step in done_steps:
-            return
-        ret = float(m.get("eval/episode_reward", np.nan))
-        rec = {"step": step, "eval_return": ret,
-               "eval_return_std": float(m.get("eval/episode_reward_std", np.nan)),
-               "eval_length": float(m.get("eval/avg_episode_length", np.nan)),
-               "normalized": float(spec_score(ret)),
-               "wall_s": round(prev_wall + time.time() - t0, 1)}
-        if not np.isfinite(ret):
-            raise FloatingPointError(f"PPO eval return is {ret} at step {step} ({env}, physics "
-                                     f"{spec.physics.as_dict()}): the simulation diverged")
-        atomic.write_bytes(os.path.join(run_dir, "ckpt", f"step_{step:010d}.msgpack"),
-                            params_to_bytes(params))
-        with open(os.path.join(run_dir, "progress.jsonl"), "a") as f:
-            f.write(json.dumps(rec) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        done_steps.add(step)
-        log(f"[collect] {env} step {step:>9d}  eval return {ret:8.1f} ± "
-            f"{rec['eval_return_std']:6.1f}  (normalised {rec['normalized']:5.1f})  "
-            f"len {rec['eval_length']:6.1f}  wall {rec['wall_s']:7.1f} s")
-
-    def spec_score(r):
-        return 100.0 * (r - spec.d4rl_random) / (spec.d4rl_expert - spec.d4rl_random)
-
-    def progress_fn(step, metrics):
-        pending_metrics[int(step)] = {k: float(v) for k, v in metrics.items()
-                                      if k.startswith("eval/")}
-        _flush(int(step))
-
-    def policy_params_fn(step, make_policy, params):
-        pending_params[int(step)] = jax.device_get(params)
-        _flush(int(step))
-
-    ppo.train(
-        environment=make_env(env),
-        num_timesteps=total - start,
-        num_evals=remaining_evals + 1,
-        num_envs=settings.num_envs,
-        episode_length=settings.episode_length,
-        unroll_length=settings.unroll_length,
-        batch_size=settings.batch_size,
-        num_minibatches=settings.num_minibatches,
-        num_updates_per_batch=settings.num_updates_per_batch,
-        learning_rate=settings.learning_rate,
-        discounting=settings.discounting,
-        entropy_cost=settings.entropy_cost,
-        normalize_observations=settings.normalize_observations,
-        network_factory=_network_factory(settings),
-        num_eval_envs=settings.num_eval_envs,
-        deterministic_eval=False,  # the data are recorded with the stochastic policy
-        seed=seed + start // interval,
-        restore_params=restore,
-        progress_fn=progress_fn,
-        policy_params_fn=policy_params_fn,
-    )
-    atomic.write_bytes(os.path.join(run_dir, "DONE"), b"")
-    return list_checkpoints(run_dir)
-
 
 # ---------------------------------------------------------------------------------------------
 # choosing policies for a level
@@ -363,226 +78,6 @@ def choose_checkpoints(ckpts: Sequence[dict], level: str, medium_fraction: float
         medium = min(upto_best, key=lambda c: (abs(c["eval_return"] - target), c["step"]))
     replay = [c for c in ckpts if c["step"] <= medium["step"]]
     return {"medium": medium, "best": best, "replay": replay}
-
-
-# ---------------------------------------------------------------------------------------------
-# policies and rollouts
-
-
-def make_policy(env: str, settings: PPOSettings, deterministic: bool = False):
-    """act(params, obs [M], key) -> action [A] for a PPO (normaliser, policy) params pair."""
-    from brax.training.agents.ppo import networks as ppo_networks
-
-    make = ppo_networks.make_inference_fn(_networks(env, settings))
-
-    def act(params, obs, key):
-        a, _ = make((params[0], params[1]), deterministic=deterministic)(obs[None], key)
-        return a[0]
-
-    return act
-
-
-def random_policy(env: str):
-    """act(params, obs, key) -> uniform action in [-1, 1]^A (params ignored)."""
-    import jax
-
-    from order_jax.envs import get_spec
-
-    a_dim = get_spec(env).act_dim
-
-    def act(params, obs, key):
-        return jax.random.uniform(key, (a_dim,), minval=-1.0, maxval=1.0)
-
-    return act
-
-
-def _device_mesh():
-    import jax
-    from jax.sharding import Mesh
-
-    return Mesh(np.array(jax.devices()), ("b",))
-
-
-_RECORDERS: dict = {}
-
-
-def make_recorder(env_obj, act: Callable, num_envs: int, num_steps: int, episode_length: int):
-    """A jitted recorder(params [B, ...], keys [B, 2]) -> dict of [B, T, ...] arrays.
-
-    params carry a leading env axis (each env its own policy), so one program records many
-    checkpoints at once (medium-replay, medium-expert) with long streams for each.
-
-    Every env runs T steps; after a terminal or the `episode_length`-th step of an episode it
-    is reset (fresh random start from its own key) inside the scan. Transitions are those of
-    the step taken, next_observations the state reached before any reset.
-    The batch is sharded over all jax devices with shard_map (no cross-env communication).
-    """
-    import jax
-    import jax.numpy as jnp
-    from jax.sharding import PartitionSpec as P
-
-    def one_env(params, key):
-        k0, key = jax.random.split(key)
-        state = env_obj.reset(k0)
-
-        def body(carry, _):
-            state, t, key = carry
-            key, k_act, k_reset = jax.random.split(key, 3)
-            obs = state.obs
-            action = jnp.clip(act(params, obs, k_act), -1.0, 1.0)
-            nstate = env_obj.step(state, action)
-            t1 = t + 1
-            terminal = nstate.done > 0
-            timeout = jnp.logical_and(t1 >= episode_length, jnp.logical_not(terminal))
-            end = jnp.logical_or(terminal, timeout)
-            rstate = env_obj.reset(k_reset)
-            carry_state = jax.tree_util.tree_map(lambda r, n: jnp.where(end, r, n),
-                                                 rstate, nstate)
-            out = {"observations": obs, "actions": action, "rewards": nstate.reward,
-                   "next_observations": nstate.obs, "terminals": terminal,
-                   "timeouts": timeout}
-            return (carry_state, jnp.where(end, 0, t1), key), out
-
-        _, out = jax.lax.scan(body, (state, jnp.int32(0), key), None, length=num_steps)
-        return out  # [T, ...]
-
-    batched = jax.vmap(one_env, in_axes=(0, 0))
-    mesh = _device_mesh()
-    ndev = mesh.devices.size
-    if num_envs % ndev:
-        raise ValueError(f"num_envs={num_envs} must be divisible by the {ndev} jax devices")
-    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P("b"), P("b")), out_specs=P("b"),
-                            check_vma=False)
-    return jax.jit(sharded)
-
-
-def _flatten_streams(out: dict, n: int) -> dict[str, np.ndarray]:
-    """[B, T, ...] streams -> first n transitions of the concatenated streams; the last
-    transition of every stream (and the very last kept one) gets timeouts=1 unless it is
-    already terminal, so no episode runs across a stream boundary."""
-    out = {k: np.asarray(v) for k, v in out.items()}
-    b, t = out["rewards"].shape
-    end = np.zeros((b, t), bool)
-    end[:, -1] = True
-    out["timeouts"] = np.logical_or(out["timeouts"], np.logical_and(end, ~out["terminals"]))
-    flat = {k: v.reshape((b * t,) + v.shape[2:])[:n] for k, v in out.items()}
-    if not flat["terminals"][-1]:
-        flat["timeouts"][-1] = True
-    return flat
-
-
-def record(env: str, act: Callable, params_list: Sequence[Any], n_per_policy: int,
-           key, num_envs: int = 64, env_obj=None, log: Callable[[str], None] = print,
-           cache_key: Any = None):
-    """Records n_per_policy transitions from each params in params_list, all in one batched
-    program: the ~num_envs envs are split evenly over the policies (at least 1 env each, the
-    total a multiple of the device count), so every policy gets equally long streams.
-    Returns (arrays dict of float32 / bool numpy, concatenated policy by policy; per-policy
-    stats list). cache_key (hashable, naming the policy kind): keep the compiled recorder."""
-    import jax
-
-    from order_jax.envs import get_spec, make_env
-
-    spec = get_spec(env)
-    n_pol = len(params_list)
-    ndev = jax.device_count()
-    envs_per = max(1, num_envs // n_pol)
-    while (envs_per * n_pol) % ndev:
-        envs_per += 1
-    batch = envs_per * n_pol
-    num_steps = -(-n_per_policy // envs_per)
-    ckey = None if cache_key is None else (env, spec.physics, cache_key, batch, num_steps)
-    if ckey is not None and ckey in _RECORDERS:
-        rec = _RECORDERS[ckey]  # same env + policy kind + shapes: reuse the compiled program
-    else:
-        env_obj = env_obj if env_obj is not None else make_env(env)
-        rec = make_recorder(env_obj, act, batch, num_steps, spec.episode_length)
-        if ckey is not None:
-            _RECORDERS[ckey] = rec
-    per_env = [p for p in params_list for _ in range(envs_per)]
-    params_b = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
-                                      *per_env)
-    t0 = time.time()
-    out = jax.device_get(rec(params_b, jax.random.split(key, batch)))
-    dt = time.time() - t0
-    log(f"[collect] recorded {n_pol} x {n_per_policy} transitions ({n_pol} policies x "
-        f"{envs_per} envs x {num_steps} steps) in {dt:.1f} s "
-        f"({batch * num_steps / dt:.0f} env-steps/s, compile included)")
-    parts, stats = [], []
-    for i in range(n_pol):
-        flat = _flatten_streams({k: v[i * envs_per:(i + 1) * envs_per] for k, v in out.items()},
-                                n_per_policy)
-        for name in ("observations", "next_observations", "rewards", "actions"):
-            if not np.all(np.isfinite(flat[name])):
-                raise FloatingPointError(
-                    f"{env}: non-finite {name} in recorded rollouts (physics "
-                    f"{spec.physics.as_dict()}): the simulation diverged")
-        rets, lens = episode_returns(flat["rewards"], flat["terminals"], flat["timeouts"],
-                                     spec.episode_length)
-        stats.append({"n": int(n_per_policy), "envs": envs_per, "steps_per_env": num_steps,
-                      "episodes": int(len(rets)),
-                      "mean_return": float(np.mean(rets)) if len(rets) else float("nan")})
-        if n_pol <= 4 or i == n_pol - 1:
-            log(f"[collect]   policy {i + 1}/{n_pol}: {len(rets)} complete episodes, mean "
-                f"return {stats[-1]['mean_return']:.1f}")
-        parts.append(flat)
-    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    for k in ("observations", "next_observations", "actions", "rewards"):
-        arrays[k] = arrays[k].astype(np.float32)
-    for k in ("terminals", "timeouts"):
-        arrays[k] = arrays[k].astype(bool)
-    return arrays, stats
-
-
-def episode_returns(rewards, terminals, timeouts, episode_length: int = 1000,
-                    complete_only: bool = True):
-    """(returns [E], lengths [E]) of the episodes split at terminals | timeouts. With
-    complete_only, only episodes that end in a terminal or last `episode_length` steps
-    count (the partial episodes cut by the end of recording are left out)."""
-    rewards = np.asarray(rewards, np.float64)
-    ends = np.flatnonzero(np.logical_or(terminals, timeouts))
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    csum = np.concatenate([[0.0], np.cumsum(rewards)])
-    rets = csum[ends + 1] - csum[starts]
-    lens = ends - starts + 1
-    if complete_only:
-        keep = np.logical_or(np.asarray(terminals)[ends], lens >= episode_length)
-        rets, lens = rets[keep], lens[keep]
-    return rets, lens
-
-
-def make_evaluator(env_obj, act: Callable, episodes: int, episode_length: int = 1000):
-    """A jitted evaluate(params, key) -> (returns [episodes], lengths [episodes]) of full
-    episodes: vmap over episodes, lax.scan over steps, no reset, reward stops at done."""
-    import jax
-    import jax.numpy as jnp
-
-    def one(params, key):
-        k0, key = jax.random.split(key)
-        state = env_obj.reset(k0)
-
-        def body(carry, _):
-            state, alive, ret, length, key = carry
-            key, k = jax.random.split(key)
-            nstate = env_obj.step(state, jnp.clip(act(params, state.obs, k), -1.0, 1.0))
-            # where, not alive * reward: a fallen body stepped on may go non-finite
-            ret = ret + jnp.where(alive > 0, nstate.reward, 0.0)
-            length = length + alive
-            alive = alive * (1.0 - nstate.done)
-            return (nstate, alive, ret, length, key), None
-
-        init = (state, jnp.float32(1.0), jnp.float32(0.0), jnp.float32(0.0), key)
-        (_, _, ret, length, _), _ = jax.lax.scan(body, init, None, length=episode_length)
-        return ret, length
-
-    batched = jax.vmap(one, in_axes=(None, 0))
-    return jax.jit(lambda params, key: batched(params, jax.random.split(key, episodes)))
-
-
-def evaluate_policy(env_obj, act: Callable, params, episodes: int, key,
-                    episode_length: int = 1000):
-    """Returns [episodes] and lengths of full episodes (see make_evaluator)."""
-    return make_evaluator(env_obj, act, episodes, episode_length)(params, key)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1133,9 +628,7 @@ def _set_host_devices(argv: Sequence[str]) -> None:
             n = int(argv[i + 1])
         elif s.startswith("--devices="):
             n = int(s.split("=", 1)[1])
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    xla_flags.set_host_devices(n, override=False)
 
 
 if __name__ == "__main__":

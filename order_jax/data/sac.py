@@ -553,7 +553,7 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
     if step0 >= end:
         return progress
 
-    from order_jax.data.collect import make_evaluator
+    from order_jax.data.recording import make_evaluator
 
     chunk = make_chunk(env_obj, settings, act_dim, settings.eval_every // settings.num_envs)
     evaluate = make_evaluator(env_obj, make_act(settings, act_dim), settings.eval_episodes,
