@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from order_jax import training
+from order_jax.data import dataset
 from order_jax.nets import GaussianActor, TwinQ, ValueNet, gaussian_log_prob
 
 
@@ -65,14 +66,16 @@ def _nets(cfg: IQLConfig, act_dim: int):
     return GaussianActor(tuple(cfg.hidden), act_dim), TwinQ(tuple(cfg.hidden)), ValueNet(tuple(cfg.hidden))
 
 
-def _optimizers(cfg: IQLConfig):
+def optimizers(cfg) -> tuple:
+    """(actor, critic, value) optimisers: Adam, the actor's learning rate on a cosine decay over
+    cfg.steps (any config with IQLConfig's *_lr and steps fields)."""
     actor_opt = optax.adam(optax.cosine_decay_schedule(cfg.actor_lr, max(cfg.steps, 1)))
     return actor_opt, optax.adam(cfg.critic_lr), optax.adam(cfg.value_lr)
 
 
 def init(key, cfg: IQLConfig, obs_dim: int, act_dim: int) -> IQLState:
     actor, critic, value = _nets(cfg, act_dim)
-    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+    actor_opt, critic_opt, value_opt = optimizers(cfg)
     k_a, k_q, k_v = jax.random.split(key, 3)
     x, a = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
     q_params = critic.init(k_q, x, a)
@@ -91,6 +94,36 @@ def expectile_loss(diff, expectile: float):
     return weight * diff**2
 
 
+# The four steps of an IQL update as functions of arrays, shared with recurrent IQL
+# (order_jax.baselines.recurrent_iql), which reduces their per-element terms over valid steps.
+# `cfg` is any config with IQLConfig's beta, exp_adv_max, discount and tau fields.
+
+
+def awr_weights(cfg, target_q, v):
+    """Advantage weights exp(β (Q − V)), clipped at exp_adv_max."""
+    return jnp.minimum(jnp.exp(cfg.beta * (target_q - v)), cfg.exp_adv_max)
+
+
+def awr_terms(weights, mean, log_std, actions):
+    """Per-element weighted log-likelihoods of the data actions (the actor loss is minus their mean)."""
+    return weights * gaussian_log_prob(mean, log_std, actions)
+
+
+def td_target(cfg, rewards, dones, next_v):
+    """r + γ (1 − done) V(s'): no bootstrap past a true terminal."""
+    return rewards + cfg.discount * (1.0 - dones) * next_v
+
+
+def td_terms(q1, q2, target):
+    """Per-element squared TD errors of both critics."""
+    return (q1 - target) ** 2 + (q2 - target) ** 2
+
+
+def polyak(cfg, params, target_params):
+    """The target critic moved a step τ towards the critic."""
+    return optax.incremental_update(params, target_params, cfg.tau)
+
+
 def act(cfg: IQLConfig, actor_params, x, act_dim: int | None = None):
     """Deterministic action tanh(mean) for inputs x [..., obs_dim]."""
     if act_dim is None:
@@ -104,7 +137,7 @@ def update(cfg: IQLConfig, state: IQLState, batch: Batch, key=None):
     del key  # the deterministic AWR update needs no randomness
     act_dim = batch.actions.shape[-1]
     actor, critic, value = _nets(cfg, act_dim)
-    actor_opt, critic_opt, value_opt = _optimizers(cfg)
+    actor_opt, critic_opt, value_opt = optimizers(cfg)
 
     tq1, tq2 = critic.apply(state.target_critic, batch.observations, batch.actions)
     target_q = jnp.minimum(tq1, tq2)
@@ -117,38 +150,32 @@ def update(cfg: IQLConfig, state: IQLState, batch: Batch, key=None):
     new_value = training.apply_gradients(state.value, v_grads, value_opt)
 
     v_new = value.apply(new_value.params, batch.observations)
-    weights = jnp.minimum(jnp.exp(cfg.beta * (target_q - v_new)), cfg.exp_adv_max)
+    weights = awr_weights(cfg, target_q, v_new)
 
     def actor_loss(p):
         mean, log_std = actor.apply(p, batch.observations)
-        return -(weights * gaussian_log_prob(mean, log_std, batch.actions)).mean()
+        return -awr_terms(weights, mean, log_std, batch.actions).mean()
 
     a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor.params)
     new_actor = training.apply_gradients(state.actor, a_grads, actor_opt)
 
     next_v = value.apply(new_value.params, batch.next_observations)
-    td_target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
+    target = td_target(cfg, batch.rewards, batch.dones, next_v)
 
     def critic_loss(p):
         q1, q2 = critic.apply(p, batch.observations, batch.actions)
-        return ((q1 - td_target) ** 2 + (q2 - td_target) ** 2).mean(), q1
+        return td_terms(q1, q2, target).mean(), q1
 
     (q_loss, q1), q_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
     new_critic = training.apply_gradients(state.critic, q_grads, critic_opt)
-    new_target = optax.incremental_update(new_critic.params, state.target_critic, cfg.tau)
+    new_target = polyak(cfg, new_critic.params, state.target_critic)
 
     metrics = {"iql/value_loss": v_loss, "iql/actor_loss": a_loss, "iql/critic_loss": q_loss,
                "iql/v": v.mean(), "iql/q": q1.mean(), "iql/adv_weight": weights.mean()}
     return IQLState(new_actor, new_critic, new_target, new_value, state.step + 1), metrics
 
 
-def sample_batch(key, data: Batch, batch_size: int) -> Batch:
-    """Uniform transition batch, drawn on device."""
-    idx = jax.random.randint(key, (batch_size,), 0, data.rewards.shape[0])
-    return jax.tree.map(lambda x: x[idx], data)
-
-
 def make_train(cfg: IQLConfig, data):
     """train(state, key, n) -> (state, metrics[n]): n updates in one scan; `data` stays on device."""
     return training.scan_updates(lambda s, b, k: update(cfg, s, b, k),
-                                 lambda k, d: sample_batch(k, d, cfg.batch_size), as_batch(data))
+                                 lambda k, d: dataset.sample_batch(k, d, cfg.batch_size), as_batch(data))

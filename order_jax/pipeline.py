@@ -40,8 +40,9 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy as np
 
-from order_jax import atomic, iql, proxy, run_log, training, vq
+from order_jax import atomic, chunk_loop, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import fingerprint, formats
@@ -107,16 +108,7 @@ def describe_read(path: str, data: ds.Transitions, meta: dict) -> str:
             f"sha256 {meta['fingerprint']['sha256'][:16]}…")
 
 
-def to_batch(data: ds.Transitions) -> iql.Batch:
-    return iql.Batch(data.observations, data.actions, data.rewards, data.next_observations, data.dones)
-
-
 # ------------------------------------------------------------------- phase builders
-
-
-def _vmapped_chunk(update: Callable, sample: Callable, n: int, data_axes):
-    run = training.scan_fn(update, sample)
-    return jax.jit(jax.vmap(lambda s, d, k: run(s, d, k, n), in_axes=(0, data_axes, 0)))
 
 
 # Only the representation differs between seeds in the head's data; the rest is shared.
@@ -124,13 +116,15 @@ HEAD_AXES = iql.Batch(0, None, None, 0, None)
 DATA_AXES = {"vq": None, "head": HEAD_AXES, "raw": None, "proxy": (None, 0, 0)}
 
 
-def chunk_fns(cfg: TrainConfig) -> dict[str, Callable]:
+def chunk_fns(cfg: TrainConfig, chunks: tuple[int, ...] | None = None) -> dict[str, Callable]:
     """phase -> jitted `chunk(state[S], data, keys[S]) -> (state, metrics[S, chunk])`.
 
     Built from the phase configs alone (data are arguments), and cached, so a second run
     with the same phase configs in one process (a test, a resume) reuses the compiled programs.
+    `chunks`: updates per call of each phase in PHASES order (default: the config's).
     """
-    return _chunk_fns(cfg.vq, cfg.head, cfg.raw, cfg.proxy, tuple(cfg.chunk_of(p) for p in PHASES))
+    chunks = tuple(cfg.chunk_of(p) for p in PHASES) if chunks is None else tuple(chunks)
+    return _chunk_fns(cfg.vq, cfg.head, cfg.raw, cfg.proxy, chunks)
 
 
 @functools.lru_cache(maxsize=8)
@@ -141,21 +135,21 @@ def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
         return lambda s, b, k: iql.update(icfg, s, b, k)
 
     def iql_sample(icfg):
-        return lambda k, d: iql.sample_batch(k, d, icfg.batch_size)
+        return lambda k, d: ds.sample_batch(k, d, icfg.batch_size)
 
     window_sampler = proxy.make_batch_sampler(pc)
     return {
-        "vq": _vmapped_chunk(vq.make_update(vq_cfg), vq.make_sampler(vq_cfg), n["vq"], DATA_AXES["vq"]),
-        "head": _vmapped_chunk(iql_update(head_cfg), iql_sample(head_cfg), n["head"], DATA_AXES["head"]),
-        "raw": _vmapped_chunk(iql_update(raw_cfg), iql_sample(raw_cfg), n["raw"], DATA_AXES["raw"]),
-        "proxy": _vmapped_chunk(proxy.make_update(pc, vq_cfg), window_sampler, n["proxy"], DATA_AXES["proxy"]),
+        "vq": chunk_loop.vmapped_chunk(vq.make_update(vq_cfg), vq.make_sampler(vq_cfg), n["vq"], DATA_AXES["vq"]),
+        "head": chunk_loop.vmapped_chunk(iql_update(head_cfg), iql_sample(head_cfg), n["head"], DATA_AXES["head"]),
+        "raw": chunk_loop.vmapped_chunk(iql_update(raw_cfg), iql_sample(raw_cfg), n["raw"], DATA_AXES["raw"]),
+        "proxy": chunk_loop.vmapped_chunk(proxy.make_update(pc, vq_cfg), window_sampler, n["proxy"], DATA_AXES["proxy"]),
     }
 
 
 def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     """phase -> (init(keys[S], deps) -> state[S], phase_data(deps)); deps = earlier phases' states."""
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
-    batch = to_batch(data)
+    batch = iql.as_batch(data)
 
     def vq_init(keys, deps):
         params = jax.vmap(lambda k: vq.init_from_data(k, cfg.vq, data.observations))(keys)
@@ -353,16 +347,6 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool, fp: dict, log) 
 # ------------------------------------------------------------------------- the run
 
 
-def _chunk_means(metrics) -> dict[str, list[float]]:
-    """Mean over the chunk's updates, one value per seed."""
-    return {k: [float(x) for x in np.asarray(v).mean(axis=1)] for k, v in metrics.items()}
-
-
-def _fmt(means: dict[str, list[float]]) -> str:
-    keep = [k for k in means if not k.endswith(("/v", "/q", "/commit", "/observed", "/adv_weight"))]
-    return "  ".join(f"{k.split('/')[-1]}={np.mean(means[k]):.4g}" for k in keep)
-
-
 class TrainingDiverged(FloatingPointError):
     """A phase's metrics became non-finite; the run directory is marked failed (failed.json)."""
 
@@ -404,6 +388,133 @@ def _check_inputs(run_dir: Path, name: str, available, evaluating: bool) -> None
             + "; train it before, or in the same call")
 
 
+class _OrbaxCheckpoints:
+    """chunk_loop's checkpoint store for a pipeline phase: orbax, one folder per step."""
+
+    def __init__(self, mngr):
+        self.mngr = mngr
+
+    def save(self, chunks_done: int, step: int, state) -> None:
+        _save(self.mngr, step, state)
+
+
+class _Run:
+    """What one `train` call shares between its phases: the config, data, compiled chunks,
+    logs, the evaluator and `deps` (the states of the phases complete so far)."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, data: ds.Transitions, resume: bool, log,
+                 chunk_eval, eval_env):
+        self.cfg, self.run_dir, self.data, self.resume, self.log = cfg, run_dir, data, resume, log
+        self.chunks, self.inits = chunk_fns(cfg), phase_inits(cfg, data)
+        self.seeds = jnp.asarray(cfg.seeds, jnp.uint32)
+        self.metrics_log = run_log.Log(run_dir / "metrics.jsonl")
+        self.eval_log = run_log.Log(run_dir / "eval.jsonl")
+        self.chunk_eval, self.evaluator = chunk_eval, None
+        if chunk_eval is not None:
+            from order_jax.chunk_eval import ChunkEvaluator
+
+            self.evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
+                                            int(data.actions.shape[1]), env=eval_env)
+        self.deps: dict[str, Any] = {}
+        self.wall: dict[str, float] = {}
+
+    def phase_keys(self, name):
+        return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), PHASES.index(name)))(self.seeds)
+
+    def init_state(self, name):
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(self.phase_keys(name))
+        return self.inits[name][0](keys, self.deps)
+
+
+def _restore_if_complete(run: _Run, name: str) -> bool:
+    """Restores a phase this call does not train into `run.deps` if the run directory has it
+    at its total steps (and the phases it reads are in `deps`)."""
+    log, run_dir = run.log, run.run_dir
+    if any(d not in run.deps for d in DEPENDS[name]):
+        log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
+        return False
+    mngr, total = _manager(run_dir, name), run.cfg.phase_steps()[name]
+    latest = mngr.latest_step()
+    try:
+        if latest == total:
+            run.deps[name] = _restore(mngr, latest, run.init_state(name), run_dir, name)
+            log(f"[{name}] complete in the run directory; restored")
+            return True
+        log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
+        return False
+    except CheckpointError as e:  # left as it is: only a call training the phase repairs it
+        log(f"[{name}] its final checkpoint cannot be restored ({_short(e.__cause__ or e)}); a call "
+            f"that trains {name} falls back to an intact one")
+        return False
+    finally:
+        mngr.close()
+
+
+def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
+    """Trains (or resumes) phase `name` under its lock into `run.deps`; True if stopped early."""
+    cfg, run_dir, log = run.cfg, run.run_dir, run.log
+    _check_inputs(run_dir, name, run.deps, run.chunk_eval is not None)
+    total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
+    state = run.init_state(name)
+    with run_log.phase_lock(run_dir, name):
+        mngr, done_chunks = _manager(run_dir, name), 0
+        if run.resume:
+            mngr, latest, state = _restore_newest_intact(mngr, state, run_dir, name, log)
+            if latest is not None:
+                done_chunks = latest // chunk
+                log(f"[{name}] resumed at step {latest}")
+        run.metrics_log.keep_chunks_before(name, done_chunks)
+        run.eval_log.keep_chunks_before(name, done_chunks)
+        phase_data = run.inits[name][1](run.deps)
+        store = _OrbaxCheckpoints(mngr)
+
+        def on_nonfinite(c, bad):
+            store.mngr.close()
+            _mark_failed(run_dir, name, c, bad, run.data)
+
+        def evaluate(c, step, state, n_chunks):
+            if run.evaluator is not None and run.chunk_eval.due(c, n_chunks):
+                erow = run.evaluator(name, c, step, state, run.deps)
+                if erow is not None:
+                    run.eval_log.append(erow)
+                    log(run.evaluator.describe(erow))
+
+        t0 = time.time()
+        state, stopped = chunk_loop.run_chunks(
+            name, run.chunks[name], state, phase_data, run.phase_keys(name), total=total, chunk=chunk,
+            n_seeds=len(cfg.seeds), start=done_chunks, rows=run.metrics_log, log=log,
+            on_nonfinite=on_nonfinite, checkpoints=store, checkpoint_every=cfg.checkpoint_every,
+            after_chunk=evaluate, stop_after=stop_after)
+        if stopped:
+            return True
+        store.mngr.close()
+    run.wall[name] = time.time() - t0
+    run.deps[name] = state
+    return False
+
+
+def _summary(run: _Run, path: str, scale: float, meta: dict, skip, t_start: float) -> dict:
+    """summary.json's content (without "policies"), read from the logs of every process."""
+    cfg, data = run.cfg, run.data
+    rows, eval_rows = run.metrics_log.rows(), run.eval_log.rows()
+    return {
+        "run_dir": str(run.run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),
+        "reward_scale": scale, "wall_seconds": {**run.wall, "total": time.time() - t_start},
+        # Summed over the log: every process and resume that trained the phase.
+        "chunk_seconds": {p: round(sum(r["seconds"] for r in rows if r["phase"] == p), 3)
+                          for p in PHASES if p not in skip},
+        "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
+        "skipped_phases": sorted(skip),
+        "last_chunk_eval": {r["phase"]: r for r in eval_rows},
+        "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
+        "dataset_fingerprint": meta["fingerprint"],
+        "dataset_read": {"format": meta["format"]["name"], "episodes": meta["episodes"],
+                         "transitions": int(data.rewards.shape[0]),
+                         "next_observations_derived": bool(meta.get("next_observations_derived", False)),
+                         "rows_dropped": int(meta.get("rows_dropped", 0))},
+    }
+
+
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
           log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None,
           skip: tuple[str, ...] = (), phases: tuple[str, ...] | None = None,
@@ -431,124 +542,30 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     data, meta, scale, path = load_data(cfg)
     log(describe_read(path, data, meta) + f"; reward scale {scale:.4g}")
     cfg = _check_config(run_dir, cfg, resume, meta["fingerprint"], log)
-    chunks, inits = chunk_fns(cfg), phase_inits(cfg, data)
-    seeds = jnp.asarray(cfg.seeds, jnp.uint32)
-    metrics_log, eval_log = run_log.Log(run_dir / "metrics.jsonl"), run_log.Log(run_dir / "eval.jsonl")
-    evaluator = None
-    if chunk_eval is not None:
-        from order_jax.chunk_eval import ChunkEvaluator
-
-        evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
-                                   int(data.actions.shape[1]), env=eval_env)
-    deps: dict[str, Any] = {}
-    wall: dict[str, float] = {}
-
-    def phase_keys(name):
-        return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), PHASES.index(name)))(seeds)
-
-    def init_state(name):
-        return inits[name][0](jax.vmap(lambda k: jax.random.fold_in(k, 1 << 20))(phase_keys(name)), deps)
-
-    def restore_if_complete(name) -> bool:
-        """Restores a phase this call does not train into `deps` if the run directory has it
-        at its total steps (and the phases it reads are in `deps`)."""
-        if any(d not in deps for d in DEPENDS[name]):
-            log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
-            return False
-        mngr, total = _manager(run_dir, name), cfg.phase_steps()[name]
-        latest = mngr.latest_step()
-        try:
-            if latest == total:
-                deps[name] = _restore(mngr, latest, init_state(name), run_dir, name)
-                log(f"[{name}] complete in the run directory; restored")
-                return True
-            log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
-            return False
-        except CheckpointError as e:  # left as it is: only a call training the phase repairs it
-            log(f"[{name}] its final checkpoint cannot be restored ({_short(e.__cause__ or e)}); a call "
-                f"that trains {name} falls back to an intact one")
-            return False
-        finally:
-            mngr.close()
-
+    run = _Run(cfg, run_dir, data, resume, log, chunk_eval, eval_env)
+    trained = [p for p in PHASES if p in todo]
     pending: list[str] = []
     for name in PHASES:
         if name in skip:
             continue
         if name not in todo:
-            if not restore_if_complete(name):
+            if not _restore_if_complete(run, name):
                 pending.append(name)
             continue
-        _check_inputs(run_dir, name, deps, chunk_eval is not None)
-        data_fn, chunk_fn, keys = inits[name][1], chunks[name], phase_keys(name)
-        total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
-        n_chunks = total // chunk
-        state = init_state(name)
-        with run_log.phase_lock(run_dir, name):
-            mngr, done_chunks = _manager(run_dir, name), 0
-            if resume:
-                mngr, latest, state = _restore_newest_intact(mngr, state, run_dir, name, log)
-                if latest is not None:
-                    done_chunks = latest // chunk
-                    log(f"[{name}] resumed at step {latest}")
-            metrics_log.keep_chunks_before(name, done_chunks)
-            eval_log.keep_chunks_before(name, done_chunks)
-            phase_data = data_fn(deps)
-            t0 = time.time()
-            for c in range(done_chunks, n_chunks):
-                t_c = time.time()
-                state, metrics = chunk_fn(state, phase_data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
-                means = _chunk_means(metrics)
-                dt = time.time() - t_c
-                bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
-                if bad:
-                    mngr.close()
-                    _mark_failed(run_dir, name, c, bad, data)
-                step = (c + 1) * chunk
-                row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
-                       "steps_per_s": round(chunk * len(cfg.seeds) / dt, 1), "metrics": means}
-                metrics_log.append(row)
-                log(f"[{name}] step {step}/{total}  {_fmt(means)}  ({row['steps_per_s']:.0f} steps/s"
-                    f"{', compile included' if c == done_chunks else ''})")
-                # Evaluated before the checkpoint: a kill in between redoes the chunk and its row,
-                # so every checkpointed chunk that was due has its row.
-                if evaluator is not None and chunk_eval.due(c, n_chunks):
-                    erow = evaluator(name, c, step, state, deps)
-                    if erow is not None:
-                        eval_log.append(erow)
-                        log(evaluator.describe(erow))
-                if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks:
-                    _save(mngr, step, state)
-                if stop_after == (name, c):
-                    return {"stopped": stop_after}
-            mngr.close()
-        wall[name] = time.time() - t0
-        deps[name] = state
+        k = trained.index(name) + 1
+        log(f"[train] phase {name} ({k} of {len(trained)} this call): {cfg.phase_steps()[name]} updates "
+            f"in chunks of {cfg.chunk_of(name)}; {time.time() - t_start:.0f} s since the start")
+        if _train_phase(run, name, stop_after[1] if stop_after and stop_after[0] == name else None):
+            return {"stopped": stop_after}
     if pending:
         # Another process may have finished a pending phase while this one trained (with
         # `--phases`, the call training the longest phase ends last and must write the results).
         log("[train] looking again at the phases not trained by this call")
-        pending = [name for name in pending if not restore_if_complete(name)]
-    rows, eval_rows = metrics_log.rows(), eval_log.rows()
-    summary = {
-        "run_dir": str(run_dir), "dataset": path, "env": cfg.env, "seeds": list(cfg.seeds),
-        "reward_scale": scale, "wall_seconds": {**wall, "total": time.time() - t_start},
-        # Summed over the log: every process and resume that trained the phase.
-        "chunk_seconds": {p: round(sum(r["seconds"] for r in rows if r["phase"] == p), 3)
-                          for p in PHASES if p not in skip},
-        "final_metrics": {p: r["metrics"] for p in PHASES for r in rows if r["phase"] == p},
-        "skipped_phases": sorted(skip),
-        "last_chunk_eval": {r["phase"]: r for r in eval_rows},
-        "dataset_metadata": {k: v for k, v in meta.items() if k in ("env", "level", "behaviour", "physics")},
-        "dataset_fingerprint": meta["fingerprint"],
-        "dataset_read": {"format": meta["format"]["name"], "episodes": meta["episodes"],
-                         "transitions": int(data.rewards.shape[0]),
-                         "next_observations_derived": bool(meta.get("next_observations_derived", False)),
-                         "rows_dropped": int(meta.get("rows_dropped", 0))},
-    }
+        pending = [name for name in pending if not _restore_if_complete(run, name)]
+    summary = _summary(run, path, scale, meta, skip, t_start)
     # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
     # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).
-    summary["policies"] = save_policies(cfg, run_dir, deps, obs_dim=int(data.observations.shape[1]),
+    summary["policies"] = save_policies(cfg, run_dir, run.deps, obs_dim=int(data.observations.shape[1]),
                                         act_dim=int(data.actions.shape[1]))
     if pending:
         return {**summary, "pending": pending}
@@ -564,6 +581,19 @@ def seed_run_dirs(run_dir: Path, seeds) -> dict[int, Path]:
     return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
 
 
+def policy_targets(run_dir: Path, seeds) -> list[tuple[int, Path]]:
+    """(seed index, folder) for every folder a run saves policies into: each training seed's
+    (seed_run_dirs), and for several seeds RUN_DIR itself, holding the first seed's."""
+    targets = [(i, out) for i, out in enumerate(seed_run_dirs(run_dir, seeds).values())]
+    return targets + ([(0, Path(run_dir))] if len(seeds) > 1 else [])
+
+
+def take_seed(tree, j: int):
+    """Seed j's slice of a vmapped pytree, taken on the host: indexing device arrays leaf by
+    leaf would compile one tiny program per leaf shape (tens of seconds on this CPU)."""
+    return jax.tree.map(lambda x: np.asarray(x)[j], tree)
+
+
 def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> list[str]:
     """Writes, per training seed, the policies for eval.py whose phases are in `deps`: oracle /
     order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names."""
@@ -574,12 +604,8 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
     d = cfg.to_dict()
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
     order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
-    targets = seed_run_dirs(run_dir, cfg.seeds)
-    if len(cfg.seeds) > 1:
-        targets = {**targets, -1: Path(run_dir)}
-    for i, (seed, out) in enumerate(targets.items()):
-        j = 0 if seed == -1 else i          # RUN_DIR/policies of a multi-seed run: first seed
-        take = lambda tree: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
+    for j, out in policy_targets(run_dir, cfg.seeds):
+        take = lambda tree: take_seed(tree, j)  # noqa: E731
         seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
         if "order" in written:
             order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),

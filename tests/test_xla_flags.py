@@ -16,7 +16,7 @@ import numpy as np
 import order_jax  # sets the flag
 assert "--xla_cpu_enable_concurrency_optimized_scheduler" in os.environ["XLA_FLAGS"]
 import jax
-from order_jax import pipeline
+from order_jax import chunk_loop
 from order_jax.baselines import recurrent_iql as R
 from order_jax.data import dataset as ds
 
@@ -33,7 +33,7 @@ rc = R.RecurrentIQLConfig(gru_hidden=64, embed=(64,), batch_size=8, window=16, s
 episodes = ds.make_episodes(data, min_len=rc.window)
 keys = jax.random.split(jax.random.PRNGKey(0), 2)
 state = jax.jit(jax.vmap(lambda k: R.init(k, rc, M, A)))(keys)
-chunk = pipeline._vmapped_chunk(R.make_update(rc), R.window_sampler(rc), 1, None)
+chunk = chunk_loop.vmapped_chunk(R.make_update(rc), R.window_sampler(rc), 1, None)
 state, metrics = chunk(state, episodes, keys)
 loss = np.asarray(metrics["iql_r/critic_loss"])
 assert loss.shape == (2, 1) and np.isfinite(loss).all(), loss

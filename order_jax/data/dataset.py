@@ -181,9 +181,9 @@ def make_episodes(data: Transitions, min_len: int = 1, from_start: bool = False)
 # device: sampling (call inside jit; sizes are static)
 
 
-@partial(jax.jit, static_argnames=("batch_size",))
-def sample_batch(key: jax.Array, data: Transitions, batch_size: int) -> Transitions:
-    """``batch_size`` transitions drawn uniformly with replacement."""
+def sample_batch(key: jax.Array, data, batch_size: int):
+    """``batch_size`` rows drawn uniformly with replacement from any pytree of arrays with
+    the rows on axis 0 and a ``rewards`` field (``Transitions``, ``iql.Batch``)."""
     idx = jax.random.randint(key, (batch_size,), 0, data.rewards.shape[0])
     return jax.tree.map(lambda x: x[idx], data)
 

@@ -1,7 +1,8 @@
 """Training drivers for the methods the paper compares ORDER with, in the
-pipeline's style: every phase is `pipeline._vmapped_chunk` — `chunk` scanned updates in one
-jitted call, vmapped over training seeds — driven by a short host loop over chunks that
-logs per-chunk mean metrics to RUN_DIR/experiments.jsonl and refuses non-finite metrics.
+pipeline's style: every phase is `chunk_loop.vmapped_chunk` — `chunk` scanned updates in one
+jitted call, vmapped over training seeds — driven by the pipeline's host loop
+(`chunk_loop.run_chunks`), which logs per-chunk mean metrics to RUN_DIR/experiments.jsonl,
+refuses non-finite metrics and saves resumable checkpoints every `checkpoint_every` chunks.
 
 Methods (saved with `policy_io.save_policy` under RUN_DIR/policies/<method>/, per training
 seed in `pipeline.seed_run_dirs(RUN_DIR, seeds)` exactly as the pipeline saves ORDER):
@@ -37,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import atomic, iql, pipeline, policy_io, proxy, training, vq
+from order_jax import atomic, chunk_loop, iql, pipeline, policy_io, policy_spec, proxy, run_log, training, vq
 from order_jax.baselines import continuous as C
 from order_jax.baselines import raw_proxy as RP
 from order_jax.baselines import recurrent_iql as R
@@ -179,57 +180,47 @@ def _checkpointed(name: str, state, log_path: Path, ident: dict, log: Callable):
     return saved["state"], int(saved["chunks"])
 
 
-def _resume_point(name: str, state, log_path: Path, ident: dict, log: Callable):
-    """_checkpointed, and the log rows of this phase's chunks from there on dropped (a killed
-    call may have logged chunks after its last checkpoint), so each chunk is logged once."""
-    state, done = _checkpointed(name, state, log_path, ident, log)
-    if log_path.exists():
-        keep = [x for x in log_path.read_text().splitlines()
-                if x.strip() and not (json.loads(x)["phase"] == name and json.loads(x)["chunk"] >= done)]
-        atomic.write_text(log_path, "".join(k + "\n" for k in keep))
-    return state, done
+class _MsgpackCheckpoints:
+    """chunk_loop's checkpoint store for an extra method's phase: the vmapped state after
+    `chunks` chunks, with that count in the same msgpack (one atomic write, so a kill leaves
+    the state and its count together); the meta file beside it names the config and seeds
+    that wrote it (`ident`), and a later call resumes only from its own config's checkpoint."""
 
+    def __init__(self, name: str, log_path: Path, ident: dict):
+        self.path, self.ident = _checkpoint_path(log_path, name), ident
 
-def _save_checkpoint(name: str, state, chunks: int, log_path: Path, ident: dict) -> None:
-    """The phase's vmapped state after `chunks` chunks, with that count in the same msgpack
-    (one atomic write, so a kill leaves the state and its count together); the meta file beside
-    it names the config and seeds that wrote it."""
-    from flax import serialization
+    def save(self, chunks_done: int, step: int, state) -> None:
+        from flax import serialization
 
-    path = _checkpoint_path(log_path, name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(path.with_suffix(".json"), {"ident": ident})
-    atomic.write_bytes(path, serialization.to_bytes({"chunks": np.int64(chunks),
-                                                     "state": jax.device_get(state)}))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic.write_json(self.path.with_suffix(".json"), {"ident": self.ident})
+        atomic.write_bytes(self.path, serialization.to_bytes({"chunks": np.int64(chunks_done),
+                                                              "state": jax.device_get(state)}))
 
 
 def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chunk: int,
                log_path: Path, log: Callable, n_seeds: int, ident: dict | None = None,
                checkpoint_every: int = 0):
-    """`total // chunk` chunks; with `checkpoint_every` > 0 the state is saved every that many
-    chunks and a later call with the same `ident` resumes after the last save (chunk c always
-    runs with fold_in(key, c), so a resumed phase repeats the uninterrupted one's numbers)."""
-    start = 0
-    if checkpoint_every:
-        state, start = _resume_point(name, state, log_path, ident, log)
-    n_chunks = total // chunk
-    for c in range(start, n_chunks):
-        t0 = time.time()
-        state, metrics = chunk_fn(state, data, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
-        means = pipeline._chunk_means(metrics)
-        dt = time.time() - t0
-        bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
-        if bad:
+    """`total // chunk` chunks through chunk_loop.run_chunks, under the phase's lock
+    (checkpoints/extras-<name>.lock); with `checkpoint_every` > 0 the state is saved every that
+    many chunks and a later call with the same `ident` resumes after the last save (chunk c
+    always runs with fold_in(key, c), so a resumed phase repeats the uninterrupted one's
+    numbers). The log keeps each chunk's row once."""
+    rows = run_log.Log(log_path)
+    with run_log.phase_lock(log_path.parent, f"extras-{name}"):
+        start = 0
+        if checkpoint_every:
+            state, start = _checkpointed(name, state, log_path, ident, log)
+        rows.keep_chunks_before(name, start)
+
+        def on_nonfinite(c, bad):
             raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}")
-        step = (c + 1) * chunk
-        row = {"phase": name, "chunk": c, "step": step, "seconds": round(dt, 3),
-               "steps_per_s": round(chunk * n_seeds / dt, 1), "metrics": means}
-        with open(log_path, "a") as f:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
-        log(f"[{name}] step {step}/{total}  {pipeline._fmt(means)}  ({row['steps_per_s']:.0f} "
-            f"steps/s{', compile included' if c == start else ''})")
-        if checkpoint_every and ((c + 1) % checkpoint_every == 0 or c + 1 == n_chunks):
-            _save_checkpoint(name, state, c + 1, log_path, ident)
+
+        state, _ = chunk_loop.run_chunks(
+            name, chunk_fn, state, data, keys, total=total, chunk=chunk, n_seeds=n_seeds, start=start,
+            rows=rows, log=log, on_nonfinite=on_nonfinite,
+            checkpoints=_MsgpackCheckpoints(name, log_path, ident) if checkpoint_every else None,
+            checkpoint_every=checkpoint_every)
     return state
 
 
@@ -253,7 +244,7 @@ def _raw_actors(train_cfg: TrainConfig, run_dir: Path):
                 f"raw_proxy needs the pipeline's raw IQL actor of seed {seed}: {e} "
                 "(run pipeline.train into this run directory first)") from None
         actors.append(params)
-        iql_cfg = policy_io._config(iql.IQLConfig, spec["configs"]["iql"], f"{d}: configs.iql")
+        iql_cfg = policy_spec.config_from_json(iql.IQLConfig, spec["configs"]["iql"], f"{d}: configs.iql")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *actors), iql_cfg
 
 
@@ -295,7 +286,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
     def run(phase, update, sample, data_axes, init_state, phase_data):
         t0 = time.time()
         n = exp_cfg.chunk_of(phase)
-        chunk_fn = pipeline._vmapped_chunk(update, sample, n, data_axes)
+        chunk_fn = chunk_loop.vmapped_chunk(update, sample, n, data_axes)
         ident = {"config": exp_cfg.identity(), "seeds": list(train_cfg.seeds), "dataset": path}
         state = _run_phase(phase, chunk_fn, init_state, phase_data, _keys(seeds, phase),
                            exp_cfg.phase_steps()[phase], n, log_path, log, S, ident,
@@ -329,11 +320,11 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         vae = jax.jit(jax.vmap(lambda p: C.with_latent_stats(p, vc, obs)))(vae)
         states["vae"] = states["vae"]._replace(params=vae)      # saved with the fitted map
         rep = jax.jit(jax.vmap(lambda p, x: C.represent(p, vc, x), in_axes=(0, None)))
-        batch = pipeline.to_batch(data)
+        batch = iql.as_batch(data)
         head_data = batch._replace(observations=rep(vae, obs), next_observations=rep(vae, data.next_observations))
         init = jax.jit(jax.vmap(lambda k: iql.init(k, hc, C.head_dim(vc, M), A)))(_init_keys(_keys(seeds, "cont_head")))
         run("cont_head", lambda s, b, k: iql.update(hc, s, b, k),
-            lambda k, d: iql.sample_batch(k, d, hc.batch_size), pipeline.HEAD_AXES, init, head_data)
+            lambda k, d: ds.sample_batch(k, d, hc.batch_size), pipeline.HEAD_AXES, init, head_data)
         episodes = ds.make_episodes(data, min_len=1)
         init = jax.jit(jax.vmap(lambda k, v: training.create(C.proxy_init(k, pc, v, vc, A), proxy.optimizer(pc))))(
             _init_keys(_keys(seeds, "cont_proxy")), vae)
@@ -351,17 +342,11 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
 
     # ---- save, per training seed (and RUN_DIR/policies = first seed for a multi-seed run)
     common = {"env": train_cfg.env, "obs_dim": int(M), "act_dim": int(A), "dataset": train_cfg.dataset}
-    targets = dict(pipeline.seed_run_dirs(run_dir, train_cfg.seeds))
-    if S > 1:
-        targets[-1] = run_dir
     cd = policy_io.config_dict
-    # Per-seed slices are taken on the host: indexing device arrays leaf by leaf would compile
-    # one tiny program per leaf shape (measured: ~40 compiles, tens of seconds on this CPU).
     states, raw_actor = jax.device_get((states, raw_actor))
     enc = jax.device_get(RP.encoder_from_data(obs))
-    for i, (seed, out) in enumerate(targets.items()):
-        j = 0 if seed == -1 else i
-        take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[j], tree)  # noqa: E731
+    for j, out in pipeline.policy_targets(run_dir, train_cfg.seeds):
+        take = lambda tree: pipeline.take_seed(tree, j)  # noqa: E731
         meta = {**common, "train_seed": int(train_cfg.seeds[j]), "experiment_preset": exp_cfg.preset}
         for name in RECURRENT:
             if name in states:
