@@ -250,9 +250,15 @@ def main(argv=None) -> int:
     log(f"[eval.py] env built in {time.perf_counter() - t0:.1f} s")
 
     results = {}
-    for m in methods:
+    t_methods = time.perf_counter()
+    for k, m in enumerate(methods):
         policy, params, pspec = loaded[m]
-        log(f"[eval.py] method {m} (kind {pspec['kind']}{', fill ' + pspec['fill'] if 'fill' in pspec else ''})")
+        done_s = time.perf_counter() - t_methods
+        # The ETA extrapolates the mean time of the methods done so far (each compiles its own
+        # program unless it shares one with an earlier method, so it is rough).
+        eta = f", ETA {done_s / k * (len(methods) - k):.0f} s" if k else ""
+        log(f"[eval.py] method {k + 1} of {len(methods)}: {m} (kind {pspec['kind']}"
+            f"{', fill ' + pspec['fill'] if 'fill' in pspec else ''}); {done_s:.0f} s on methods so far{eta}")
         full = policy_io.full_state(pspec)
         if a.backend == "native":
             results[m] = native_eval.evaluate(env_name, policy, params, cfg, env=env,

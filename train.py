@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 import time
 
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
@@ -46,23 +47,52 @@ def _out_problem(out: str) -> str | None:
     return None
 
 
+OUTPUTS = """the run directory (--out) holds:
+  config.json          the TrainConfig and the dataset's fingerprint (a resume must match both)
+  metrics.jsonl        one row per phase chunk: step, seconds, steps/s, mean metrics per seed
+  eval.jsonl           with --eval-every: one row per evaluation between chunks
+  checkpoints/<phase>/ the newest two checkpoints of each phase (what --resume continues from)
+  policies/<method>/   oracle, order, iql_fz, iql_fa, iql_oracle: what eval.py loads
+  seed-<s>/policies/   with several seeds: each seed's policies (policies/ holds the first's)
+  summary.json         wall times, final metrics, the dataset read
+  failed.json          only after a phase diverged: why"""
+
+
+def presets_text() -> str:
+    """The presets' sizes, read from order_jax.config (imports JAX: only for --help)."""
+    from order_jax import config
+
+    lines = ["presets (updates x batch per phase):"]
+    for name in config.PRESETS:
+        c = config.preset(name)
+        lines.append(f"  {name:<6} vq {c.vq.steps} x {c.vq.batch_size} (K={c.vq.num_codes} codes of D={c.vq.code_dim}); "
+                     f"head {c.head.steps} x {c.head.batch_size}; raw {c.raw.steps} x {c.raw.batch_size}; "
+                     f"proxy {c.proxy.steps} x {c.proxy.batch_size} sequences of {c.proxy.window} steps; "
+                     f"chunks of {c.chunk} updates, a checkpoint every {c.checkpoint_every} chunks")
+    return "\n".join(lines)
+
+
 def parse_args(argv=None):
+    args_in = sys.argv[1:] if argv is None else list(argv)
+    wants_help = any(a in ("-h", "--help") for a in args_in)
     p = argparse.ArgumentParser(
-        description="Train ORDER (VQ state encoder -> IQL decision head -> proxy encoder) and the "
-                    "IQL raw-state baselines on an offline dataset; writes a run directory for eval.py.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        description=textwrap.fill(
+            "Train ORDER (VQ state encoder -> IQL decision head -> proxy encoder) and the IQL "
+            "raw-state baselines on an offline dataset; writes a run directory for eval.py.", 78),
+        epilog=(presets_text() + "\n\n" if wants_help else "") + OUTPUTS,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="hopper",
                    help="environment the dataset comes from (hopper, walker2d, halfcheetah); "
-                        "observation and action sizes are checked against it")
+                        "observation and action sizes are checked against it (default hopper)")
     p.add_argument("--dataset", default="default",
                    help="dataset file (D4RL HDF5, Minari folder, or order-jax HDF5), or 'default' for "
-                        "the embedded hopper-medium data")
+                        "the embedded hopper-medium data (default)")
     p.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"],
-                   help="quick: minutes on a 2-core CPU; paper: the paper's scale (1M IQL steps, 200k "
-                        "encoder and proxy steps, K=50); tiny: a smoke test of a few steps")
-    p.add_argument("--seeds", type=_seeds, default=(0,),
-                   help="training seeds, e.g. 0,1,2; all seeds train in one program (vmapped)")
-    p.add_argument("--out", default=None,
+                   help="quick (default): minutes on a 2-core CPU; paper: the paper's scale; tiny: a "
+                        "smoke test of a few steps (sizes below)")
+    p.add_argument("--seeds", type=_seeds, default=(0,), metavar="S[,S...]",
+                   help="training seeds, e.g. 0,1,2 (default 0); all seeds train in one program (vmapped)")
+    p.add_argument("--out", default=None, metavar="RUN_DIR",
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (same options required)")
@@ -77,25 +107,26 @@ def parse_args(argv=None):
                         "complete; each call writes the policies whose phases are complete "
                         "(iql_* once raw is; default: all phases)")
     g = p.add_argument_group(
-        "evaluation between chunks",
+        "evaluation between chunks", textwrap.fill(
         "run the policy a phase is training in the MJX env after every N-th chunk and at the "
         "phase's end (head: oracle on the full state; raw: raw-state IQL on the full state; "
         "proxy: ORDER under masks); rows go to RUN_DIR/eval.jsonl. Costs one compile per "
         "policy kind (tens of seconds here) plus the episodes. Not part of the run's config: "
-        "--resume may change these")
+        "--resume may change these", 78))
     g.add_argument("--eval-every", type=int, default=0, metavar="N",
                    help="evaluate after every N-th chunk (0: no evaluation during training)")
-    g.add_argument("--eval-episodes", type=int, default=5, help="episodes per training seed")
+    g.add_argument("--eval-episodes", type=int, default=5, metavar="N", help="episodes per training seed (default 5)")
     g.add_argument("--eval-scenario", default="dynamic", choices=["dynamic", "reduction"],
-                   help="mask scenario of the proxy phase's evaluation")
-    g.add_argument("--eval-eta", type=float, default=0.5, help="missing ratio of the proxy phase's evaluation")
-    g.add_argument("--eval-max-steps", type=int, default=None,
+                   help="mask scenario of the proxy phase's evaluation (default dynamic)")
+    g.add_argument("--eval-eta", type=float, default=0.5, metavar="ETA",
+                   help="missing ratio of the proxy phase's evaluation (default 0.5)")
+    g.add_argument("--eval-max-steps", type=int, default=None, metavar="N",
                    help="episode length (default: the env's 1000)")
-    g.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
-    p.add_argument("--host-devices", type=int, default=None,
+    g.add_argument("--eval-seed", type=int, default=0, metavar="S", help="seed of the evaluation episodes (default 0)")
+    p.add_argument("--host-devices", type=int, default=None, metavar="N",
                    help="expose N CPU devices to XLA (sets --xla_force_host_platform_device_count "
                         "before JAX starts); training itself runs on one")
-    args = p.parse_args(argv)
+    args = p.parse_args(args_in)
     if args.resume and args.out is None:
         p.error("--resume needs --out RUN_DIR (the run to continue)")
     if args.eval_every < 0:
