@@ -39,6 +39,7 @@ import optax
 
 from order_jax import masks as masks_lib
 from order_jax import training, vq
+from order_jax.choices import check_choice
 from order_jax.data import dataset as ds
 from order_jax.nets import MLP, gru_scan
 
@@ -69,12 +70,8 @@ class ProxyConfig:
     execution: str = "sample"
 
     def __post_init__(self):
-        if self.sequences not in SEQUENCES:
-            raise ValueError(f"ProxyConfig.sequences must be one of {', '.join(SEQUENCES)}; "
-                             f"got {self.sequences!r}")
-        if self.execution not in EXECUTIONS:
-            raise ValueError(f"ProxyConfig.execution must be one of {', '.join(EXECUTIONS)}; "
-                             f"got {self.execution!r}")
+        check_choice("ProxyConfig", "sequences", self.sequences, SEQUENCES)
+        check_choice("ProxyConfig", "execution", self.execution, EXECUTIONS)
 
 
 class Nets:

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import optax
 
 from order_jax import training
+from order_jax.choices import check_choice
 from order_jax.nets import MLP
 
 
@@ -67,11 +68,8 @@ class VQConfig:
     recon: str = "sum"
 
     def __post_init__(self):
-        if self.head_input not in HEAD_INPUTS:
-            raise ValueError(f"VQConfig.head_input must be one of {', '.join(HEAD_INPUTS)}; "
-                             f"got {self.head_input!r}")
-        if self.recon not in RECONS:
-            raise ValueError(f"VQConfig.recon must be one of {', '.join(RECONS)}; got {self.recon!r}")
+        check_choice("VQConfig", "head_input", self.head_input, HEAD_INPUTS)
+        check_choice("VQConfig", "recon", self.recon, RECONS)
 
 
 def quantize(z_e, codebook):
