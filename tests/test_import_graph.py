@@ -149,3 +149,30 @@ def test_no_private_attribute_of_another_module():
                     and n.attr.startswith("_") and not n.attr.startswith("__")):
                 hits.append(f"{p.relative_to(ROOT.parent)}:{n.lineno}: {n.value.id}.{n.attr}")
     assert not hits, "\n".join(hits)
+
+
+def test_policy_io_reaches_no_baseline_module():
+    # policy_io knows kinds only from the registry: nothing it imports, directly or not, is a
+    # baseline (the baselines register themselves when the entry points import them).
+    edges, seen, todo = graph(), set(), ["order_jax.policy_io"]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += sorted(edges[m])
+    assert not [m for m in seen if m.startswith("order_jax.baselines")], sorted(seen)
+
+
+def test_a_broken_baseline_module_fails_the_import_that_registers_it(monkeypatch):
+    import importlib
+    import sys
+
+    for name in [n for n in sys.modules if n.startswith("order_jax.baselines")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "order_jax.baselines.continuous", None)   # import -> ImportError
+    try:
+        importlib.import_module("order_jax.baselines")
+    except ImportError as e:
+        assert "order_jax.baselines.continuous" in str(e)
+    else:
+        raise AssertionError("importing order_jax.baselines with a broken submodule did not fail")

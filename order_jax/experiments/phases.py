@@ -103,7 +103,8 @@ class ExperimentConfig:
 def preset(name: str, **overrides) -> ExperimentConfig:
     """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; every head, IQL_R
     included, gets the decision head's 20k updates of 256 transitions), paper (the baselines'
-    reference sizes and the paper's step counts: 1M updates, as the head)."""
+    reference sizes and the paper's step counts: 1M updates, as the head). quick and paper
+    save a resumable checkpoint every 4 chunks (a later call with the same config resumes)."""
     # The Gaussian proxies train on mid-episode windows (their trainers sample windows), so
     # their configs say so: ORDER's proxy streams episodes from their starts instead.
     if name == "tiny":
@@ -133,7 +134,7 @@ def preset(name: str, **overrides) -> ExperimentConfig:
             cont_head=iql.IQLConfig(steps=1_000_000),
             cont_proxy=ProxyConfig(sequences="windows", batch_size=64, window=64, steps=200_000),
             raw_proxy=ProxyConfig(sequences="windows", batch_size=64, window=64, steps=200_000),
-            chunk=5000, preset="paper")
+            chunk=5000, checkpoint_every=4, preset="paper")
     else:
         raise ValueError(f"unknown experiment preset {name!r}; expected one of: {', '.join(PRESETS)}")
     return dataclasses.replace(cfg, **overrides)
