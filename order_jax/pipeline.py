@@ -40,7 +40,6 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpy as np
 
 from order_jax import atomic, chunk_loop, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig

@@ -213,13 +213,10 @@ def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chu
         if checkpoint_every:
             state, start = _checkpointed(name, state, log_path, ident, log)
         rows.keep_chunks_before(name, start)
-
-        def on_nonfinite(c, bad):
-            raise FloatingPointError(f"[{name}] non-finite metrics {bad} at chunk {c}")
-
+        # on_nonfinite does nothing more: run_chunks then raises FloatingPointError naming them.
         state, _ = chunk_loop.run_chunks(
             name, chunk_fn, state, data, keys, total=total, chunk=chunk, n_seeds=n_seeds, start=start,
-            rows=rows, log=log, on_nonfinite=on_nonfinite,
+            rows=rows, log=log, on_nonfinite=lambda c, bad: None,
             checkpoints=_MsgpackCheckpoints(name, log_path, ident) if checkpoint_every else None,
             checkpoint_every=checkpoint_every)
     return state
