@@ -11,9 +11,10 @@ Both files are written atomically (temp file in the same folder, then os.replace
 go first and the spec records their sha256, so a spec always points at complete params and a
 truncated or swapped params file is reported, not silently loaded.
 
-Kinds (order_jax.policy_spec's registry; `register_kind` adds more; the baselines' "iql_r",
-"continuous" and "raw_proxy" are registered by importing order_jax.baselines, which train.py,
-eval.py and order_jax.experiments do):
+Kinds (order_jax.policy_spec's registry; `register_kind` adds more): "raw" and "order" are
+registered by order_jax.policies (imported here), the baselines' "iql_r", "continuous" and
+"raw_proxy" by importing order_jax.baselines, which train.py, eval.py and
+order_jax.experiments do:
   "raw"    an IQL actor on raw states; spec["fill"] in {"none", "zero", "last"}
            ("none" = oracle, evaluated on the full state); configs {"iql": IQLConfig fields}.
   "order"  ORDER's proxy policy; params {"vq", "proxy", "actor"};
