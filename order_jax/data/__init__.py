@@ -1,5 +1,6 @@
 """order_jax.data: dataset files (formats), on-device transitions/episodes (dataset), and
-behaviour-data collection in MJX (collect).
+behaviour data made in MJX: the `collect` command (collect), behaviour-policy training (ppo,
+sac; files and scoring in behaviour), recording (recording), a synthetic test file (synthetic).
 
 Readers/writer: ``read_dataset``, ``read_d4rl``, ``read_minari``, ``write_dataset``,
 ``DatasetError``. Device data: ``Transitions``, ``from_arrays``, ``sample_batch``,
