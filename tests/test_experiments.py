@@ -18,7 +18,7 @@ from order_jax import atomic, config, evaluate, iql, masks, pipeline, policy_io
 from order_jax.experiments import phases, reproduce
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_pipeline import _write_synthetic  # noqa: E402
+from order_jax.data.synthetic import write_synthetic  # noqa: E402
 
 M, A = 11, 3
 SEEDS = (0, 1)
@@ -48,7 +48,7 @@ class ToyEnv:
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("exp")
     data = root / "synthetic.hdf5"
-    _write_synthetic(data, n=960)
+    write_synthetic(data, n=960)
     cfg = config.preset("tiny", dataset=str(data), seeds=SEEDS)
     run_dir = root / "run"
     # raw_proxy reads the pipeline's raw IQL actor (saved as iql_fz); an untrained one of the
@@ -321,7 +321,7 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     curve in results.json equals a separate evaluate.evaluate of that seed's saved policy, and
     results.csv holds the same numbers."""
     data = tmp_path / "synthetic.hdf5"
-    _write_synthetic(data, n=960)
+    write_synthetic(data, n=960)
     out = tmp_path / "repro"
     argv = ["--preset", "tiny", "--dataset", str(data), "--seeds", "0,1", "--methods", "iql_r",
             "--codebook-sizes", "5", "--episodes", "2", "--ratios", "0,0.5", "--max-steps", "6",

@@ -44,7 +44,7 @@ def test_one_native_step_is_brax_env_step(hopper):
     mujoco.mj_forward(m, d)
     x0 = d.xpos[1, 0]
     d.ctrl[:] = np.asarray(action)
-    mujoco.mj_step(m, d, int(env._n_frames))
+    mujoco.mj_step(m, d, envs.frame_skip(env))
     obs = task.obs(d.xpos[None], d.qpos[None], d.qvel[None])[0]
     reward, unhealthy = task.reward_done(np.array([x0]), d.xpos[None], d.qpos[None], d.qvel[None],
                                          np.asarray(action, np.float64)[None])

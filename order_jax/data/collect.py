@@ -46,6 +46,7 @@ from order_jax import atomic, xla_flags
 from order_jax.data.ppo import (COLLECT_VERSION, PPOSettings, default_ppo_settings, list_checkpoints,
                                 load_params, make_policy, save_policy, train_behaviour)
 from order_jax.data.recording import episode_returns, random_policy, record
+from order_jax.revision import git_revision
 from order_jax.data.recording import make_evaluator  # noqa: F401  (re-exported)
 
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -440,21 +441,6 @@ def _compile_cache(path: str) -> None:
 
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 5)
-
-
-def git_revision() -> str | None:
-    """The checkout's commit (with '+dirty' for uncommitted changes), None outside git."""
-    import subprocess
-
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                             text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return rev + ("+dirty" if dirty.strip() else "")
 
 
 def score_main(argv: Sequence[str]) -> int:

@@ -328,7 +328,7 @@ def record(env_name: str, out: str, transitions: int | None = None, *, seed: int
     import jax
 
     from order_jax import envs
-    from order_jax.data import collect
+    from order_jax.data import ppo, recording
     from order_jax.data.formats import write_dataset
 
     spec = envs.get_spec(env_name)
@@ -350,7 +350,7 @@ def record(env_name: str, out: str, transitions: int | None = None, *, seed: int
     for k in ("observations", "next_observations", "actions"):
         if not np.all(np.isfinite(arrays[k])):
             raise FloatingPointError(f"{env_name}: non-finite {k} in the generated stream")
-    rets, lens = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+    rets, lens = recording.episode_returns(arrays["rewards"], arrays["terminals"],
                                          arrays["timeouts"], 1)
     meta = {
         "env": env_name, "level": "planner", "physics": spec.physics.as_dict(),
@@ -358,7 +358,7 @@ def record(env_name: str, out: str, transitions: int | None = None, *, seed: int
         "factor_names": list(spec.factor_names),
         "d4rl_ref": {"random": spec.d4rl_random, "expert": spec.d4rl_expert,
                      "source": spec.reference, "d4rl_published": spec.d4rl_published},
-        "version": {"collect": collect.COLLECT_VERSION, "maze_planner": 1},
+        "version": {"collect": ppo.COLLECT_VERSION, "maze_planner": 1},
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": command,
         "behaviour": {"policy": "D4RL waypoint controller (BFS path, PD gains 10 / -1)",
@@ -391,8 +391,8 @@ def score(env_name: str, level: str, episodes: int, seed: int = 0):
 
 
 def _score_main(argv: Sequence[str]) -> int:
-    from order_jax import envs
-    from order_jax.data import behaviour, collect
+    from order_jax import envs, revision
+    from order_jax.data import behaviour
 
     p = argparse.ArgumentParser(prog="python -m order_jax.data.collect score",
                                 description="Score the maze2d planner (expert, noise-free) or "
@@ -406,7 +406,7 @@ def _score_main(argv: Sequence[str]) -> int:
     spec = _check_env(p, a.env)
     if a.episodes < 2:
         p.error(f"--episodes must be >= 2 (a standard error needs two), got {a.episodes}")
-    revision = collect.git_revision()
+    revision = revision.git_revision()
     t0 = time.time()
     rets, _ = score(a.env, a.level, a.episodes, a.seed)
     summary = behaviour.score_summary(a.env, rets)
@@ -431,7 +431,7 @@ def _score_main(argv: Sequence[str]) -> int:
 
 
 def _references_main(argv: Sequence[str]) -> int:
-    from order_jax.data import collect
+    from order_jax import revision
 
     p = argparse.ArgumentParser(prog="python -m order_jax.data.maze_planner references",
                                 description="Random-policy and planner returns of every maze2d "
@@ -443,7 +443,7 @@ def _references_main(argv: Sequence[str]) -> int:
     a = p.parse_args(argv)
     from order_jax import envs
 
-    revision = collect.git_revision()    # of the code that runs, before anything can change
+    revision = revision.git_revision()    # of the code that runs, before anything can change
     rows = []
     for layout in a.layouts.split(","):
         name = f"maze2d-{layout}"
@@ -480,9 +480,9 @@ def dataset_stats(path: str, arrays: dict, meta: dict) -> dict:
     files), recomputed from its arrays: episodes (segments between goal re-draws), their
     lengths and returns, the share of rows at the goal, plus what the metadata says about how
     it was made."""
-    from order_jax.data import collect
+    from order_jax.data import recording
 
-    rets, lens = collect.episode_returns(arrays["rewards"], arrays["terminals"],
+    rets, lens = recording.episode_returns(arrays["rewards"], arrays["terminals"],
                                          arrays["timeouts"], 1)
     col = meta.get("collection", {})
     full = meta.get("episode_length", 0) + 1

@@ -42,12 +42,11 @@ import argparse
 import dataclasses
 import json
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from order_jax import atomic
+from order_jax import atomic, revision
 
 VARIANTS = {
     "faithful": {},
@@ -80,11 +79,7 @@ def variant_config(name: str, seeds, preset: str = "quick"):
 
 
 def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    return revision.git_revision() or "unknown"
 
 
 # What each phase's training reads from the config: its own section, plus the encoder's for
