@@ -141,6 +141,7 @@ def test_sequence_inputs_give_next_step_features_including_past_the_episode_end(
     np.testing.assert_allclose(x[:, 0], own[:, 0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_recurrent_carry_resets_at_episode_starts():
     state = R.init(jax.random.PRNGKey(0), RCFG, M, A)
     params = R.policy_params(state)
@@ -167,6 +168,7 @@ def test_recurrent_carry_resets_at_episode_starts():
     np.testing.assert_allclose(jnp.stack(acts, 1), a[:, 4:], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_step_with_raw_rewards_equals_scan_with_scaled_rewards():
     """prev_reward=True: act gets the environment's raw r_{t-1} and scales it by
     norm["reward_scale"]; actor_actions (the training form) gets rewards already scaled. With a
@@ -221,6 +223,7 @@ def test_gaussian_nll_equals_closed_form_on_masked_entries_only():
     assert abs(float(nll(jnp.where(observed, mean, mean + noise), log_std)) - float(loss)) > 1e-2
 
 
+@pytest.mark.slow
 def test_raw_proxy_loss_is_the_nll_of_standardised_masked_factors():
     data = _episodes(jax.random.PRNGKey(0), n_eps=8)
     enc = raw_proxy.encoder_from_data(data.observations)
@@ -347,6 +350,7 @@ _policies = functools.lru_cache(maxsize=None)(_build_policies)
 
 
 @pytest.mark.parametrize("which", [0, 1, 2], ids=["iql_r", "continuous", "raw"])
+@pytest.mark.slow
 def test_policy_jitted_step_shapes_and_nan_never_reaches_the_action(which):
     name, pol, params = _policies()[which]
     B = 5

@@ -101,6 +101,7 @@ def test_mlp_flops_counts_forward_and_backward():
     assert bwd == 2 * 4 * (3 * 5 + 5 * 2) + 2 * 4 * 5 * 2
 
 
+@pytest.mark.slow
 def test_iql_flop_formula_matches_xla_count():
     """The shape-counted matmul FLOPs of one update agree with XLA's own count of the program
     (which also counts elementwise ops and Adam, so it may exceed the formula a little)."""

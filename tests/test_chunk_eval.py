@@ -39,6 +39,7 @@ def runs(data_path, tmp_path_factory):
     return cfg, with_eval, plain, summary
 
 
+@pytest.mark.slow
 def test_rows_per_phase_at_the_due_chunks(runs):
     cfg, run_dir, _, summary = runs
     rows = _eval_rows(run_dir)
@@ -59,12 +60,14 @@ def test_rows_per_phase_at_the_due_chunks(runs):
     assert summary["last_chunk_eval"]["proxy"]["chunk"] == 2
 
 
+@pytest.mark.slow
 def test_evaluation_does_not_change_training(runs):
     _, with_eval, plain, _ = runs
     assert _metrics(with_eval) == _metrics(plain)
     assert not (plain / "eval.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_last_row_of_each_phase_equals_the_evaluator_on_the_saved_policy(runs):
     """Same episodes as `eval.py --seeds 3 --episodes 4` on the saved policies."""
     cfg, run_dir, _, _ = runs
@@ -82,6 +85,7 @@ def test_last_row_of_each_phase_equals_the_evaluator_on_the_saved_policy(runs):
                                        rtol=1e-5, err_msg=f"{phase} seed index {i}")
 
 
+@pytest.mark.slow
 def test_killed_and_resumed_run_rewrites_the_same_rows(runs, data_path, tmp_path):
     """Checkpoints only at a phase's end: stopped after proxy chunk 1 (evaluated, not
     checkpointed), the resumed run redoes the proxy phase and must replace its rows."""

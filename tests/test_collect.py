@@ -118,6 +118,7 @@ def tiny_random(tmp_path_factory):
     return out, meta
 
 
+@pytest.mark.slow
 def test_tiny_random_collection(tiny_random):
     out, meta = tiny_random
     arrays, m = read_dataset(str(out), env="hopper")

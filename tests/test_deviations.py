@@ -32,6 +32,7 @@ def _numpy_mlp(p, x, layer_norm, eps=1e-6):
 
 
 @pytest.mark.parametrize("layer_norm", [False, True])
+@pytest.mark.slow
 def test_mlp_matches_a_numpy_forward_pass(layer_norm):
     net = MLP((16, 8, 3), layer_norm=layer_norm)
     x = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (5, 4)))
@@ -55,6 +56,7 @@ def test_layer_norm_makes_the_first_layer_blind_to_input_scale():
         assert close == same
 
 
+@pytest.mark.slow
 def test_iql_layer_norm_reaches_actor_critics_value_and_act():
     cfg = iql.IQLConfig(hidden=(8, 8), layer_norm=True, steps=10)
     state = iql.init(jax.random.PRNGKey(0), cfg, 4, 2)
@@ -84,6 +86,7 @@ def test_head_variants_keep_the_faithful_vq_and_proxy_training():
                 assert getattr(getattr(cfg, part), k) == v, (name, part, k)
 
 
+@pytest.mark.slow
 def test_state_scaled_head_input_matches_numpy():
     from order_jax import vq
 

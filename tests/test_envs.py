@@ -60,6 +60,7 @@ def test_bad_physics_options():
         envs.PhysicsOptions.from_any("turbo")
 
 
+@pytest.mark.slow
 def test_rollout_obs_follow_factor_layout(hopper):
     """obs[0] is torso z, obs[1:5] = qpos[2:6], obs[5:] = clip(qvel, -10, 10)."""
     reset, step = envs.reset_step_fns(hopper)

@@ -77,6 +77,7 @@ def _toy_rollout(env, policy, B=16, T=15, eta=0.5, scenario=0, masked_value=0.0,
     return np.asarray(ret), np.asarray(length), np.asarray(bad), horizon, np.asarray(m)
 
 
+@pytest.mark.slow
 def test_early_termination_counts_up_to_done_only():
     env = ToyEnv()
     ret, length, bad, horizon, _ = _toy_rollout(env, _constant_policy(0.5), T=15)
@@ -289,6 +290,7 @@ class _CountingPolicy(NamedTuple):
         return jnp.stack([a0, prev_action[:, 0], jax.vmap(jax.random.uniform)(key)], -1), carry + 1.0
 
 
+@pytest.mark.slow
 def test_queue_with_few_slots_equals_every_row_side_by_side():
     env, policy = ToyEnv(), _CountingPolicy()
     Q, T = 37, 15
@@ -309,6 +311,7 @@ def test_queue_with_few_slots_equals_every_row_side_by_side():
         assert int(it) >= lengths.max()
 
 
+@pytest.mark.slow
 def test_rollout_stops_when_every_row_is_done():
     env = ToyEnv()
     ret, length, *_ = _toy_rollout(env, _constant_policy(0.5), T=200)
@@ -331,6 +334,7 @@ def test_one_cell_alone_equals_the_cell_inside_a_larger_sweep_toy(toy_sweep):
     assert (one.lengths[0, 0, 0] == res.lengths[1, 2, 1]).all()
 
 
+@pytest.mark.slow
 def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
     from order_jax import sweep_programs
 

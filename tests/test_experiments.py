@@ -62,6 +62,7 @@ def trained(tmp_path_factory):
     return cfg, run_dir, summary
 
 
+@pytest.mark.slow
 def test_every_method_is_saved_per_seed_and_loads(trained):
     cfg, run_dir, summary = trained
     kinds = {"iql_r": "iql_r", "iql_r_fixed": "iql_r", "continuous": "continuous", "raw_proxy": "raw_proxy"}
@@ -86,6 +87,7 @@ def test_every_method_is_saved_per_seed_and_loads(trained):
             assert len(v) == 2 and np.all(np.isfinite(v))
 
 
+@pytest.mark.slow
 def test_fixed_variant_records_its_observation_function(trained):
     _, run_dir, _ = trained
     spec = json.loads((run_dir / "seed-0" / "policies" / "iql_r_fixed" / "spec.json").read_text())
@@ -105,6 +107,7 @@ def test_fixed_mask_properties():
     assert phases.fixed_mask(M, 0.5, 1) != phases.fixed_mask(M, 0.5, 2)
 
 
+@pytest.mark.slow
 def test_policies_run_through_the_sweep_and_reproduce_writes_figures(trained, tmp_path):
     cfg, run_dir, _ = trained
     kw = dict(scenarios=("dynamic", "reduction"), ratios=(0.0, 0.5), episodes=2, episode_length=6,
@@ -204,6 +207,7 @@ def test_reproduce_cli_errors_name_the_flag(argv, flag, capsys):
     assert flag in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_alignment_measures_on_masked_factors(trained):
     from order_jax.experiments import alignment
 
@@ -268,6 +272,7 @@ def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupte
     assert len(runs) == 5
 
 
+@pytest.mark.slow
 def test_generated_trajectories_record_the_full_state_the_masked_policy_drives():
     """alignment.generate against a numpy loop of ToyEnv: the policy acts on the masked state
     (masked slots 0) and the record holds the full state, the previous action and validity;

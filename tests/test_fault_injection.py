@@ -146,6 +146,7 @@ def kill_and_resume(shared, i, point, phases=None):
     assert (out / "summary.json").exists() == (phases is None)
 
 
+@pytest.mark.slow
 def test_two_kill_points_in_the_raw_phase_then_resume_give_the_same_policies(shared):
     """The fast tier: only the raw phase (one compile), killed in a log append and while
     writing one of its 6 policy files."""

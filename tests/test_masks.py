@@ -79,6 +79,7 @@ def test_per_trajectory_eta():
     np.testing.assert_array_equal(m.mean(axis=(1, 2)), [1.0, 0.0, 1.0, 0.0])
 
 
+@pytest.mark.slow
 def test_training_masks_alternate_scenarios_and_draw_eta_in_range():
     B, T, M = 64, 25, 8
     even = masks.training_masks(jax.random.PRNGKey(6), 0, B, T, M, (0.2, 0.6))
@@ -153,6 +154,7 @@ def test_official_mask_statistics_match_a_numpy_loop_of_the_definition(eta):
         assert np.all(hidden == 1)                            # one factor missing even at η = 0
 
 
+@pytest.mark.slow
 def test_the_official_scheme_leaves_the_other_draws_unchanged():
     """Same key, same dynamic mask as a direct draw with the first half of the row key."""
     k, M, T = jax.random.PRNGKey(9), 11, 40

@@ -79,6 +79,7 @@ def test_run_directory_holds_config_summary_and_policies(run_a):
     assert {"oracle", "order", "iql_fz", "iql_fa"} <= set(loaded)
 
 
+@pytest.mark.slow
 def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path):
     """A codebook-size sweep skips the raw IQL: ORDER's phases (own keys) give the same metrics,
     only oracle/order are saved, and no raw checkpoint is written."""
@@ -99,6 +100,7 @@ def test_skipping_the_raw_phase_keeps_order_identical(run_a, data_path, tmp_path
     (("vq", 1), 1), pytest.param(("head", 0), 1, marks=pytest.mark.slow),
     pytest.param(("proxy", 1), 1, marks=pytest.mark.slow), (("raw", 0), 2)],
     ids=["vq1", "head0", "proxy1", "raw0-every2"])
+@pytest.mark.slow
 def test_interrupted_then_resumed_equals_uninterrupted(run_a, data_path, tmp_path, stop, every):
     """every=2 stops before the phase's first checkpoint: the resumed run redoes that chunk
     and the log keeps one row per chunk."""
@@ -187,6 +189,7 @@ def _assert_same_policies(got_dir, want_dir, methods=None):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_path):
     """vq, then proxy alone, then head and raw: the same numbers as one call, and the
     policies and summary.json only once every phase is complete."""
@@ -207,6 +210,7 @@ def test_phases_trained_by_separate_calls_equal_one_run(run_a, data_path, tmp_pa
     _assert_same_policies(out, run_dir)
 
 
+@pytest.mark.slow
 def test_call_that_ends_last_writes_the_results_though_it_started_first(run_a, data_path, tmp_path):
     """Proxy starts while head and raw are untrained; they finish (another call) before the proxy
     does, so the proxy's call, which found them pending at its start, writes summary and policies."""
@@ -299,6 +303,7 @@ def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_vq_phase_does_not_read_what_the_head_and_proxy_take_from_it(data_path, tmp_path):
     """head_input and standardize_codes change how Φ is read, not how it is trained: the VQ
     phase's numbers are identical, so such runs may share one trained Φ."""

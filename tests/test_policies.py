@@ -125,6 +125,7 @@ def test_oracle_on_full_state_is_the_actor(actor):
     np.testing.assert_allclose(np.asarray(got), np.asarray(iql.act(IQL_CFG, actor, obs)), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_order_policy_with_nothing_masked_is_h_of_phi(order_params):
     # with every factor observed the proxy keeps the true codes: a = h(Φ(s)) exactly
     obs, mask, prev = _inputs()
@@ -249,6 +250,7 @@ def test_save_rejects_bad_input(tmp_path, actor):
     assert not (tmp_path / "policies" / "x").exists() or not any((tmp_path / "policies" / "x").iterdir())
 
 
+@pytest.mark.slow
 def test_order_policy_samples_masked_codes_with_each_rows_key(order_params):
     """Default execution samples ω^i: the same keys give the same actions, a row's action
     does not depend on the other rows of its batch, other keys (or argmax execution) can

@@ -38,6 +38,7 @@ def test_every_preset_follows_the_paper(built):
     assert vq.head_dim(cfg.vq, M) == M * cfg.vq.code_dim
 
 
+@pytest.mark.slow
 def test_head_training_input_is_the_standardised_codes(built):
     """What the head phase trains on (pipeline: vq.represent of the dataset's states)."""
     cfg, params = built
@@ -48,6 +49,7 @@ def test_head_training_input_is_the_standardised_codes(built):
     assert np.abs(want).max() < 10.0 < float(jnp.abs(params["vq"]["codebook"]).max())
 
 
+@pytest.mark.slow
 def test_order_policy_feeds_the_head_the_standardised_codes(built):
     """ORDER's deployed policy: on a full mask its action is the head's action on the numpy
     standardised codes of Φ(s); with factors masked, every factor's slice of the head's input

@@ -10,6 +10,7 @@ from order_jax import masks, proxy, training, vq
 from order_jax.nets import gru_scan
 
 
+@pytest.mark.slow
 def test_scanned_gru_equals_python_loop_with_resets():
     cell = nn.GRUCell(features=5)
     params = cell.init(jax.random.PRNGKey(0), jnp.zeros((2, 5)), jnp.zeros((2, 3)))
@@ -28,6 +29,7 @@ def test_scanned_gru_equals_python_loop_with_resets():
     assert not np.allclose(ys_no_reset[1, 4:], ys[1, 4:])   # the reset mattered
 
 
+@pytest.mark.slow
 def test_cross_entropy_ignores_observed_factors():
     key = jax.random.PRNGKey(0)
     logits = jax.random.normal(key, (3, 4, 5, 6))
@@ -99,6 +101,7 @@ def test_proxy_learns_masked_factor_from_observed_and_previous_step(standardize)
     np.testing.assert_array_equal(jnp.stack(stepped, 1), pred)
 
 
+@pytest.mark.slow
 def test_nan_in_masked_slots_does_not_reach_the_prediction():
     vq_cfg, vq_params, obs = _setup()
     cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
@@ -112,6 +115,7 @@ def test_nan_in_masked_slots_does_not_reach_the_prediction():
     np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_eta_zero_prediction_equals_true_codes():
     vq_cfg, vq_params, obs = _setup()
     cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
@@ -170,6 +174,7 @@ def test_sampled_codes_follow_the_heads_categorical_and_are_keyed():
     np.testing.assert_array_equal(proxy.sample_indices(keys[7:9], logits[7:9], true[7:9], mask[7:9]), idx[7:9])
 
 
+@pytest.mark.slow
 def test_step_executes_as_configured():
     vq_cfg, vq_params, obs = _setup()
     cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,))
@@ -221,6 +226,7 @@ def _episodes_data(lengths=(9, 5, 14), M=3, A=1):
     return ds.Transitions(obs, acts, jnp.zeros(n), obs, jnp.zeros(n), jnp.asarray(ends))
 
 
+@pytest.mark.slow
 def test_episode_sequences_start_at_episode_starts():
     cfg = proxy.ProxyConfig(hidden=8, embed=(8,), head=(8,), batch_size=64)
     data = _episodes_data()
@@ -239,6 +245,7 @@ def test_episode_sequences_start_at_episode_starts():
     assert len(proxy.sequence_index(windows_cfg, data).window_starts) == 28
 
 
+@pytest.mark.slow
 def test_stream_carry_is_the_policys_carry_from_the_episode_start():
     """With the parameters frozen (lr = 0), the carry the stream stores after any number of
     updates equals the one the acting form (proxy.step) reaches from the episode's first step

@@ -219,6 +219,7 @@ def test_one_episode_dataset_is_a_dataset_error_and_writes_nothing(tmp_path, cap
     assert "got 1 episode(s)" in err and not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_observations_of_3e38_mark_the_run_failed_and_a_rerun_says_what_to_do(tmp_path, capsys):
     """Finite but too large for float32 arithmetic: the vq phase's metrics become non-finite.
     The file is a D4RL one without next_observations, so the reader report is checked too."""

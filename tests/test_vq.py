@@ -43,6 +43,7 @@ def _norm(tree):
     return float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(tree)))
 
 
+@pytest.mark.slow
 def test_codebook_term_moves_only_codebook_and_commitment_only_encoder():
     cfg, params, obs = _small()
     g_cb = jax.grad(lambda p: vq.loss_terms(p, cfg, obs)[1])(params)
@@ -55,6 +56,7 @@ def test_codebook_term_moves_only_codebook_and_commitment_only_encoder():
     assert _norm(g_recon["norm"]) == 0 and _norm(g_recon["usage"]) == 0
 
 
+@pytest.mark.slow
 def test_vqvae_learns_low_dim_data_with_most_codes_used():
     key = jax.random.PRNGKey(0)
     u = jax.random.uniform(key, (4096, 2), minval=-1, maxval=1)
@@ -74,6 +76,7 @@ def test_vqvae_learns_low_dim_data_with_most_codes_used():
     assert bool(jnp.all(err < 0.05 * jnp.var(obs, axis=0))), err
 
 
+@pytest.mark.slow
 def test_kmeans_init_uses_every_code_on_spread_data():
     cfg = vq.VQConfig(num_codes=8, code_dim=2, enc_hidden=(16,), dec_hidden=(16,))
     obs = jax.random.uniform(jax.random.PRNGKey(5), (2048, 3))
@@ -151,6 +154,7 @@ def test_head_features_codes_or_decoded():
         vq.VQConfig(head_input="raw")
 
 
+@pytest.mark.slow
 def test_standardized_codes_have_zero_mean_unit_std_over_each_factors_codebook():
     cfg = vq.VQConfig(num_codes=6, code_dim=2, enc_hidden=(8,), dec_hidden=(8,))
     params = vq.init(jax.random.PRNGKey(0), cfg, 4)
