@@ -1,7 +1,7 @@
 """The docs' tables, regenerated from the result files committed under docs/results/.
 
-Every table in docs/*.md that reports measured numbers is rendered here from its result
-file(s) and sits in its document between two markers:
+Every table in docs/*.md (and the README's headline table) that reports measured numbers is
+rendered here from its result file(s) and sits in its document between two markers:
 
     <!-- report:NAME -->
     | ... the table ... |
@@ -10,7 +10,7 @@ file(s) and sits in its document between two markers:
     python -m order_jax.experiments.report            # print every table (Markdown)
     python -m order_jax.experiments.report NAME ...   # only these tables
     python -m order_jax.experiments.report --check    # exit 1 if a docs table differs
-    python -m order_jax.experiments.report --write    # rewrite the marked tables in docs/
+    python -m order_jax.experiments.report --write    # rewrite the marked tables in place
 
 A table is a pure function of its files, so a number in the docs can be traced to the file
 and to the command and git revision recorded in it. A missing or unreadable result file is a
@@ -275,6 +275,8 @@ TABLES: dict[str, Table] = {
     "deviations-scores": Table("docs/RESULTS.md",
                                tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                                deviations_scores),
+    "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
+                             deviations_scores),
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
                              deviations_head),
     "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
