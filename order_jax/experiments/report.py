@@ -258,6 +258,26 @@ def maze_datasets(read) -> str:
                      "rows at the goal", "recording wall (s)"], rows)
 
 
+MAZE_ETAS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
+
+
+def maze_umaze_quick(read) -> str:
+    src = str(RESULTS / "maze-umaze-quick.json")
+    methods = _field(read(src), "methods", where=src)
+    rows = []
+    for scenario in ("dynamic", "reduction"):
+        for name, c in methods.items():
+            if name == "oracle" and scenario == "reduction":
+                continue                      # measured at η = 0 only: one row
+            i = c["scenarios"].index(scenario)
+            cells = [_pm(c["score_mean"][i][c["ratios"].index(e)], c["score_se"][i][c["ratios"].index(e)])
+                     for e in MAZE_ETAS]
+            if name == "oracle":
+                cells = cells[:1] + [""] * (len(cells) - 1)
+            rows.append([scenario if name != "oracle" else "full state", name] + cells)
+    return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -281,6 +301,7 @@ TABLES: dict[str, Table] = {
                              deviations_head),
     "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
     "maze-datasets": Table("docs/DATASETS.md", (str(RESULTS / "maze-datasets.json"),), maze_datasets),
+    "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
 }
