@@ -264,17 +264,11 @@ MAZE_ETAS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
 def maze_umaze_quick(read) -> str:
     src = str(RESULTS / "maze-umaze-quick.json")
     methods = _field(read(src), "methods", where=src)
-    rows = []
+    # the oracle is measured at η = 0 only: one row, one cell
+    rows = [["full state", "oracle", _cell(methods, "oracle", "dynamic", 0.0)] + [""] * (len(MAZE_ETAS) - 1)]
     for scenario in ("dynamic", "reduction"):
-        for name, c in methods.items():
-            if name == "oracle" and scenario == "reduction":
-                continue                      # measured at η = 0 only: one row
-            i = c["scenarios"].index(scenario)
-            cells = [_pm(c["score_mean"][i][c["ratios"].index(e)], c["score_se"][i][c["ratios"].index(e)])
-                     for e in MAZE_ETAS]
-            if name == "oracle":
-                cells = cells[:1] + [""] * (len(cells) - 1)
-            rows.append([scenario if name != "oracle" else "full state", name] + cells)
+        rows += [[scenario, name] + [_cell(methods, name, scenario, e) for e in MAZE_ETAS]
+                 for name in methods if name != "oracle"]
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
 
 
