@@ -272,6 +272,27 @@ def maze_umaze_quick(read) -> str:
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
 
 
+QUICKSTART = str(RESULTS / "quickstart-hopper.json")
+QUICKSTART_ETAS = (0.3, 0.5, 0.7)
+# method -> (label, its full-state row): ORDER's oracle is its head on Φ(s), the fills' IQL on s
+QUICKSTART_ROWS = {"order": ("ORDER", "oracle"), "iql_fa": ("IQL_FA (last value)", "iql_oracle"),
+                   "iql_fz": ("IQL_FZ (zero)", "iql_oracle")}
+
+
+def readme_quickstart(read) -> str:
+    """What the quick start's `eval.py` prints, cut to a few η: one training seed, 5 eval
+    seeds x 10 episodes per cell; the full-state rows once."""
+    d = read(QUICKSTART)
+    methods = _field(d, "eval", "methods", where=QUICKSTART)
+    curves = {k: dict(v, scenarios=d["eval"]["scenarios"], ratios=d["eval"]["ratios"])
+              for k, v in methods.items()}
+    rows = [[label, _cell(curves, full, "dynamic", 0.0)]
+            + [_cell(curves, m, s, e) for s in ("dynamic", "reduction") for e in QUICKSTART_ETAS]
+            for m, (label, full) in QUICKSTART_ROWS.items()]
+    return markdown(["method", "full state"] + [f"{s} η={e:g}" for s in ("dynamic", "reduction")
+                                                for e in QUICKSTART_ETAS], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -289,6 +310,7 @@ TABLES: dict[str, Table] = {
     "deviations-scores": Table("docs/RESULTS.md",
                                tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                                deviations_scores),
+    "readme-quickstart": Table("README.md", (QUICKSTART,), readme_quickstart),
     "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                              deviations_scores),
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
