@@ -293,9 +293,21 @@ def readme_quickstart(read) -> str:
                                                 for e in QUICKSTART_ETAS], rows)
 
 
+def eval_quickstart_sweep(read) -> str:
+    """The quick start's `eval.py` call, per method: compile, run, throughput."""
+    methods = _field(read(QUICKSTART), "eval", "methods", where=QUICKSTART)
+    rows = [[name, t["episodes"], "0 (shared)" if t["compile_s"] < 1e-3 else f"{t['compile_s']:.1f}",
+             f"{t['run_s']:.1f}", f"{t['env_steps']:,}", f"{t['env_steps_per_s']:,.0f}",
+             f"{t['episodes_per_s']:.1f}"]
+            for name, t in ((n, m["timings"]) for n, m in sorted(methods.items()))]
+    return markdown(["method", "episodes", "compile s", "run s", "env-steps", "env-steps/s",
+                     "episodes/s"], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
+    "eval-quickstart-sweep": Table("docs/EVAL.md", (QUICKSTART,), eval_quickstart_sweep),
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
