@@ -155,7 +155,9 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
         return jax.vmap(lambda p: training.create(p, vq.optimizer(cfg.vq)))(params)
 
     def head_data(deps):
-        rep = jax.jit(jax.vmap(lambda p, x: vq.represent(p, cfg.vq, x), in_axes=(0, None)))
+        # in row blocks: the encoder's activations over a whole 1M-row dataset at once, per
+        # seed, do not fit in memory (training.ROW_BLOCK)
+        rep = training.map_rows_per_seed(lambda p, x: vq.represent(p, cfg.vq, x))
         vq_params = deps["vq"].params
         return batch._replace(observations=rep(vq_params, data.observations),
                               next_observations=rep(vq_params, data.next_observations))
@@ -170,7 +172,7 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
         return jax.vmap(lambda p, key: proxy.create_state(key, p, cfg.proxy, episodes, m))(params, stream_keys)
 
     def proxy_data(deps):
-        codes = jax.jit(jax.vmap(lambda p, x: vq.encode_indices(p, cfg.vq, x), in_axes=(0, None)))
+        codes = training.map_rows_per_seed(lambda p, x: vq.encode_indices(p, cfg.vq, x))
         vq_params = deps["vq"].params
         return episodes, vq_params, codes(vq_params, data.observations)
 

@@ -4,7 +4,8 @@ Every phase writes its update as a pure `(state, batch, key) -> (state, metrics)
 sampler `(key, data) -> batch` that reads a dataset already on device. `scan_fn` fuses `n`
 sample+update pairs into one `lax.scan`, so no Python loop runs per update; the dataset is
 an argument (not a closed-over constant), so the result can be jitted once and vmapped over
-seeds, with per-seed or shared data.
+seeds, with per-seed or shared data. `map_rows` applies a row-wise function (a frozen encoder)
+to a whole dataset a block of rows at a time, so its intermediates do not grow with the data.
 """
 
 from __future__ import annotations
@@ -48,3 +49,36 @@ def scan_updates(update: Callable, sample: Callable, data: Any = None) -> Callab
     """Jitted `train(state, key, n)` over a fixed on-device `data`; n is static."""
     run = jax.jit(scan_fn(update, sample), static_argnums=3)
     return lambda state, key, n: run(state, data, key, n)
+
+
+#: Rows per block of `map_rows`. The VQ encoder's activations are ~2 KB per row and training
+#: seed ([factors, hidden] float32 for each of two hidden layers, plus the code distances), so
+#: a block keeps them near 35 MB per seed; mapped over a 1M-row dataset at once they took
+#: 6.4 GB at 3 seeds (XLA's compiled temp size), which is what killed a 1M-transition run.
+ROW_BLOCK = 1 << 14
+
+
+def map_rows(f: Callable, params: Any, rows, block: int = ROW_BLOCK, row_axis: int = 0):
+    """`f(params, rows)` for a row-wise `f` (output row i depends on input row i alone),
+    computed `block` rows at a time in one `lax.map`; the last block is padded with zero rows
+    whose outputs are dropped. `row_axis`: the axis of the rows in f's outputs (1 when f is
+    vmapped over seeds). Call it inside jit."""
+    n = rows.shape[0]
+    block = max(1, min(block, n))
+    nb = -(-n // block)
+    padded = jnp.pad(rows, [(0, nb * block - n)] + [(0, 0)] * (rows.ndim - 1))
+    outs = jax.lax.map(lambda xb: f(params, xb), padded.reshape((nb, block) + rows.shape[1:]))
+
+    def merge(y):                      # [nb, ..., block, ...] -> [..., n, ...]
+        y = jnp.moveaxis(y, 0, row_axis)
+        y = y.reshape(y.shape[:row_axis] + (nb * block,) + y.shape[row_axis + 2:])
+        return jax.lax.slice_in_dim(y, 0, n, axis=row_axis)
+
+    return jax.tree.map(merge, outs)
+
+
+def map_rows_per_seed(f: Callable) -> Callable:
+    """jit(params [S, ...], rows [N, ...]) -> f(params_s, rows) for every seed s, stacked
+    [S, N, ...]: one set of rows shared by every seed's params, mapped in row blocks."""
+    per_seed = jax.vmap(f, in_axes=(0, None))
+    return jax.jit(lambda params, rows: map_rows(per_seed, params, rows, row_axis=1))

@@ -317,7 +317,7 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
         vae = run("vae", C.make_update(vc), vq.make_sampler(vc), None, init, obs).params
         vae = jax.jit(jax.vmap(lambda p: C.with_latent_stats(p, vc, obs)))(vae)
         states["vae"] = states["vae"]._replace(params=vae)      # saved with the fitted map
-        rep = jax.jit(jax.vmap(lambda p, x: C.represent(p, vc, x), in_axes=(0, None)))
+        rep = training.map_rows_per_seed(lambda p, x: C.represent(p, vc, x))
         batch = iql.as_batch(data)
         head_data = batch._replace(observations=rep(vae, obs), next_observations=rep(vae, data.next_observations))
         init = jax.jit(jax.vmap(lambda k: iql.init(k, hc, C.head_dim(vc, M), A)))(_init_keys(_keys(seeds, "cont_head")))
