@@ -17,7 +17,8 @@ the env's defaults (config.preset). After every chunk each member's deterministi
 For a maze2d env the JSON also holds each member's V at rest (velocity 0) at every free cell
 beside the cell's BFS distance to the goal: a value that has propagated falls with distance.
 Resumable: DIR/state.msgpack (the state after the chunks done) and DIR/curve.json, written
-atomically after every chunk; a call with other options starts over.
+atomically after every chunk (so is the result JSON, with `complete` false until the last
+chunk); a call with other options starts over.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
 from order_jax import atomic, config, iql, maze, pipeline, revision
 from order_jax.chunk_eval import ChunkEvalConfig, ChunkEvaluator
@@ -131,8 +133,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if (out / "curve.json").exists() and (out / "state.msgpack").exists():
         saved = json.loads((out / "curve.json").read_text())
         if saved.get("ident") == json.loads(json.dumps(ident)):
-            from flax import serialization
-
             state = serialization.from_bytes(state, (out / "state.msgpack").read_bytes())
             done, curve = saved["done"], saved["curve"]
             print(f"[settings] resumed after {done} updates", flush=True)
@@ -142,6 +142,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     E = jnp.asarray([m[0] for m in members], jnp.float32)
     B = jnp.asarray([m[1] for m in members], jnp.float32)
     t_start = time.time()
+
+    def write_result():
+        result = {
+            "command": " ".join(["python -m order_jax.experiments.iql_settings"] + list(argv or sys.argv[1:])),
+            "git_revision": rev, "env": a.env, "dataset": path, "preset": a.preset,
+            "reward_scale": scale, "raw_iql": dataclasses.asdict(raw),
+            "members": [{"expectile": e, "beta": b, "seed": s} for e, b, s in members],
+            "episodes_per_member": a.episodes, "eval_seed": a.eval_seed,
+            "updates_done": done, "complete": done == a.steps, "curve": curve,
+            "wall_s_this_call": round(time.time() - t_start, 1),
+            "loadavg": open("/proc/loadavg").read().split()[:3],
+        }
+        if maze.is_maze(a.env):
+            result["value_at_rest"] = value_at_rest(raw, state.value.params, a.env)
+        atomic.write_json(a.json, result, indent=1)
+
     while done < a.steps:
         t0 = time.time()
         # chunk c runs with fold_in(seed key, c): a resumed call repeats the uninterrupted one
@@ -155,22 +171,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                       "train_s": round(train_s, 1), "eval_s": row["seconds"]})
         print(f"[settings] step {done}/{a.steps}: score per member "
               f"{[round(x, 1) for x in row['score']]} ({train_s:.0f} s training)", flush=True)
-        from flax import serialization
-
         atomic.write_bytes(out / "state.msgpack", serialization.to_bytes(jax.device_get(state)))
         atomic.write_json(out / "curve.json", {"ident": ident, "done": done, "curve": curve})
-    result = {
-        "command": " ".join(["python -m order_jax.experiments.iql_settings"] + list(argv or sys.argv[1:])),
-        "git_revision": rev, "env": a.env, "dataset": path, "preset": a.preset,
-        "reward_scale": scale, "raw_iql": dataclasses.asdict(raw),
-        "members": [{"expectile": e, "beta": b, "seed": s} for e, b, s in members],
-        "episodes_per_member": a.episodes, "eval_seed": a.eval_seed, "curve": curve,
-        "wall_s_this_call": round(time.time() - t_start, 1),
-        "loadavg_at_end": open("/proc/loadavg").read().split()[:3],
-    }
-    if maze.is_maze(a.env):
-        result["value_at_rest"] = value_at_rest(raw, state.value.params, a.env)
-    atomic.write_json(a.json, result, indent=1)
+        # the result so far after every chunk (`complete` says whether every update ran)
+        write_result()
     for (e, b) in settings:
         idx = [i for i, m in enumerate(members) if m[:2] == (e, b)]
         last = np.asarray(curve[-1]["score"])[idx]
