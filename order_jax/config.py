@@ -105,11 +105,17 @@ def env_defaults(env: str) -> dict[str, Any]:
     return next((d for k, d in ENV_DEFAULTS.items() if str(env).startswith(k)), {})
 
 
+def iql_env_defaults(env: str) -> dict[str, Any]:
+    """The IQL fields (expectile, beta) `env`'s ENV_DEFAULTS set: every IQL of a run takes
+    them (head, raw, and the baselines' IQL heads, experiments.phases.preset)."""
+    return {k: v for k, v in env_defaults(env).items() if k in ("expectile", "beta")}
+
+
 def _with_env_defaults(cfg: "TrainConfig", env: str) -> "TrainConfig":
     d = env_defaults(env)
     if not d:
         return cfg
-    iql_kw = {k: d[k] for k in ("expectile", "beta") if k in d}
+    iql_kw = iql_env_defaults(env)
     return dataclasses.replace(
         cfg, scale_rewards=d.get("scale_rewards", cfg.scale_rewards),
         head=dataclasses.replace(cfg.head, **iql_kw), raw=dataclasses.replace(cfg.raw, **iql_kw))

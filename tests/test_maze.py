@@ -86,6 +86,22 @@ def test_env_defaults_in_presets():
     assert config.preset("quick", env="maze2d-medium", scale_rewards=True).scale_rewards is True
 
 
+def test_env_iql_settings_reach_every_iql_of_a_run(monkeypatch):
+    """The baselines' IQL heads (IQL_R, the continuous head) take the env's IQL settings as
+    the decision head and raw IQL do (values no preset has, so none is there by chance); a
+    locomotion env keeps the preset's."""
+    from order_jax.experiments import phases
+
+    monkeypatch.setitem(config.ENV_DEFAULTS, "maze2d", {"scale_rewards": False, "expectile": 0.85, "beta": 7.0})
+    for name in config.PRESETS:
+        m, t = phases.preset(name, env="maze2d-umaze"), config.preset(name, env="maze2d-umaze")
+        for c in (m.iql_r, m.cont_head, t.head, t.raw):
+            assert (c.expectile, c.beta) == (0.85, 7.0)
+        h = phases.preset(name, env="hopper")
+        assert (h.iql_r.expectile, h.iql_r.beta) == (phases.preset(name).iql_r.expectile,
+                                                     phases.preset(name).iql_r.beta) != (0.85, 7.0)
+
+
 def test_make_env_sizes():
     env = envs.make_env("maze2d-medium")
     state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))

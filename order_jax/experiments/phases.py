@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import atomic, chunk_loop, iql, pipeline, policy_io, policy_spec, proxy, run_log, training, vq
+from order_jax import atomic, chunk_loop, config, iql, pipeline, policy_io, policy_spec, proxy, run_log, training, vq
 from order_jax.baselines import continuous as C
 from order_jax.baselines import raw_proxy as RP
 from order_jax.baselines import recurrent_iql as R
@@ -100,11 +100,13 @@ class ExperimentConfig:
         return d
 
 
-def preset(name: str, **overrides) -> ExperimentConfig:
+def preset(name: str, env: str | None = None, **overrides) -> ExperimentConfig:
     """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; every head, IQL_R
     included, gets the decision head's 20k updates of 256 transitions), paper (the baselines'
     reference sizes and the paper's step counts: 1M updates, as the head). quick and paper
-    save a resumable checkpoint every 4 chunks (a later call with the same config resumes)."""
+    save a resumable checkpoint every 4 chunks (a later call with the same config resumes).
+    `env`: its IQL settings (config.iql_env_defaults, e.g. maze2d's) go to IQL_R and the
+    continuous head too, as config.preset gives them to the decision head and raw IQL."""
     # The Gaussian proxies train on mid-episode windows (their trainers sample windows), so
     # their configs say so: ORDER's proxy streams episodes from their starts instead.
     if name == "tiny":
@@ -137,6 +139,10 @@ def preset(name: str, **overrides) -> ExperimentConfig:
             chunk=5000, checkpoint_every=4, preset="paper")
     else:
         raise ValueError(f"unknown experiment preset {name!r}; expected one of: {', '.join(PRESETS)}")
+    iql_kw = config.iql_env_defaults(env) if env is not None else {}
+    if iql_kw:
+        cfg = dataclasses.replace(cfg, iql_r=dataclasses.replace(cfg.iql_r, **iql_kw),
+                                  cont_head=dataclasses.replace(cfg.cont_head, **iql_kw))
     return dataclasses.replace(cfg, **overrides)
 
 
@@ -401,7 +407,7 @@ def main(argv=None) -> int:
     except ValueError:
         p.error(f"--seeds: expected a comma list of integers, got {a.seeds!r}")
     cfg = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds)
-    train_extras(cfg, preset(a.preset), a.run_dir, methods=methods, log=lambda m: print(m, flush=True))
+    train_extras(cfg, preset(a.preset, env=a.env), a.run_dir, methods=methods, log=lambda m: print(m, flush=True))
     return 0
 
 

@@ -395,7 +395,7 @@ def run(a, env=None, log=print) -> dict:
     out = Path(a.out or f"runs/reproduce-{a.env}-{a.preset}")
     seeds = tuple(a.seeds)
     base = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds)
-    exp_cfg = phases.preset(a.preset)
+    exp_cfg = phases.preset(a.preset, env=a.env)
     default_k = base.vq.num_codes
     wall = {}
 
