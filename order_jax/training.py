@@ -52,9 +52,10 @@ def scan_updates(update: Callable, sample: Callable, data: Any = None) -> Callab
 
 
 #: Rows per block of `map_rows`. The VQ encoder's activations are ~2 KB per row and training
-#: seed ([factors, hidden] float32 for each of two hidden layers, plus the code distances), so
-#: a block keeps them near 35 MB per seed; mapped over a 1M-row dataset at once they took
-#: 6.4 GB at 3 seeds (XLA's compiled temp size), which is what killed a 1M-transition run.
+#: seed ([factors, hidden] float32 per hidden layer, plus the code distances), so a block keeps
+#: them near 35 MB per seed. Mapped over all rows at once they grew 6 KB per row at 3 seeds
+#: (peak RSS 1.8 GB at 200k rows, 3.7 GB at 500k; docs/results/maze-head-memory.json): the
+#: out-of-memory kill of a 1M-transition run.
 ROW_BLOCK = 1 << 14
 
 
