@@ -100,6 +100,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=5000, help="updates between evaluations")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per member")
     p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--hidden", default=None,
+                   help="IQL hidden widths, e.g. 64,64 (default: the preset's); a narrower net "
+                        "learns V at the same pace per update (the target's Polyak lag sets it) "
+                        "for a fraction of the compute")
     p.add_argument("--scale-rewards", choices=("on", "off"), default=None,
                    help="default: the env's (config.ENV_DEFAULTS)")
     p.add_argument("--out", required=True, help="folder for the resumable state")
@@ -110,6 +114,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         seeds = [int(s) for s in a.seeds.split(",")]
     except ValueError as e:
         p.error(str(e))
+    try:
+        hidden = None if a.hidden is None else tuple(int(h) for h in a.hidden.split(","))
+    except ValueError:
+        p.error(f"--hidden: expected a comma list of widths, got {a.hidden!r}")
     if a.steps < 1 or a.chunk < 1 or a.steps % a.chunk:
         p.error(f"--steps ({a.steps}) must be a positive multiple of --chunk ({a.chunk})")
     if a.episodes < 2:
@@ -117,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rev = revision.git_revision()
     kw = {} if a.scale_rewards is None else {"scale_rewards": a.scale_rewards == "on"}
     cfg = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=(0,), **kw)
-    raw = dataclasses.replace(cfg.raw, steps=a.steps)      # the actor's cosine schedule
+    raw = dataclasses.replace(cfg.raw, steps=a.steps,      # the actor's cosine schedule
+                              **({} if hidden is None else {"hidden": hidden}))
     cfg = dataclasses.replace(cfg, raw=raw)
     data, meta, scale, path = pipeline.load_data(cfg)
     members = [(e, b, s) for e, b in settings for s in seeds]
