@@ -272,6 +272,41 @@ def maze_umaze_quick(read) -> str:
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
 
 
+def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
+    """One row per (expectile, β) of an experiments.iql_settings file: the full-state score at
+    each evaluated step (mean ± s.e. over training seeds) and V at rest at the goal cell, one
+    cell away and at the cell farthest from it (mean over seeds)."""
+
+    def render(read) -> str:
+        d = read(src)
+        members = _field(d, "members", where=src)
+        curve = _field(d, "curve", where=src)
+        table = _field(d, "value_at_rest", where=src)
+        dist = table["distance"]
+        near, one, far = dist.index(0), dist.index(1), dist.index(max(dist))
+        settings = list(dict.fromkeys((m["expectile"], m["beta"]) for m in members))
+
+        def mean_se(xs):
+            se = statistics.stdev(xs) / len(xs) ** 0.5 if len(xs) > 1 else float("nan")
+            return _pm(statistics.fmean(xs), se)
+
+        rows = []
+        for e, b in settings:
+            idx = [i for i, m in enumerate(members) if (m["expectile"], m["beta"]) == (e, b)]
+            v = [table["v"][i] for i in idx]
+            rows.append([f"{e:g}", f"{b:g}"] + [mean_se([c["score"][i] for i in idx]) for c in curve]
+                        + [" / ".join(f"{statistics.fmean(x[j] for x in v):.1f}" for j in (near, one, far))])
+        return markdown(["expectile", "β"] + [f"{c['step'] // 1000}k updates" for c in curve]
+                        + [f"V at rest after {curve[-1]['step'] // 1000}k: goal / 1 cell / {max(dist)} cells away"],
+                        rows)
+
+    return render
+
+
+MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
+                     "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json"}
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -296,6 +331,8 @@ TABLES: dict[str, Table] = {
     "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
     "maze-datasets": Table("docs/DATASETS.md", (str(RESULTS / "maze-datasets.json"),), maze_datasets),
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
+    **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _maze_iql_settings(str(RESULTS / f)))
+       for name, f in MAZE_IQL_SETTINGS.items()},
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
 }
