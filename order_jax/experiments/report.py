@@ -304,6 +304,7 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
 
 
 MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
+                     "maze-umaze-iql-settings-64-long": "maze-umaze-iql-settings-64-long.json",
                      "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json"}
 
 
