@@ -89,14 +89,14 @@ def _sub_from_dict(cls, d):
 
 
 #: Environment-specific defaults, applied by `preset` when env= names such an env (explicit
-#: overrides still win). maze2d (sparse "near the goal" reward paid every step, 300-800-step
-#: episodes): the IQL settings of CORL's published IQL maze2d-v1 configs, expectile 0.7 and
-#: inverse temperature 3 (the locomotion values; the IQL paper's antmaze 0.9 / 10 are tuned
-#: for antmaze's one-shot goal reward with r - 1 shaping), and rewards left unscaled
-#: (CORL: normalize_reward false; the locomotion scaling 1000 / (max - min return) is a
-#: locomotion reference, docs/ENVS.md).
+#: overrides still win). maze2d (sparse reward near a fixed goal, planner data heading for
+#: random goals, 300-800-step episodes): IQL expectile 0.9 and inverse temperature 10 (the IQL
+#: paper's antmaze values), rewards unscaled. Measured on maze2d-umaze, raw-state IQL on the
+#: full state, 20k updates (docs/RESULTS.md, "maze2d-umaze"): 62.8 ± 3.9 against 35.0 ± 2.8
+#: at the locomotion 0.7 / 3 (64-wide nets, 2 seeds); the higher expectile carries the goal's
+#: value out of the goal cell sooner, the higher β makes the actor follow it.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "maze2d": {"scale_rewards": False, "expectile": 0.7, "beta": 3.0},
+    "maze2d": {"scale_rewards": False, "expectile": 0.9, "beta": 10.0},
 }
 
 

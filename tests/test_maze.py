@@ -82,7 +82,8 @@ def test_env_defaults_in_presets():
     m = config.preset("quick", env="maze2d-umaze")
     h = config.preset("quick", env="hopper")
     assert m.scale_rewards is False and h.scale_rewards is True
-    assert (m.head.expectile, m.head.beta) == (m.raw.expectile, m.raw.beta) == (0.7, 3.0)
+    assert (m.head.expectile, m.head.beta) == (m.raw.expectile, m.raw.beta) == (0.9, 10.0)
+    assert (h.head.expectile, h.head.beta) == (0.7, 3.0)
     assert config.preset("quick", env="maze2d-medium", scale_rewards=True).scale_rewards is True
 
 
