@@ -94,7 +94,8 @@ def _sub_from_dict(cls, d):
 #: paper's antmaze values), rewards unscaled. Measured on maze2d-umaze, raw-state IQL on the
 #: full state, 20k updates (docs/RESULTS.md, "maze2d-umaze"): 62.8 ± 3.9 against 35.0 ± 2.8
 #: at the locomotion 0.7 / 3 (64-wide nets, 2 seeds); the higher expectile carries the goal's
-#: value out of the goal cell sooner, the higher β makes the actor follow it.
+#: value out of the goal cell sooner, the higher β makes the actor follow it. Not yet a working
+#: recipe at the presets' 256-wide nets: one seed led at 10k updates and fell behind by 20k.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "maze2d": {"scale_rewards": False, "expectile": 0.9, "beta": 10.0},
 }

@@ -286,9 +286,10 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
         near, one, far = dist.index(0), dist.index(1), dist.index(max(dist))
         settings = list(dict.fromkeys((m["expectile"], m["beta"]) for m in members))
 
-        def mean_se(xs):
-            se = statistics.stdev(xs) / len(xs) ** 0.5 if len(xs) > 1 else float("nan")
-            return _pm(statistics.fmean(xs), se)
+        def mean_se(xs):       # one training seed: its score alone
+            if len(xs) == 1:
+                return f"{xs[0]:.1f}"
+            return _pm(statistics.fmean(xs), statistics.stdev(xs) / len(xs) ** 0.5)
 
         rows = []
         for e, b in settings:
@@ -305,7 +306,8 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
 
 MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
                      "maze-umaze-iql-settings-64-long": "maze-umaze-iql-settings-64-long.json",
-                     "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json"}
+                     "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json",
+                     "maze-umaze-iql-settings-256-20k": "maze-umaze-iql-settings-256-20k.json"}
 
 
 TABLES: dict[str, Table] = {
