@@ -89,14 +89,15 @@ def _sub_from_dict(cls, d):
 
 
 #: Environment-specific defaults, applied by `preset` when env= names such an env (explicit
-#: overrides still win). maze2d (sparse "near the goal" reward paid every step, 300-800-step
-#: episodes): the IQL settings of CORL's published IQL maze2d-v1 configs, expectile 0.7 and
-#: inverse temperature 3 (the locomotion values; the IQL paper's antmaze 0.9 / 10 are tuned
-#: for antmaze's one-shot goal reward with r - 1 shaping), and rewards left unscaled
-#: (CORL: normalize_reward false; the locomotion scaling 1000 / (max - min return) is a
-#: locomotion reference, docs/ENVS.md).
+#: overrides still win). maze2d (sparse reward near a fixed goal, planner data heading for
+#: random goals, 300-800-step episodes): IQL expectile 0.9 and inverse temperature 10 (the IQL
+#: paper's antmaze values), rewards unscaled. Measured on maze2d-umaze, raw-state IQL on the
+#: full state, 20k updates (docs/RESULTS.md, "maze2d-umaze"): 62.8 ± 3.9 against 35.0 ± 2.8
+#: at the locomotion 0.7 / 3 (64-wide nets, 2 seeds); the higher expectile carries the goal's
+#: value out of the goal cell sooner, the higher β makes the actor follow it. Not yet a working
+#: recipe at the presets' 256-wide nets: one seed led at 10k updates and fell behind by 20k.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "maze2d": {"scale_rewards": False, "expectile": 0.7, "beta": 3.0},
+    "maze2d": {"scale_rewards": False, "expectile": 0.9, "beta": 10.0},
 }
 
 
@@ -105,11 +106,17 @@ def env_defaults(env: str) -> dict[str, Any]:
     return next((d for k, d in ENV_DEFAULTS.items() if str(env).startswith(k)), {})
 
 
+def iql_env_defaults(env: str) -> dict[str, Any]:
+    """The IQL fields (expectile, beta) `env`'s ENV_DEFAULTS set: every IQL of a run takes
+    them (head, raw, and the baselines' IQL heads, experiments.phases.preset)."""
+    return {k: v for k, v in env_defaults(env).items() if k in ("expectile", "beta")}
+
+
 def _with_env_defaults(cfg: "TrainConfig", env: str) -> "TrainConfig":
     d = env_defaults(env)
     if not d:
         return cfg
-    iql_kw = {k: d[k] for k in ("expectile", "beta") if k in d}
+    iql_kw = iql_env_defaults(env)
     return dataclasses.replace(
         cfg, scale_rewards=d.get("scale_rewards", cfg.scale_rewards),
         head=dataclasses.replace(cfg.head, **iql_kw), raw=dataclasses.replace(cfg.raw, **iql_kw))

@@ -82,8 +82,25 @@ def test_env_defaults_in_presets():
     m = config.preset("quick", env="maze2d-umaze")
     h = config.preset("quick", env="hopper")
     assert m.scale_rewards is False and h.scale_rewards is True
-    assert (m.head.expectile, m.head.beta) == (m.raw.expectile, m.raw.beta) == (0.7, 3.0)
+    assert (m.head.expectile, m.head.beta) == (m.raw.expectile, m.raw.beta) == (0.9, 10.0)
+    assert (h.head.expectile, h.head.beta) == (0.7, 3.0)
     assert config.preset("quick", env="maze2d-medium", scale_rewards=True).scale_rewards is True
+
+
+def test_env_iql_settings_reach_every_iql_of_a_run(monkeypatch):
+    """The baselines' IQL heads (IQL_R, the continuous head) take the env's IQL settings as
+    the decision head and raw IQL do (values no preset has, so none is there by chance); a
+    locomotion env keeps the preset's."""
+    from order_jax.experiments import phases
+
+    monkeypatch.setitem(config.ENV_DEFAULTS, "maze2d", {"scale_rewards": False, "expectile": 0.85, "beta": 7.0})
+    for name in config.PRESETS:
+        m, t = phases.preset(name, env="maze2d-umaze"), config.preset(name, env="maze2d-umaze")
+        for c in (m.iql_r, m.cont_head, t.head, t.raw):
+            assert (c.expectile, c.beta) == (0.85, 7.0)
+        h = phases.preset(name, env="hopper")
+        assert (h.iql_r.expectile, h.iql_r.beta) == (phases.preset(name).iql_r.expectile,
+                                                     phases.preset(name).iql_r.beta) != (0.85, 7.0)
 
 
 def test_make_env_sizes():
