@@ -5,6 +5,7 @@
                    [--fixed-mask 1,0,1,...] [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
                    [--methods oracle,order,iql_fz,iql_fa] [--out FILE] [--max-steps N]
                    [--backend mjx|native] [--compile-cache DIR|off]
+                   [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Loads RUN_DIR/policies/<method>/ (order_jax.policy_io), runs every method's whole sweep —
 scenarios × η × seeds × episodes — with one jitted program per policy kind over all host
@@ -12,7 +13,10 @@ devices (order_jax.evaluate; --backend native: order_jax.native_eval), prints a 
 normalised score ± standard error (methods × η per scenario; oracles, measured at η = 0 only,
 once), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv (one
 row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
-Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md.
+Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md. Several processes (one per host,
+jax.distributed, docs/SCALING.md): each steps its share of the episodes on its own devices,
+and process 0 gathers the results, prints the table and writes the files; the others write
+nothing. The returns are those of one process.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from order_jax import atomic  # no JAX import: XLA_FLAGS can still be set in main()
+from order_jax import atomic, distributed  # no JAX import: XLA_FLAGS can still be set in main()
 
 
 def _floats(text: str) -> list[float]:
@@ -74,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes stepped side by side per device (the slots; a finished "
                         "episode's slot takes the next one). Results depend on this, not on the "
                         "device count or the sweep's size (default 64)")
+    p.add_argument("--queue-rows", type=int, default=None,
+                   help="episodes queued per device per program call, at least --block-rows "
+                        "(default 512): the sweep is cut into queues of this many episodes in "
+                        "one fixed order, each run by one device (of any process); a row's slot "
+                        "depends on its queue, so results can change with it")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="JAX's persistent compilation cache: a later run with the same sweep "
                         "shapes skips compiling (default: $ORDER_JAX_COMPILE_CACHE, else "
@@ -82,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mjx (default): the jitted MJX sweep; native: MuJoCo's C batch "
                         "(mujoco.batch, float64) with the same policies, start states and masks")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
+    distributed.add_arguments(p)
     return p
 
 
@@ -91,7 +101,7 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
 
     if a.env is not None and a.env not in envs.ENV_SPECS:
         p.error(f"--env: unknown environment {a.env!r}; known: {', '.join(sorted(envs.ENV_SPECS))}")
-    from order_jax.evaluate import SCENARIOS
+    from order_jax.evaluate import BLOCK_ROWS, SCENARIOS
 
     for s in a.scenarios:
         if s not in SCENARIOS:
@@ -129,6 +139,16 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
     if a.block_rows is not None and a.block_rows < 1:
         p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
+    block = a.block_rows if a.block_rows is not None else BLOCK_ROWS
+    if a.queue_rows is not None and a.queue_rows < block:
+        p.error(f"--queue-rows: must be >= --block-rows ({block}), got {a.queue_rows}")
+    try:
+        a.launch = distributed.launch_from_args(a)
+    except ValueError as e:
+        p.error(str(e))
+    if a.launch is not None and a.backend == "native":
+        p.error("--backend native: runs in one process (MuJoCo's C batch has no mesh); "
+                "leave out --coordinator / --num-processes")
     if not Path(a.run_dir).is_dir():
         p.error(f"RUN_DIR: {a.run_dir} is not a directory")
     root = Path(a.run_dir) / "policies"
@@ -201,6 +221,7 @@ def main(argv=None) -> int:
     check_args(p, a)
     set_xla_flags(a.host_devices)
     t_start = time.perf_counter()
+    distributed.initialize(a.launch)   # before the first computation
 
     import jax  # noqa: E402 — XLA_FLAGS must be set first
 
@@ -211,7 +232,9 @@ def main(argv=None) -> int:
     cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
                                      else compile_cache.default_dir())
 
-    log = (lambda *_: None) if a.quiet else (lambda msg: print(msg, flush=True))
+    # Every process runs the same sweep; process 0 alone reports and writes (the lead).
+    lead = distributed.current().lead
+    log = (lambda *_: None) if a.quiet or not lead else (lambda msg: print(msg, flush=True))
     available = policy_io.list_methods(a.run_dir)
     if not available:
         p.error(f"RUN_DIR: no saved policies under {Path(a.run_dir) / 'policies'}")
@@ -237,11 +260,12 @@ def main(argv=None) -> int:
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps,
-                               **({} if a.block_rows is None else {
-                                   "block_rows": a.block_rows,
-                                   "queue_rows": max(evaluate.QUEUE_ROWS, a.block_rows)}),
+                               **({} if a.block_rows is None else {"block_rows": a.block_rows}),
+                               queue_rows=(a.queue_rows if a.queue_rows is not None
+                                           else max(evaluate.QUEUE_ROWS, a.block_rows or 0)),
                                fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask))
-    log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
+    log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s) in "
+        f"{jax.process_count()} process(es), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "
         f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes; backend {a.backend}, compile cache "
         f"{cache_dir or 'off'}")
@@ -269,6 +293,8 @@ def main(argv=None) -> int:
             results[m] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
                                            full_state=full, log=log)
     total = time.perf_counter() - t_start
+    if not lead:
+        return 0
 
     full_methods = {m for m in methods if policy_io.full_state(loaded[m][2])}
     print(format_table(env_name, results, cfg.scenarios, cfg.ratios, full_methods))
@@ -276,6 +302,7 @@ def main(argv=None) -> int:
     doc = {
         "env": env_name, "command": " ".join([Path(sys.argv[0]).name] + list(argv if argv is not None else sys.argv[1:])),
         "physics": spec.physics.as_dict(), "devices": len(jax.devices()),
+        "processes": jax.process_count(),
         "scenarios": list(cfg.scenarios), "ratios": list(cfg.ratios), "seeds": list(cfg.seeds),
         "fixed_mask": None if cfg.fixed_mask is None else list(cfg.fixed_mask),
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),

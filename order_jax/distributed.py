@@ -5,9 +5,11 @@ One process runs per host (or several on one machine); process 0's address is th
 coordinator. Every process runs the same program on the same inputs and owns a share of
 the work: the sweep's rows live on its local devices of one global mesh (order_jax.evaluate),
 training owns a contiguous block of the seeds (order_jax.pipeline). Process 0 writes the
-shared outputs; results travel back to it through XLA's CPU collectives (gloo over TCP), so
-no shared file system is needed for them (the inputs — run directory, dataset — must be
-readable on every host).
+shared outputs. The sweep's results travel through XLA's CPU collectives (gloo over TCP);
+small host values (training metrics, a config) through the coordination service's key-value
+store. Every cross-process step first waits at a coordination-service barrier (WAIT_S):
+gloo gives up on a peer after 30 s, and one process can reach a gather much later than
+another (it compiled more slowly, or wrote a log).
 
 This module imports no JAX at import time: the options are parsed before XLA_FLAGS are set.
 
@@ -18,7 +20,8 @@ This module imports no JAX at import time: the options are parsed before XLA_FLA
                                     (a bad value: ValueError naming the option)
   initialize(launch)                jax.distributed.initialize, before any computation
   Processes; current()              this process's index and the process count; its share of
-                                    a list, gathering small JSON values, a barrier
+                                    a list, gathering small JSON values, a barrier (every
+                                    process must make the same sequence of these calls)
   share(items, index, count)        the contiguous block of `items` process `index` owns
   put(x, sharding), put_tree        host data (the same on every process) -> a global jax.Array
   fetch(x)                          a global jax.Array -> numpy, on every process (a collective)
@@ -28,11 +31,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 
 ENV_COORDINATOR, ENV_COUNT, ENV_INDEX = "JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"
 AUTO = "auto"
+WAIT_S = 4 * 3600   # how long a process waits for the others at a barrier or gather
+_SEQUENCE = itertools.count()   # names each barrier / gather: the same sequence on every process
 HELP = ("several processes as one job (jax.distributed; one process per host, process 0's "
         "address is the coordinator; every process gets the same other options). One process "
         "when none of these is given")
@@ -143,25 +149,27 @@ class Processes:
 
     def gather(self, value) -> list:
         """[value of process 0, value of process 1, ...] on every process, for small JSON
-        values (floats round-trip exactly). A collective: every process must call it."""
+        values (floats round-trip exactly), through the coordination service's key-value
+        store. Every process must call it."""
         if self.count == 1:
             return [value]
-        import numpy as np
-        from jax.experimental import multihost_utils
-
-        blob = np.frombuffer(json.dumps(value).encode(), np.uint8)
-        sizes = multihost_utils.process_allgather(np.array([blob.size], np.int32)).reshape(-1)
-        padded = np.zeros(int(sizes.max()), np.uint8)
-        padded[:blob.size] = blob
-        rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(self.count, -1)
-        return [json.loads(bytes(r[:s]).decode()) for r, s in zip(rows, sizes)]
+        client, key = _client(), f"order_jax/gather/{next(_SEQUENCE)}"
+        client.key_value_set(f"{key}/{self.index}", json.dumps(value))
+        return [json.loads(client.blocking_key_value_get(f"{key}/{p}", WAIT_S * 1000))
+                for p in range(self.count)]
 
     def barrier(self, name: str) -> None:
-        """Returns when every process has reached the barrier of this name."""
+        """Returns when every process has reached this barrier (the coordination service's,
+        no XLA collective). Every process must call it."""
         if self.count > 1:
-            from jax.experimental import multihost_utils
+            _client().wait_at_barrier(f"order_jax/{name}/{next(_SEQUENCE)}", WAIT_S * 1000)
 
-            multihost_utils.sync_global_devices(name)
+
+def _client():
+    """jax.distributed's coordination-service client (through orbax's public accessor)."""
+    from orbax.checkpoint import multihost
+
+    return multihost.get_jax_distributed_client()
 
 
 def current() -> Processes:
@@ -197,4 +205,5 @@ def fetch(x):
         return np.asarray(x)
     from jax.experimental import multihost_utils
 
+    current().barrier("fetch")   # all arrive together: gloo waits only 30 s for a peer
     return np.asarray(multihost_utils.process_allgather(x, tiled=True))

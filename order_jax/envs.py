@@ -22,7 +22,9 @@ them, and `make_training_env` gives the same wrapped env for code that needs it 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 from typing import Any, Mapping
 
 import numpy as np
@@ -245,13 +247,34 @@ def make_env(name: str, physics: Any = None, *, terminate: bool = True):
         raise ValueError(f"make_env: terminate=False applies to hopper and walker2d, not {name!r}")
     from order_jax import maze
 
-    if maze.is_maze(name):
-        return with_physics(maze.MazeEnv(*maze.env_name_parts(name)), opts)
-    from brax import envs as brax_envs  # heavy import (~3 s); keep module import light
+    with _models_on_local_device():
+        if maze.is_maze(name):
+            return with_physics(maze.MazeEnv(*maze.env_name_parts(name)), opts)
+        from brax import envs as brax_envs  # heavy import (~3 s); keep module import light
 
-    kwargs = {} if terminate else {"terminate_when_unhealthy": False}
-    env = brax_envs.get_environment(name, backend="mjx", **kwargs)
-    return with_physics(env, opts)
+        kwargs = {} if terminate else {"terminate_when_unhealthy": False}
+        env = brax_envs.get_environment(name, backend="mjx", **kwargs)
+        return with_physics(env, opts)
+
+
+@contextlib.contextmanager
+def _models_on_local_device():
+    """Under jax.distributed, mjx.put_model with no device places the model on
+    jax.devices()[0], which is process 0's: another process holds no data of it and cannot
+    close over it in a program. While an env is built, put_model gets this process's first
+    device instead. One process: nothing changes."""
+    import jax
+
+    if jax.process_count() == 1:
+        yield
+        return
+    from unittest import mock
+
+    from mujoco import mjx
+
+    put_model = functools.partial(mjx.put_model, device=jax.local_devices()[0])
+    with mock.patch.object(mjx, "put_model", put_model):
+        yield
 
 
 def make_training_env(name: str, physics: Any = None, episode_length: int | None = None):

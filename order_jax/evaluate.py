@@ -8,7 +8,9 @@ the loop ends when the queue is empty and every slot is done. Masks for a row's 
 are drawn up front from the row's key (`masks.sample_masks`); a done flag stops reward from
 accumulating after termination. The queue is split over all JAX devices (`shard_map` over a
 1-D `Mesh`, inputs placed with `NamedSharding`); rows never talk to each other and every random
-draw comes from the row's own key.
+draw comes from the row's own key. Under jax.distributed the mesh spans every process's devices
+(order_jax.distributed): each process places and steps only its own devices' queues, and
+after each call every queue's results are gathered onto every process (XLA's CPU collectives).
 
 Shapes are fixed (block_rows slots, queue_rows rows per device per call, whatever the sweep's
 size), so the compiled program does not depend on the sweep: a larger sweep runs several
@@ -49,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from order_jax import distributed
 from order_jax import envs as envs_lib
 from order_jax import masks as masks_lib
 from order_jax.policies import Policy
@@ -431,7 +434,9 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     env: a prebuilt env (e.g. shared between calls); default `envs.make_env(env_name, physics)`.
     full_state: the policy is an oracle that sees the full state — mask = 1 everywhere; its
       results cannot depend on (scenario, η) (same keys), so one cell is run and broadcast.
-    devices: the devices to shard over (default all `jax.devices()`).
+    devices: the devices to shard over (default all `jax.devices()`: under jax.distributed,
+      every process's; each process must then make the same call, and every one returns the
+      whole result).
     """
     cfg = cfg or SweepConfig()
     log = log or (lambda *_: None)
@@ -446,14 +451,16 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     plan = _calls(n, queue, ndev)
 
     program, rows, rep, compiled_cache, _ = _program(env, policy, T, M, block, queue, devices)
-    shared = (jax.device_put(params, rep), jax.device_put(jnp.float32(cfg.masked_value), rep),
-              jax.device_put(rows_.fixed, rep))
+    # Under jax.distributed `devices` spans every process: each places (put) and runs only
+    # its own devices' queues, and fetch gathers every queue's results onto every process.
+    shared = (distributed.put_tree(params, rep), distributed.put(np.float32(cfg.masked_value), rep),
+              distributed.put(rows_.fixed, rep))
 
     def call_args(shards):
         idx = np.where(shards >= 0, shards, 0).reshape(-1)     # empty entries: any valid key
         n_valid = (shards >= 0).sum(1).astype(np.int32)
-        return (*shared, *(jax.device_put(a[idx], rows) for a in (rows_.keys, rows_.scen, rows_.eta)),
-                jax.device_put(n_valid, rows))
+        return (*shared, *(distributed.put(a[idx], rows) for a in (rows_.keys, rows_.scen, rows_.eta)),
+                distributed.put(n_valid, rows))
 
     first = call_args(plan[0])
     sig = str(jax.tree.map(lambda a: (a.shape, str(a.dtype)), first))
@@ -471,13 +478,13 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     t0 = time.perf_counter()
     for c, shards in enumerate(plan):
         args = first if c == 0 else call_args(shards)
-        r, l_, b, it = jax.block_until_ready(compiled(*args))
+        r, l_, b, it = (distributed.fetch(x) for x in jax.block_until_ready(compiled(*args)))
         flat_idx = shards.reshape(-1)
         ok = flat_idx >= 0
-        ret[flat_idx[ok]] = np.asarray(r)[ok]
-        length[flat_idx[ok]] = np.asarray(l_)[ok]
-        bad[flat_idx[ok]] = np.asarray(b)[ok]
-        loop_steps += int(np.asarray(it).max())
+        ret[flat_idx[ok]] = r[ok]
+        length[flat_idx[ok]] = l_[ok]
+        bad[flat_idx[ok]] = b[ok]
+        loop_steps += int(it.max())
         if len(plan) > 1:
             log(f"  call {c + 1}/{len(plan)} done ({time.perf_counter() - t0:.1f} s)")
     t_run = time.perf_counter() - t0
@@ -488,7 +495,8 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
     timings = {"compile_s": t_compile, "run_s": t_run, "env_steps": env_steps,
                "env_steps_per_s": env_steps / t_run, "episodes": int(n),
                "episodes_per_s": n / t_run, "slot_steps": int(slot_steps),
-               "slot_use": env_steps / max(slot_steps, 1), "devices": ndev, "calls": len(plan),
+               "slot_use": env_steps / max(slot_steps, 1), "devices": ndev,
+               "processes": jax.process_count(), "calls": len(plan),
                "block_rows": block, "queue_rows": queue, "full_state": bool(full_state),
                "backend": "mjx"}
     try:
