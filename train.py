@@ -6,6 +6,8 @@ raw-state IQL behind the zero-fill / last-value-fill baselines.
     python train.py --out runs/x --resume            # continue an interrupted run
     python train.py --eval-every 5                   # also evaluate in MJX every 5 chunks (eval.jsonl)
     python train.py --out runs/x --resume --phases proxy   # beside another process on head,raw
+    python train.py --seeds 0,1,2,3 --coordinator host0:12355 --num-processes 2 --process-id I
+                                                     # seeds split over 2 hosts (docs/SCALING.md)
 
 Then evaluate the run directory it prints with `python eval.py RUN_DIR`.
 """
@@ -17,6 +19,8 @@ import os
 import sys
 import textwrap
 import time
+
+from order_jax import distributed  # imports no JAX
 
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
 
@@ -54,6 +58,7 @@ OUTPUTS = """the run directory (--out) holds:
   checkpoints/<phase>/ the newest two checkpoints of each phase (what --resume continues from)
   policies/<method>/   oracle, order, iql_fz, iql_fa, iql_oracle: what eval.py loads
   seed-<s>/policies/   with several seeds: each seed's policies (policies/ holds the first's)
+  checkpoints/process-<i>-of-<n>/  with --num-processes n > 1: process i's seeds' checkpoints
   summary.json         wall times, final metrics, the dataset read
   failed.json          only after a phase diverged: why"""
 
@@ -126,6 +131,7 @@ def parse_args(argv=None):
     p.add_argument("--host-devices", type=int, default=None, metavar="N",
                    help="expose N CPU devices to XLA (sets --xla_force_host_platform_device_count "
                         "before JAX starts); training itself runs on one")
+    distributed.add_arguments(p)
     args = p.parse_args(args_in)
     if args.resume and args.out is None:
         p.error("--resume needs --out RUN_DIR (the run to continue)")
@@ -135,6 +141,21 @@ def parse_args(argv=None):
         p.error(f"--host-devices: expected N >= 1, got {args.host_devices}")
     if args.out is not None and _out_problem(args.out):
         p.error(f"--out: {_out_problem(args.out)}")
+    try:
+        args.launch = distributed.launch_from_args(args)
+    except ValueError as e:
+        p.error(str(e))
+    if args.launch is not None:
+        # Each process trains a contiguous block of the seeds (order_jax.distributed.share).
+        n = args.launch.num_processes
+        if n is not None and n > len(args.seeds):
+            p.error(f"--seeds: {len(args.seeds)} seed(s) for --num-processes {n}: every process "
+                    "trains at least one")
+        if args.out is None:
+            p.error("--out: needed with several processes (every process must name the same run directory)")
+        if args.eval_every:
+            p.error("--eval-every: evaluation between chunks runs in one process only; evaluate "
+                    "the run afterwards with eval.py")
     return args
 
 
@@ -155,6 +176,7 @@ def main(argv=None) -> int:
 
     if args.host_devices is not None:
         xla_flags.set_host_devices(args.host_devices)
+    distributed.initialize(args.launch)   # before the first computation
     import order_jax.baselines  # noqa: F401  (registers the baselines' policy kinds)
     from order_jax import config, pipeline  # after XLA_FLAGS: JAX reads them at start
     from order_jax.data.formats import DatasetError
@@ -177,13 +199,24 @@ def main(argv=None) -> int:
         return 2
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
-    print(f"[train] preset {args.preset}, env {args.env}, seeds {list(args.seeds)}, run dir {out}", flush=True)
+    procs = distributed.current()
+    if procs.count > len(args.seeds):   # --coordinator auto: the count is known only now
+        print(f"train.py: error: --seeds: {len(args.seeds)} seed(s) for {procs.count} processes: "
+              "every process trains at least one", file=sys.stderr)
+        return 2
+    # Every process prints its own progress; the others' lines say whose they are.
+    tag = "" if procs.lead else f"[process {procs.index}/{procs.count}] "
+    print(f"{tag}[train] preset {args.preset}, env {args.env}, seeds {list(args.seeds)}"
+          + (f" (this process: {list(procs.share(args.seeds))} of {procs.count} processes)"
+             if procs.count > 1 else "") + f", run dir {out}", flush=True)
     try:
-        summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(s, flush=True),
-                                 phases=args.phases, chunk_eval=chunk_eval)
+        summary = pipeline.train(cfg, out, resume=args.resume, log=lambda s: print(tag + s, flush=True),
+                                 phases=args.phases, chunk_eval=chunk_eval, processes=procs)
     except (DatasetError, FileNotFoundError, pipeline.CheckpointError, pipeline.TrainingDiverged) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
+    if not procs.lead:
+        return 0
     wall = summary["wall_seconds"]
     print(f"[train] done in {wall['total']:.0f} s ("
           + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ")")

@@ -83,14 +83,18 @@ def run_chunks(name: str, chunk_fn: Callable, state, data, keys, *, total: int, 
                n_seeds: int, start: int, rows, log: Callable[[str], None],
                on_nonfinite: Callable[[int, list[str]], None],
                checkpoints: Checkpoints | None = None, checkpoint_every: int = 0,
-               after_chunk: Callable | None = None, stop_after: int | None = None):
+               after_chunk: Callable | None = None, stop_after: int | None = None,
+               gather: Callable | None = None):
     """Runs chunks start .. total // chunk − 1 of phase `name`; returns (state, stopped).
 
     rows: a run_log.Log (one row per chunk: phase, chunk, step, seconds, steps_per_s,
     metrics). on_nonfinite(c, bad_names) must raise. after_chunk(c, step, state, n_chunks) runs
     after the row is logged and before the checkpoint (a kill in between redoes the chunk and
     its row). With `checkpoints` the state is saved every `checkpoint_every` chunks and after
-    the last. stop_after=c: returns (state, True) right after chunk c's checkpoint decision."""
+    the last. stop_after=c: returns (state, True) right after chunk c's checkpoint decision.
+    gather(means, seconds) -> (means, seconds): under jax.distributed, every process's seeds'
+    means and the slowest process's time (before the non-finite check, so every process stops
+    at the same chunk); n_seeds then counts every process's seeds."""
     n_chunks = total // chunk
     progress = Progress(n_chunks, start)
     for c in range(start, n_chunks):
@@ -98,6 +102,8 @@ def run_chunks(name: str, chunk_fn: Callable, state, data, keys, *, total: int, 
         state, metrics = chunk_fn(state, data, chunk_keys(keys, c))
         means = chunk_means(metrics)
         dt = time.time() - t_c
+        if gather is not None:
+            means, dt = gather(means, dt)
         bad = [k for k, v in means.items() if not np.all(np.isfinite(v))]
         if bad:
             on_nonfinite(c, bad)

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import atomic, chunk_loop, iql, proxy, run_log, training, vq
+from order_jax import atomic, chunk_loop, distributed, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import fingerprint, formats
@@ -186,12 +186,26 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
 # ------------------------------------------------------------------- checkpoints & log
 
 
-def _manager(run_dir: Path, phase: str):
+def checkpoint_dir(run_dir: Path, processes: distributed.Processes) -> Path:
+    """Where the phases' checkpoints live: RUN_DIR/checkpoints for one process; under
+    jax.distributed each process's own folder checkpoints/process-<i>-of-<n>/ (its block of
+    the seeds), so a resume needs the same process count."""
+    root = Path(run_dir) / "checkpoints"
+    return root if processes.count == 1 else root / f"process-{processes.index}-of-{processes.count}"
+
+
+def _manager(ckpt: Path, phase: str, processes: distributed.Processes):
     import orbax.checkpoint as ocp
 
+    # Under jax.distributed every process saves its own seeds' states to its own folder:
+    # each manager is a one-process job (its own primary host, no barriers with the others).
+    multi = {} if processes.count == 1 else {"multiprocessing_options": ocp.options.MultiprocessingOptions(
+        primary_host=processes.index, active_processes={processes.index},
+        barrier_sync_key_prefix=f"process-{processes.index}")}
     return ocp.CheckpointManager(
-        (run_dir / "checkpoints" / phase).absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True))
+        (ckpt / phase).absolute(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True,
+                                             **multi))
 
 
 def _save(mngr, step: int, state) -> None:
@@ -209,7 +223,7 @@ def _short(e: BaseException, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
-def _restore(mngr, step: int, like, run_dir: Path, phase: str):
+def _restore(mngr, step: int, like, ckpt: Path, phase: str):
     import orbax.checkpoint as ocp
 
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
@@ -217,11 +231,11 @@ def _restore(mngr, step: int, like, run_dir: Path, phase: str):
         return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax raises many kinds; all mean "this checkpoint cannot be used"
         raise CheckpointError(
-            f"{run_dir}/checkpoints/{phase}/{step}: cannot restore the {phase} checkpoint "
+            f"{ckpt}/{phase}/{step}: cannot restore the {phase} checkpoint "
             f"(corrupt, or written by another config): {_short(e)}") from e
 
 
-def _restore_newest_intact(mngr, like, run_dir: Path, phase: str, log):
+def _restore_newest_intact(mngr, like, ckpt: Path, phase: str, log, processes):
     """(manager, step, state) from the newest checkpoint of `phase` that restores; (manager,
     None, like) when there is none. Unreadable newer ones are moved aside to
     checkpoints/<phase>.corrupt/ (so the redone chunks can be saved under their steps again;
@@ -230,27 +244,27 @@ def _restore_newest_intact(mngr, like, run_dir: Path, phase: str, log):
     bad: list[tuple[int, CheckpointError]] = []
     for step in steps:
         try:
-            state = _restore(mngr, step, like, run_dir, phase)
+            state = _restore(mngr, step, like, ckpt, phase)
         except CheckpointError as e:
             bad.append((step, e))
             log(f"[{phase}] checkpoint at step {step} cannot be restored ({_short(e.__cause__ or e)})")
             continue
         if bad:
             mngr.close()
-            aside = run_dir / "checkpoints" / f"{phase}.corrupt"
+            aside = ckpt / f"{phase}.corrupt"
             for s, _ in bad:
                 aside.mkdir(parents=True, exist_ok=True)
                 dest, i = aside / str(s), 1
                 while dest.exists():
                     dest, i = aside / f"{s}-{i}", i + 1
-                os.replace(run_dir / "checkpoints" / phase / str(s), dest)
+                os.replace(ckpt / phase / str(s), dest)
             log(f"[{phase}] falling back to the intact checkpoint at step {step}; moved the unreadable "
                 f"one(s) to {aside}")
-            mngr = _manager(run_dir, phase)  # a fresh manager: the old one still lists the moved steps
+            mngr = _manager(ckpt, phase, processes)  # a fresh manager: the old one still lists the moved steps
         return mngr, step, state
     if bad:
         raise CheckpointError(
-            f"{run_dir / 'checkpoints' / phase}: no intact {phase} checkpoint (steps "
+            f"{ckpt / phase}: no intact {phase} checkpoint (steps "
             f"{', '.join(str(s) for s, _ in bad)} cannot be restored: {_short(bad[0][1].__cause__ or bad[0][1])}); "
             f"delete that folder to train the {phase} phase again from its start (the same seeds "
             "give the same numbers, so the phases trained on it stay valid)")
@@ -347,6 +361,43 @@ def _check_config(run_dir: Path, cfg: TrainConfig, resume: bool, fp: dict, log) 
     return cfg
 
 
+def _check_run_dir(run_dir: Path, cfg: TrainConfig, resume: bool, fp: dict, log,
+                   processes: distributed.Processes) -> TrainConfig:
+    """_check_config on process 0 (it alone writes config.json), its answer shared with every
+    process: the config to train with, or the same CheckpointError everywhere. Also refuses a
+    resume with another process count than the one that wrote the checkpoints."""
+    if processes.count == 1:
+        _check_layout(run_dir, processes, resume)
+        return _check_config(run_dir, cfg, resume, fp, log)
+    answer = {}
+    if processes.lead:
+        try:
+            _check_layout(run_dir, processes, resume)
+            answer = {"config": _check_config(run_dir, cfg, resume, fp, log).to_dict()}
+        except CheckpointError as e:
+            answer = {"error": str(e)}
+    answer = processes.gather(answer)[0]
+    if "error" in answer:
+        raise CheckpointError(answer["error"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return TrainConfig.from_dict(answer["config"])
+
+
+def _check_layout(run_dir: Path, processes: distributed.Processes, resume: bool) -> None:
+    """On resume: the checkpoints must be this process count's (checkpoint_dir)."""
+    root = Path(run_dir) / "checkpoints"
+    if not resume or not root.is_dir():
+        return
+    counts = {int(p.name.rsplit("-", 1)[1]) for p in root.glob("process-*-of-*") if p.is_dir()}
+    if any((root / p).is_dir() for p in PHASES):
+        counts.add(1)
+    other = sorted(counts - {processes.count})
+    if other:
+        raise CheckpointError(
+            f"{root}: checkpoints written by {other[0]} process(es), this call has "
+            f"{processes.count}; resume with --num-processes {other[0]}")
+
+
 # ------------------------------------------------------------------------- the run
 
 
@@ -354,7 +405,8 @@ class TrainingDiverged(FloatingPointError):
     """A phase's metrics became non-finite; the run directory is marked failed (failed.json)."""
 
 
-def _mark_failed(run_dir: Path, phase: str, chunk: int, bad: list[str], data: ds.Transitions) -> None:
+def _mark_failed(run_dir: Path, phase: str, chunk: int, bad: list[str], data: ds.Transitions,
+                 lead: bool = True) -> None:
     """Writes failed.json (a later call on the run says why and what to do) and raises
     TrainingDiverged. The data's largest magnitudes are named: finite values too large for
     float32 arithmetic (|x| near 3e38) are the usual cause of a divergence in the first chunks."""
@@ -362,8 +414,9 @@ def _mark_failed(run_dir: Path, phase: str, chunk: int, bad: list[str], data: ds
     error = (f"non-finite metrics {', '.join(bad)} in the {phase} phase at chunk {chunk}, no checkpoint "
              f"written for it; the data's largest |values|: "
              + ", ".join(f"{k} {v:.3g}" for k, v in big.items()))
-    atomic.write_json(run_dir / FAILED_FILE, {"phase": phase, "chunk": chunk, "metrics": bad,
-                                              "max_abs": big, "error": error})
+    if lead:  # under jax.distributed every process sees every seed's metrics and stops here
+        atomic.write_json(run_dir / FAILED_FILE, {"phase": phase, "chunk": chunk, "metrics": bad,
+                                                  "max_abs": big, "error": error})
     raise TrainingDiverged(f"{run_dir}: {error}; marked the run failed ({run_dir / FAILED_FILE})")
 
 
@@ -406,12 +459,15 @@ class _Run:
     logs, the evaluator and `deps` (the states of the phases complete so far)."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, data: ds.Transitions, resume: bool, log,
-                 chunk_eval, eval_env):
+                 chunk_eval, eval_env, processes: distributed.Processes):
         self.cfg, self.run_dir, self.data, self.resume, self.log = cfg, run_dir, data, resume, log
         self.chunks, self.inits = chunk_fns(cfg), phase_inits(cfg, data)
-        self.seeds = jnp.asarray(cfg.seeds, jnp.uint32)
-        self.metrics_log = run_log.Log(run_dir / "metrics.jsonl")
-        self.eval_log = run_log.Log(run_dir / "eval.jsonl")
+        # This process's seeds (all of them for one process); a seed's numbers depend on
+        # its value alone, so which process trains it changes nothing.
+        self.processes, self.ckpt = processes, checkpoint_dir(run_dir, processes)
+        self.seeds = jnp.asarray(processes.share(cfg.seeds), jnp.uint32)
+        self.metrics_log = run_log.Log(run_dir / "metrics.jsonl", writer=processes.lead)
+        self.eval_log = run_log.Log(run_dir / "eval.jsonl", writer=processes.lead)
         self.chunk_eval, self.evaluator = chunk_eval, None
         if chunk_eval is not None:
             from order_jax.chunk_eval import ChunkEvaluator
@@ -436,11 +492,11 @@ def _restore_if_complete(run: _Run, name: str) -> bool:
     if any(d not in run.deps for d in DEPENDS[name]):
         log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
         return False
-    mngr, total = _manager(run_dir, name), run.cfg.phase_steps()[name]
+    mngr, total = _manager(run.ckpt, name, run.processes), run.cfg.phase_steps()[name]
     latest = mngr.latest_step()
     try:
         if latest == total:
-            run.deps[name] = _restore(mngr, latest, run.init_state(name), run_dir, name)
+            run.deps[name] = _restore(mngr, latest, run.init_state(name), run.ckpt, name)
             log(f"[{name}] complete in the run directory; restored")
             return True
         log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
@@ -453,16 +509,54 @@ def _restore_if_complete(run: _Run, name: str) -> bool:
         mngr.close()
 
 
+def _agree_on_step(run: _Run, mngr, name: str, latest: int | None, state):
+    """Under jax.distributed: every process resumes `name` at the newest step all of them
+    have (a kill can leave one process a checkpoint ahead of another; the chunks run in
+    lockstep, their metrics gathered). A process ahead drops its newer checkpoints and
+    restores that step (orbax keeps the two newest, so the one before is there)."""
+    if run.processes.count == 1:
+        return latest, state
+    agreed = min(run.processes.gather(latest or 0))
+    if (latest or 0) == agreed:
+        return latest, state
+    for step in sorted(mngr.all_steps(), reverse=True):
+        if step > agreed:
+            mngr.delete(step)
+    run.log(f"[{name}] another process has checkpoints only up to step {agreed}: resuming there")
+    if agreed == 0:
+        return None, run.init_state(name)
+    if agreed not in mngr.all_steps():
+        raise CheckpointError(f"{run.ckpt / name}: no checkpoint at step {agreed}, where the other "
+                              "processes resume; delete the phase's folders of every process to "
+                              "train it again from its start")
+    return agreed, _restore(mngr, agreed, state, run.ckpt, name)
+
+
+def _gather_means(processes: distributed.Processes):
+    """chunk_loop's gather under jax.distributed: every seed's chunk means (in the seeds'
+    order, each process's block after the one before) and the slowest process's seconds."""
+    if processes.count == 1:
+        return None
+
+    def gather(means, seconds):
+        parts = processes.gather({"means": means, "seconds": seconds})
+        return ({k: [x for part in parts for x in part["means"][k]] for k in means},
+                max(part["seconds"] for part in parts))
+
+    return gather
+
+
 def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
     """Trains (or resumes) phase `name` under its lock into `run.deps`; True if stopped early."""
     cfg, run_dir, log = run.cfg, run.run_dir, run.log
     _check_inputs(run_dir, name, run.deps, run.chunk_eval is not None)
     total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
     state = run.init_state(name)
-    with run_log.phase_lock(run_dir, name):
-        mngr, done_chunks = _manager(run_dir, name), 0
+    with run_log.phase_lock(run_dir, name, checkpoints=run.ckpt):
+        mngr, done_chunks = _manager(run.ckpt, name, run.processes), 0
         if run.resume:
-            mngr, latest, state = _restore_newest_intact(mngr, state, run_dir, name, log)
+            mngr, latest, state = _restore_newest_intact(mngr, state, run.ckpt, name, log, run.processes)
+            latest, state = _agree_on_step(run, mngr, name, latest, state)
             if latest is not None:
                 done_chunks = latest // chunk
                 log(f"[{name}] resumed at step {latest}")
@@ -473,7 +567,7 @@ def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
 
         def on_nonfinite(c, bad):
             store.mngr.close()
-            _mark_failed(run_dir, name, c, bad, run.data)
+            _mark_failed(run_dir, name, c, bad, run.data, lead=run.processes.lead)
 
         def evaluate(c, step, state, n_chunks):
             if run.evaluator is not None and run.chunk_eval.due(c, n_chunks):
@@ -487,7 +581,7 @@ def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
             name, run.chunks[name], state, phase_data, run.phase_keys(name), total=total, chunk=chunk,
             n_seeds=len(cfg.seeds), start=done_chunks, rows=run.metrics_log, log=log,
             on_nonfinite=on_nonfinite, checkpoints=store, checkpoint_every=cfg.checkpoint_every,
-            after_chunk=evaluate, stop_after=stop_after)
+            after_chunk=evaluate, stop_after=stop_after, gather=_gather_means(run.processes))
         if stopped:
             return True
         store.mngr.close()
@@ -521,7 +615,7 @@ def _summary(run: _Run, path: str, scale: float, meta: dict, skip, t_start: floa
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
           log: Callable[[str], None] = print, stop_after: tuple[str, int] | None = None,
           skip: tuple[str, ...] = (), phases: tuple[str, ...] | None = None,
-          chunk_eval=None, eval_env=None) -> dict:
+          chunk_eval=None, eval_env=None, processes: distributed.Processes | None = None) -> dict:
     """Runs (or resumes) the phases; returns the summary. `stop_after=(phase, chunk)` stops
     the program right after that chunk's checkpoint decision (used to test resume).
     `chunk_eval`: a `chunk_eval.ChunkEvalConfig` to evaluate between chunks (eval.jsonl);
@@ -534,9 +628,19 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     written by the call that then finds every phase complete (the summary then has no
     `pending`), so of two calls side by side the one that ends last writes it. Every call
     writes the policies whose phases are complete (`save_policies`; summary["policies"]).
-    Two processes may train different phases of one run at once (see order_jax.run_log)."""
+    Two processes may train different phases of one run at once (see order_jax.run_log).
+    `processes` (default: one process): under jax.distributed, this process's place in the
+    job (`distributed.current()`); it trains its block of the seeds, checkpoints them in its
+    own folder (`checkpoint_dir`) and writes their policies; the chunks' metrics are gathered
+    and process 0 writes config.json, the logs and summary.json; every process calls this
+    with the same arguments and returns once all have written their policies."""
     run_dir = Path(run_dir)
+    processes = processes or distributed.Processes()
     todo = phases_to_train(skip, phases)
+    if processes.count > 1 and chunk_eval is not None:
+        raise ValueError("evaluation between chunks runs in one process only (leave out --eval-every, "
+                         "or evaluate the run afterwards with eval.py)")
+    processes.share(cfg.seeds)   # every process needs a seed: a ValueError before anything is written
     if not resume:  # a new run has only what this call trains: refuse before writing anything
         for i, name in enumerate(todo):
             _check_inputs(run_dir, name, todo[:i], chunk_eval is not None)
@@ -544,8 +648,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     # Data are validated before anything is written, so a bad dataset leaves no run behind.
     data, meta, scale, path = load_data(cfg)
     log(describe_read(path, data, meta) + f"; reward scale {scale:.4g}")
-    cfg = _check_config(run_dir, cfg, resume, meta["fingerprint"], log)
-    run = _Run(cfg, run_dir, data, resume, log, chunk_eval, eval_env)
+    cfg = _check_run_dir(run_dir, cfg, resume, meta["fingerprint"], log, processes)
+    run = _Run(cfg, run_dir, data, resume, log, chunk_eval, eval_env, processes)
     trained = [p for p in PHASES if p in todo]
     pending: list[str] = []
     for name in PHASES:
@@ -565,14 +669,18 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
         # `--phases`, the call training the longest phase ends last and must write the results).
         log("[train] looking again at the phases not trained by this call")
         pending = [name for name in pending if not _restore_if_complete(run, name)]
+    if processes.count > 1:  # one answer for every process (all must gather): pending anywhere is pending
+        pending = [p for p in PHASES if any(p in part for part in processes.gather(pending))]
     summary = _summary(run, path, scale, meta, skip, t_start)
     # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
     # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).
     summary["policies"] = save_policies(cfg, run_dir, run.deps, obs_dim=int(data.observations.shape[1]),
-                                        act_dim=int(data.actions.shape[1]))
+                                        act_dim=int(data.actions.shape[1]), processes=processes)
+    processes.barrier("order_jax.pipeline.policies")   # every seed's policies are on disk
     if pending:
         return {**summary, "pending": pending}
-    atomic.write_json(run_dir / "summary.json", summary)
+    if processes.lead:
+        atomic.write_json(run_dir / "summary.json", summary)
     return summary
 
 
@@ -597,9 +705,12 @@ def take_seed(tree, j: int):
     return jax.tree.map(lambda x: np.asarray(x)[j], tree)
 
 
-def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> list[str]:
+def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int,
+                  processes: distributed.Processes | None = None) -> list[str]:
     """Writes, per training seed, the policies for eval.py whose phases are in `deps`: oracle /
-    order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names."""
+    order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names.
+    `processes`: under jax.distributed `deps` hold this process's block of the seeds, and it
+    writes only their folders (the folders a one-process run writes, the same bytes)."""
     from order_jax import policy_io
 
     written = (["oracle", "order"] if all(p in deps for p in ("vq", "head", "proxy")) else []) \
@@ -607,9 +718,13 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
     d = cfg.to_dict()
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
     order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
-    for j, out in policy_targets(run_dir, cfg.seeds):
-        take = lambda tree: take_seed(tree, j)  # noqa: E731
-        seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
+    processes = processes or distributed.Processes()
+    first, owned = processes.offset(cfg.seeds), len(processes.share(cfg.seeds))
+    for i, out in policy_targets(run_dir, cfg.seeds):
+        if not first <= i < first + owned:
+            continue
+        take = lambda tree: take_seed(tree, i - first)  # noqa: E731
+        seed_meta = {**common, "train_seed": int(cfg.seeds[i])}
         if "order" in written:
             order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
                             "actor": take(deps["head"].actor.params)}

@@ -53,23 +53,27 @@ def read(path: Path) -> list[dict]:
 
 
 class Log:
-    """One JSONL log of a run directory, safe to share between processes."""
+    """One JSONL log of a run directory, safe to share between processes. writer=False: a
+    reader only, whose changes are dropped (under jax.distributed process 0 writes the rows
+    gathered from every process; the others hold such a log)."""
 
-    def __init__(self, path: Path):
-        self.path = Path(path)
+    def __init__(self, path: Path, writer: bool = True):
+        self.path, self.writer = Path(path), writer
         self._lock = self.path.with_name(f".{self.path.name}.lock")
 
     def rows(self) -> list[dict]:
         return read(self.path)
 
     def append(self, row: dict) -> None:
+        if not self.writer:
+            return
         with _flock(self._lock):
             with open(self.path, "a") as f:
                 f.write(json.dumps(row, sort_keys=True) + "\n")
 
     def keep_chunks_before(self, phase: str, chunk: int) -> None:
         """Drops `phase`'s rows of chunks >= `chunk` (to be redone) and any cut last line."""
-        if not self.path.exists():
+        if not self.writer or not self.path.exists():
             return
         with _flock(self._lock):
             rows = [r for r in read(self.path) if r["phase"] != phase or r["chunk"] < chunk]
@@ -77,9 +81,10 @@ class Log:
 
 
 @contextlib.contextmanager
-def phase_lock(run_dir: Path, phase: str) -> Iterator[None]:
-    """Held while this process trains `phase` of the run in `run_dir`."""
-    path = Path(run_dir) / "checkpoints" / f"{phase}.lock"
+def phase_lock(run_dir: Path, phase: str, checkpoints: Path | None = None) -> Iterator[None]:
+    """Held while this process trains `phase` of the run in `run_dir`; the lock file lies in
+    `checkpoints` (default RUN_DIR/checkpoints), beside the phase's checkpoints."""
+    path = Path(checkpoints if checkpoints is not None else Path(run_dir) / "checkpoints") / f"{phase}.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as f:
         try:
