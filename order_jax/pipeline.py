@@ -45,6 +45,7 @@ from order_jax import atomic, chunk_loop, distributed, iql, proxy, run_log, trai
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import fingerprint, formats
+from order_jax.host_checkpoints import HostCheckpoints
 from order_jax.run_log import CheckpointError
 
 PHASES = ("vq", "head", "raw", "proxy")
@@ -195,20 +196,22 @@ def checkpoint_dir(run_dir: Path, processes: distributed.Processes) -> Path:
 
 
 def _manager(ckpt: Path, phase: str, processes: distributed.Processes):
+    """The phase's checkpoint store: orbax for one process; under jax.distributed every
+    process saves its own seeds' states to its own folder as plain files
+    (order_jax.host_checkpoints: orbax cannot save one process's own arrays there)."""
+    if processes.count > 1:
+        return HostCheckpoints(ckpt / phase, keep=2)
     import orbax.checkpoint as ocp
 
-    # Under jax.distributed every process saves its own seeds' states to its own folder:
-    # each manager is a one-process job (its own primary host, no barriers with the others).
-    multi = {} if processes.count == 1 else {"multiprocessing_options": ocp.options.MultiprocessingOptions(
-        primary_host=processes.index, active_processes={processes.index},
-        barrier_sync_key_prefix=f"process-{processes.index}")}
     return ocp.CheckpointManager(
         (ckpt / phase).absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True,
-                                             **multi))
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True))
 
 
 def _save(mngr, step: int, state) -> None:
+    if isinstance(mngr, HostCheckpoints):
+        mngr.save(step, state)
+        return
     import orbax.checkpoint as ocp
 
     mngr.save(step, args=ocp.args.StandardSave(state), force=True)
@@ -226,8 +229,10 @@ def _short(e: BaseException, limit: int = 160) -> str:
 def _restore(mngr, step: int, like, ckpt: Path, phase: str):
     import orbax.checkpoint as ocp
 
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
     try:
+        if isinstance(mngr, HostCheckpoints):
+            return mngr.restore(step, like)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax raises many kinds; all mean "this checkpoint cannot be used"
         raise CheckpointError(
