@@ -272,6 +272,34 @@ def maze_umaze_quick(read) -> str:
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
 
 
+def multihost_overhead(read) -> str:
+    """1 process against 2 (jax.distributed) on one machine: medians (best) of the repeats."""
+    src = str(RESULTS / "multihost_overhead.json")
+    doc = read(src)
+    sweep = _field(doc, "eval_sweep", where=src)
+    repeats = _field(doc, "repeats", where=src)
+    rows = []
+    for work, label in (("eval", f"eval.py: {sweep['episodes']} episodes of ≤ {sweep['max_steps']} steps"),
+                        ("train", "train.py: tiny preset, seeds 0,1")):
+        for n in ("1", "2"):
+            summary = _field(doc, work, n, "summary", where=src)
+            cell = lambda k: (f"{summary[k]['median']:.1f} ({summary[k]['best']:.1f})"  # noqa: E731
+                              if k in summary else "–")
+            rows.append([label, n, repeats, cell("wall_s"), cell("cpu_s"), cell("compile_s"), cell("run_s")])
+    return markdown(["workload", "processes", "repeats", "job wall s", "job CPU s (all processes)",
+                     "compile s (process 0)", "sweep run s (process 0)"], rows)
+
+
+def multihost_params(read) -> str:
+    """Seed 0's ORDER parameters trained vmapped with seed 1 (1 process) and alone (2 processes)."""
+    src = str(RESULTS / "multihost_overhead.json")
+    d = _field(read(src), "train_seed0_order_params", where=src)
+    return markdown(["seed 0's ORDER policy, 1 process (seeds 0,1 vmapped) vs 2 processes (seed 0 alone)",
+                     "params.msgpack bytes equal", "parameter arrays equal", "largest |difference|"],
+                    [["tiny preset, 40 updates per phase", "yes" if d["bytes_equal"] else "no",
+                      f"{d['leaves_equal']} of {d['leaves']}", f"{d['max_abs_difference']:.2g}"]])
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -298,6 +326,10 @@ TABLES: dict[str, Table] = {
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
+    "multihost-overhead": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
+                                multihost_overhead),
+    "multihost-params": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
+                              multihost_params),
 }
 
 
