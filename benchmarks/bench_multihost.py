@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     load_before = Path("/proc/loadavg").read_text().split()[:3]
     results = {"eval": {1: [], 2: []}, "train": {1: [], 2: []}}
     returns = {}
+    if a.out:  # the repeats so far, after each one (a long run killed midway keeps them)
+        partial = Path(a.out).with_suffix(".partial.json")
     for r in range(a.repeats):
         for n in (1, 2):
             out = tmp / f"eval-{n}-{r}.json"
@@ -133,6 +135,8 @@ def main(argv=None) -> int:
                                        "--seeds", "0,1", "--out", tmp / f"train-{n}-{r}"], n)
             results["train"][n].append(job)
             print(f"train {n} process(es), repeat {r + 1}: {job}", flush=True)
+        if a.out:
+            atomic.write_text(partial, json.dumps({"repeats_done": r + 1, "results": results}, indent=1))
     # What the seed-vmapped program's width does to the numbers: seed 0's ORDER policy of the
     # 1-process run (both seeds vmapped) against the 2-process run's (seed 0 alone).
     params = [_params(tmp / f"train-{n}-0" / "seed-0" / "policies" / "order" / "params.msgpack")
@@ -160,6 +164,7 @@ def main(argv=None) -> int:
             print(w, n, doc[w][n]["summary"])
     if a.out:
         atomic.write_text(Path(a.out), json.dumps(doc, indent=1))
+        partial.unlink(missing_ok=True)
         print(f"wrote {a.out}")
     return 0
 
