@@ -518,7 +518,7 @@ def _agree_on_step(run: _Run, mngr, name: str, latest: int | None, state):
     """Under jax.distributed: every process resumes `name` at the newest step all of them
     have (a kill can leave one process a checkpoint ahead of another; the chunks run in
     lockstep, their metrics gathered). A process ahead drops its newer checkpoints and
-    restores that step (orbax keeps the two newest, so the one before is there)."""
+    restores that step (the two newest are kept, so the one before is there)."""
     if run.processes.count == 1:
         return latest, state
     agreed = min(run.processes.gather(latest or 0))

@@ -295,7 +295,7 @@ def multihost_params(read) -> str:
     src = str(RESULTS / "multihost_overhead.json")
     d = _field(read(src), "train_seed0_order_params", where=src)
     return markdown(["seed 0's ORDER policy, 1 process (seeds 0,1 vmapped) vs 2 processes (seed 0 alone)",
-                     "params.msgpack bytes equal", "parameter arrays equal", "largest |difference|"],
+                     "params.msgpack bytes equal", "parameter arrays equal", "largest absolute difference"],
                     [["tiny preset, 40 updates per phase", "yes" if d["bytes_equal"] else "no",
                       f"{d['leaves_equal']} of {d['leaves']}", f"{d['max_abs_difference']:.2g}"]])
 
