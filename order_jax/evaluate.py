@@ -6,7 +6,10 @@ slot whose episode has ended takes the next queued row (its start state from `en
 policy carry fresh), so no work is spent on finished episodes beyond a few steps of idle slots;
 the loop ends when the queue is empty and every slot is done. Masks for a row's whole episode
 are drawn up front from the row's key (`masks.sample_masks`); a done flag stops reward from
-accumulating after termination. The queue is split over all JAX devices (`shard_map` over a
+accumulating after termination. The corruption scenarios (noise, bias, stale, delay, stuck:
+order_jax.corruptions) keep every factor observed and change the readings instead, step by
+step where the observation is formed, from the row's own corruption key; their strength is the
+row's η. The queue is split over all JAX devices (`shard_map` over a
 1-D `Mesh`, inputs placed with `NamedSharding`); rows never talk to each other and every random
 draw comes from the row's own key.
 
@@ -25,15 +28,18 @@ not sampling noise of the start states).
 
 Public:
   SweepConfig          scenarios, ratios, seeds, episodes, episode_length, masked_value,
-                       block_rows (slots per device), queue_rows (rows per device per call).
+                       block_rows (slots per device), queue_rows (rows per device per call),
+                       fixed_mask, corruption_scale (σ per factor for noise / bias).
   SweepResult          returns / lengths / nonfinite / scores [S, E, N, P], score_mean / score_se
                        [S, E], timings; `.to_dict()` for JSON.
-  rollout(env, policy, params, reset_keys [B], policy_keys [B], masks [B, T, M])
+  rollout(env, policy, params, reset_keys [B], policy_keys [B], masks [B, T, M], corrupt=None)
                        -> (returns [B], lengths [B], nonfinite [B]); every row from step 0 side
                        by side, ending when all are done; pure, unjitted (chunk_eval, tests).
+                       corrupt: (corruptions.Rows [B], scale [M]) or None.
   rollout_queue(env, policy, params, reset_keys [Q], policy_keys [Q], masks [Q, T, M], n_valid,
                 slots) -> (returns, lengths, nonfinite [Q], loop steps); the slot-refilling loop.
   row_inputs(keys, scen, eta, T, M) -> (reset keys, policy keys, masks) of each row.
+  corruption_rows(keys, scen, eta) -> corruptions.Rows of each row (kind 0 for mask scenarios).
   evaluate(env_name, policy, params, cfg, env=None, full_state=False, log=print) -> SweepResult
 """
 
@@ -49,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from order_jax import corruptions
 from order_jax import envs as envs_lib
 from order_jax import masks as masks_lib
 from order_jax.policies import Policy
@@ -56,8 +63,11 @@ from order_jax.policies import Policy
 DEFAULT_RATIOS = tuple(round(0.1 * i, 1) for i in range(10))
 # "fixed": one observation function for every step of every episode (SweepConfig.fixed_mask),
 # e.g. the one IQL_R-fixed was trained on; its η column is only a label.
-SCENARIOS = masks_lib.EVAL_SCENARIOS + ("fixed",)
+# The corruption scenarios follow: every factor observed, the readings corrupted
+# (order_jax.corruptions); scenario index FIXED + kind code.
+SCENARIOS = masks_lib.EVAL_SCENARIOS + ("fixed",) + corruptions.NAMES
 FIXED = len(masks_lib.EVAL_SCENARIOS)
+SCALED = ("noise", "bias")        # the corruptions drawn on the scale of corruption_scale
 # Slots per device and queued rows per device per call (docs/EVAL.md has the measurements
 # behind them). Results depend on BLOCK_ROWS (the vmapped width), not on QUEUE_ROWS.
 BLOCK_ROWS = 64
@@ -67,7 +77,15 @@ QUEUE_ROWS = 512
 def scenario_index(name) -> int:
     if name == "fixed":
         return FIXED
+    if name in corruptions.NAMES:
+        return FIXED + corruptions.kind_of(name)
     return masks_lib.scenario_index(name)
+
+
+def corruption_kind(scen):
+    """Scenario indices [B] -> corruptions kind codes [B] (NONE for the mask scenarios)."""
+    scen = jnp.asarray(scen, jnp.int32)
+    return jnp.where(scen > FIXED, scen - FIXED, corruptions.NONE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +99,7 @@ class SweepConfig:
     block_rows: int = BLOCK_ROWS                    # episodes stepped together (slots per device)
     queue_rows: int = QUEUE_ROWS                    # episodes queued per device per program call
     fixed_mask: tuple | None = None                 # [M] of 0/1 for the "fixed" scenario
+    corruption_scale: tuple | None = None           # [M] σ per factor (noise, bias): dataset std
 
     def __post_init__(self):
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
@@ -92,6 +111,16 @@ class SweepConfig:
         if self.fixed_mask is not None:
             object.__setattr__(self, "fixed_mask",
                                masks_lib.as_fixed_mask(self.fixed_mask, "SweepConfig.fixed_mask"))
+        if self.corruption_scale is not None:
+            scale = tuple(float(v) for v in self.corruption_scale)
+            if not scale or not all(math.isfinite(v) and v >= 0 for v in scale):
+                raise ValueError("SweepConfig.corruption_scale: expected finite values >= 0 (a "
+                                 f"std per factor), got {self.corruption_scale!r}")
+            object.__setattr__(self, "corruption_scale", scale)
+        scaled = [s for s in self.scenarios if s in SCALED]
+        if scaled and self.corruption_scale is None:
+            raise ValueError(f"SweepConfig: the {'/'.join(scaled)} scenario needs corruption_scale "
+                             "(each factor's dataset std)")
         if ("fixed" in self.scenarios) != (self.fixed_mask is not None):
             raise ValueError("SweepConfig: the 'fixed' scenario and fixed_mask go together "
                              f"(scenarios {self.scenarios}, fixed_mask {self.fixed_mask})")
@@ -136,6 +165,7 @@ class SweepResult:
             "seeds": list(c.seeds), "episodes": int(c.episodes),
             "episode_length": int(self.episode_length), "masked_value": float(c.masked_value),
             "fixed_mask": None if c.fixed_mask is None else list(c.fixed_mask),
+            "corruption_scale": None if c.corruption_scale is None else list(c.corruption_scale),
             "returns": self.returns.tolist(), "lengths": self.lengths.tolist(),
             "nonfinite": self.nonfinite.tolist(), "scores": self.scores.tolist(),
             "score_mean": self.score_mean.tolist(), "score_se": self.score_se.tolist(),
@@ -150,42 +180,49 @@ def _where_rows(pred, new, old):
 
 
 def _act_and_step(env, policy, params, state, pcarry, prev_a, prev_r, mask_t, keys, t,
-                  masked_value):
-    """One control step of B rows: the policy sees `where(mask, obs, masked_value)` only."""
-    obs = jnp.where(mask_t > 0, state.obs, masked_value)
+                  masked_value, corrupt=None, ccarry=None):
+    """One control step of B rows: the policy sees `where(mask, obs, masked_value)` only,
+    with obs the readings `corrupt` = (corruptions.Rows, scale) makes of the state (None: the
+    state's own). Returns (action, policy carry, next state, finite, corruption carry)."""
+    readings = state.obs
+    if corrupt is not None:
+        readings, ccarry = corruptions.observe(corrupt[0], corrupt[1], ccarry, readings, t)
+    obs = jnp.where(mask_t > 0, readings, masked_value)
     keys_t = jax.vmap(jax.random.fold_in)(keys, t)
     extra = {"prev_reward": prev_r} if policy.uses_reward else {}
     action, pcarry = policy.act(params, pcarry, obs, mask_t, prev_a, keys_t, **extra)
     nstate = jax.vmap(env.step)(state, action)
     finite = jnp.isfinite(nstate.reward) & jnp.all(jnp.isfinite(nstate.obs), axis=-1)
-    return action, pcarry, nstate, finite
+    return action, pcarry, nstate, finite, ccarry
 
 
 def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
-            masked_value: float = 0.0):
+            masked_value: float = 0.0, corrupt=None):
     """Runs one batch of episodes side by side; pure and unjitted (call it inside jit).
 
     reset_keys, policy_keys: [B, 2] PRNG keys; masks: [B, T, M] (1 = observed).
+    corrupt: (corruptions.Rows [B], scale [M]) — what the rows' sensors show — or None.
     A policy with `uses_reward` also gets prev_reward=[B]: the previous step's reward (0 first).
     Returns (returns [B] f32, lengths [B] i32, nonfinite [B] bool). The reward of the step
     that terminates is counted (gym convention); nothing after it. A row whose state turns
     non-finite is ended at that step with that step's reward dropped. The loop stops as soon
     as every row is done (a `while_loop`), so finished batches cost nothing more.
     """
-    B, T, _ = masks.shape
+    B, T, M = masks.shape
     state = jax.vmap(env.reset)(reset_keys)
     zeros = jnp.zeros((B,), jnp.float32)
+    cc0 = () if corrupt is None else corruptions.init_carry(B, M)
     c0 = (jnp.int32(0), state, policy.init_carry(params, B),
           jnp.zeros((B, env.action_size), jnp.float32), zeros, jnp.zeros((B,), bool), zeros,
-          jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
+          jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool), cc0)
     t_all = jnp.zeros((B,), jnp.int32)
 
     def body(c):
-        t, state, pcarry, prev_a, prev_r, done, ret, length, bad = c
+        t, state, pcarry, prev_a, prev_r, done, ret, length, bad, ccarry = c
         mask_t = jax.lax.dynamic_index_in_dim(masks, t, axis=1, keepdims=False)
-        action, pcarry, nstate, finite = _act_and_step(
+        action, pcarry, nstate, finite, ccarry = _act_and_step(
             env, policy, params, state, pcarry, prev_a, prev_r, mask_t, policy_keys, t_all + t,
-            masked_value)
+            masked_value, corrupt, ccarry)
         alive = ~done
         ret = ret + jnp.where(alive & finite, nstate.reward, 0.0)
         length = length + (alive & finite).astype(jnp.int32)
@@ -194,28 +231,29 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
         # Finished rows stay at their last finite state, so their (uncounted) work is bounded.
         state = _where_rows(done | ~finite, state, nstate)
         reward = jnp.where(finite, nstate.reward, 0.0)
-        return (t + 1, state, pcarry, action, reward, ndone, ret, length, bad)
+        return (t + 1, state, pcarry, action, reward, ndone, ret, length, bad, ccarry)
 
     def cond(c):
         return (c[0] < T) & ~jnp.all(c[5])
 
-    _, _, _, _, _, _, ret, length, bad = jax.lax.while_loop(cond, body, c0)
+    _, _, _, _, _, _, ret, length, bad, _ = jax.lax.while_loop(cond, body, c0)
     return ret, length, bad
 
 
 def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n_valid, *,
-                  slots: int, masked_value: float = 0.0, refill_min: int | None = None):
+                  slots: int, masked_value: float = 0.0, refill_min: int | None = None,
+                  corrupt=None):
     """Runs the first `n_valid` of Q queued episodes on `slots` side-by-side slots; pure.
 
     reset_keys, policy_keys: [Q, 2]; masks: [Q, T, M]; n_valid: int scalar (rows past it are
-    never stepped). A slot whose episode ends (termination, non-finite state, or T steps)
+    never stepped); corrupt: (corruptions.Rows [Q], scale [M]) or None, as in `rollout`. A slot whose episode ends (termination, non-finite state, or T steps)
     writes its row's results and, once at least `refill_min` slots (default slots // 8) are
     free — or none is running, or the queue's rest fits — takes the next queued rows: a fresh
     `env.reset` from the row's key and a fresh policy carry, its own step counter from 0. The
     rollout semantics are `rollout`'s, row by row. Returns (returns [Q], lengths [Q],
     nonfinite [Q], loop steps).
     """
-    Q, T, _ = masks.shape
+    Q, T, M = masks.shape
     B = int(slots)
     refill_min = max(1, B // 8) if refill_min is None else int(refill_min)
     n_valid = jnp.asarray(n_valid, jnp.int32)
@@ -223,10 +261,12 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
     def fresh(row):
         """Start-of-episode slot state for rows `row` [B] (clipped into the queue)."""
         r = jnp.clip(row, 0, Q - 1)
+        # The corruption carry is re-initialised at each row's step 0 (corruptions.observe).
         return (jax.vmap(env.reset)(reset_keys[r]), policy.init_carry(params, B),
                 jnp.zeros((B, env.action_size), jnp.float32), jnp.zeros((B,), jnp.float32),
                 jnp.zeros((B,), jnp.int32), jnp.zeros((B,), jnp.float32),
-                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool))
+                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool),
+                () if corrupt is None else corruptions.init_carry(B, M))
 
     # The loop starts with every slot empty and fills them in its first step, so env.reset
     # appears once in the program (compile time); empty slots hold zeros and are never read.
@@ -256,12 +296,14 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
 
     def body(c):
         slots_c, row, active, nxt, out, it = refill(c)
-        state, pcarry, prev_a, prev_r, t, ret, length, bad = slots_c
+        state, pcarry, prev_a, prev_r, t, ret, length, bad, ccarry = slots_c
         r = jnp.clip(row, 0, Q - 1)
         mask_t = masks[r, jnp.minimum(t, T - 1)]
-        action, pcarry, nstate, finite = _act_and_step(
+        slot_corrupt = None if corrupt is None else (
+            jax.tree.map(lambda a: a[r], corrupt[0]), corrupt[1])
+        action, pcarry, nstate, finite, ccarry = _act_and_step(
             env, policy, params, state, pcarry, prev_a, prev_r, mask_t, policy_keys[r], t,
-            masked_value)
+            masked_value, slot_corrupt, ccarry)
         ret = ret + jnp.where(active & finite, nstate.reward, 0.0)
         length = length + (active & finite).astype(jnp.int32)
         bad = bad | (active & ~finite)
@@ -273,8 +315,8 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
         idx = jnp.where(fin, row, Q)
         out = (out[0].at[idx].set(ret, mode="drop"), out[1].at[idx].set(length, mode="drop"),
                out[2].at[idx].set(bad, mode="drop"))
-        return ((state, pcarry, action, prev_r, t, ret, length, bad), row, active & ~fin, nxt,
-                out, it + 1)
+        return ((state, pcarry, action, prev_r, t, ret, length, bad, ccarry), row, active & ~fin,
+                nxt, out, it + 1)
 
     def cond(c):
         return jnp.any(c[2]) | (c[3] < n_valid)
@@ -296,10 +338,20 @@ def _row_keys(k):
 def row_inputs(keys, scen, eta, T: int, M: int):
     """What one row's episode is made of, from its episode key: keys [B, 2], scen / eta [B] ->
     (reset keys [B, 2], policy keys [B, 2], masks [B, T, M]). The sweep and the evaluation
-    between training chunks both build rows here, so the same key gives the same episode."""
+    between training chunks both build rows here, so the same key gives the same episode.
+    A corruption scenario's rows observe every factor (mask 1)."""
     reset_k, mask_k, pol_k = jax.vmap(_row_keys)(keys)
     m = jax.vmap(lambda k, s, e: masks_lib.sample_masks(k, s, e, 1, T, M)[0])(mask_k, scen, eta)
-    return reset_k, pol_k, m
+    corrupted = corruption_kind(scen) != corruptions.NONE
+    return reset_k, pol_k, jnp.where(corrupted[:, None, None], 1.0, m)
+
+
+def corruption_rows(keys, scen, eta) -> corruptions.Rows:
+    """keys [B, 2], scen / eta [B] -> each row's corruptions.Rows: the kind its scenario names
+    (NONE for the mask scenarios), strength η, and a key folded from the episode key apart from
+    the reset, mask and policy keys (so those draws are the same with or without corruption)."""
+    return corruptions.Rows(corruption_kind(scen), jnp.asarray(eta, jnp.float32),
+                            jax.vmap(lambda k: jax.random.fold_in(k, 3))(keys))
 
 
 _PROGRAMS: dict = {}
@@ -315,11 +367,13 @@ def _program(env, policy, T, M, block, queue, devices):
     rows = NamedSharding(mesh, PartitionSpec("batch"))
     rep = NamedSharding(mesh, PartitionSpec())
 
-    def per_shard(params, masked_value, fixed, keys, scen, eta, n_valid):
+    def per_shard(params, masked_value, fixed, scale, keys, scen, eta, n_valid):
         reset_k, pol_k, m = row_inputs(keys, scen, eta, T, M)
         m = jnp.where((scen == FIXED)[:, None, None], jnp.broadcast_to(fixed, m.shape), m)
+        corrupt = (corruption_rows(keys, scen, eta), scale)
         ret, length, bad, it = rollout_queue(env, policy, params, reset_k, pol_k, m, n_valid[0],
-                                             slots=block, masked_value=masked_value)
+                                             slots=block, masked_value=masked_value,
+                                             corrupt=corrupt)
         return ret, length, bad, it[None]
 
     spec = PartitionSpec("batch")
@@ -327,9 +381,9 @@ def _program(env, policy, T, M, block, queue, devices):
     # rejects; rows are independent, so no collective is needed or emitted.
     sharded = jax.shard_map(per_shard, mesh=mesh,
                             in_specs=(PartitionSpec(), PartitionSpec(), PartitionSpec(),
-                                      spec, spec, spec, spec),
+                                      PartitionSpec(), spec, spec, spec, spec),
                             out_specs=(spec, spec, spec, spec), check_vma=False)
-    program = jax.jit(sharded, in_shardings=(rep, rep, rep, rows, rows, rows, rows),
+    program = jax.jit(sharded, in_shardings=(rep, rep, rep, rep, rows, rows, rows, rows),
                       out_shardings=(rows, rows, rows, rows))
     # The env rides along so its id() cannot be reused by another env while cached.
     _PROGRAMS[cache_key] = (program, rows, rep, {}, env)
@@ -363,6 +417,7 @@ class SweepRows:
     scen: np.ndarray           # [n] scenario index
     eta: np.ndarray            # [n] missing ratio
     fixed: np.ndarray          # [M] the "fixed" scenario's mask (ones if unused)
+    scale: np.ndarray          # [M] σ of the noise / bias scenarios (ones if unused)
     source: dict               # (i, j) of the result -> the cell run for it
 
     @property
@@ -380,6 +435,11 @@ def sweep_rows(env_name: str, cfg: SweepConfig, full_state: bool) -> SweepRows:
         raise ValueError(f"SweepConfig.fixed_mask: {len(cfg.fixed_mask)} entries, but {env_name} "
                          f"observations have {M} factors")
     fixed = np.asarray(cfg.fixed_mask if cfg.fixed_mask is not None else np.ones(M), np.float32)
+    if cfg.corruption_scale is not None and len(cfg.corruption_scale) != M:
+        raise ValueError(f"SweepConfig.corruption_scale: {len(cfg.corruption_scale)} entries, but "
+                         f"{env_name} observations have {M} factors")
+    scale = np.asarray(cfg.corruption_scale if cfg.corruption_scale is not None else np.ones(M),
+                       np.float32)
     scen_ids = np.array([scenario_index(s) for s in cfg.scenarios], np.int32)
     etas = np.array(cfg.ratios, np.float32)
     if full_state:
@@ -399,7 +459,7 @@ def sweep_rows(env_name: str, cfg: SweepConfig, full_state: bool) -> SweepRows:
         keys=np.ascontiguousarray(np.broadcast_to(keys[None], (C, N, P, 2)).reshape(n, 2)),
         scen=np.broadcast_to(cell_s[:, None, None], (C, N, P)).reshape(n),
         eta=np.broadcast_to(cell_e[:, None, None], (C, N, P)).reshape(n),
-        fixed=fixed, source=source)
+        fixed=fixed, scale=scale, source=source)
 
 
 def sweep_result(env_name: str, cfg: SweepConfig, rows: SweepRows, T: int, ret, length, bad,
@@ -447,7 +507,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
 
     program, rows, rep, compiled_cache, _ = _program(env, policy, T, M, block, queue, devices)
     shared = (jax.device_put(params, rep), jax.device_put(jnp.float32(cfg.masked_value), rep),
-              jax.device_put(rows_.fixed, rep))
+              jax.device_put(rows_.fixed, rep), jax.device_put(rows_.scale, rep))
 
     def call_args(shards):
         idx = np.where(shards >= 0, shards, 0).reshape(-1)     # empty entries: any valid key

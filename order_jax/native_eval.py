@@ -2,7 +2,8 @@
 
 `eval.py --backend native` runs the same sweep as `order_jax.evaluate` — the same rows
 (`evaluate.sweep_rows`), the same start states (those MJX's `env.reset` draws from each row's
-key, `start_states`, copied into the native batch), the same masks and policy keys (`evaluate.row_inputs`) and the same
+key, `start_states`, copied into the native batch), the same masks and policy keys (`evaluate.row_inputs`), the same
+corruptions of the readings (`evaluate.corruption_rows`, `corruptions.observe`) and the same
 `Policy` objects (one jitted policy call per control step for every episode still running) —
 but steps the physics with `mujoco.batch.Batch` on C threads, in float64, only the episodes
 still running. The observation, reward and termination are brax's (hopper, walker2d: torso
@@ -28,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from order_jax import corruptions
 from order_jax import envs as envs_lib
 from order_jax import evaluate as ev
 from order_jax.policies import Policy
@@ -89,14 +91,18 @@ class _Task:
 
 
 def _step_fn(policy: Policy, T: int):
-    """jit(params, carry, obs, masks [B, T, M], t, prev_a, prev_r, pol_keys, masked_value)."""
+    """jit(params, (carry, corruption carry), obs, masks [B, T, M], t, prev_a, prev_r,
+    pol_keys, masked_value, (corruptions.Rows, scale)) -> (action, carries)."""
 
-    def step(params, carry, obs, masks, t, prev_a, prev_r, pol_keys, masked_value):
+    def step(params, carries, obs, masks, t, prev_a, prev_r, pol_keys, masked_value, corrupt):
+        carry, ccarry = carries
         mask_t = jax.lax.dynamic_index_in_dim(masks, t, axis=1, keepdims=False)
-        seen = jnp.where(mask_t > 0, obs, masked_value)
+        readings, ccarry = corruptions.observe(corrupt[0], corrupt[1], ccarry, obs, t)
+        seen = jnp.where(mask_t > 0, readings, masked_value)
         keys_t = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pol_keys, t)
         extra = {"prev_reward": prev_r} if policy.uses_reward else {}
-        return policy.act(params, carry, seen, mask_t, prev_a, keys_t, **extra)
+        action, carry = policy.act(params, carry, seen, mask_t, prev_a, keys_t, **extra)
+        return action, (carry, ccarry)
 
     return jax.jit(step)
 
@@ -123,6 +129,8 @@ def evaluate(env_name: str, policy: Policy, params, cfg: ev.SweepConfig | None =
         rows.keys, rows.scen, rows.eta)
     masks = jnp.where(jnp.asarray(rows.scen == ev.FIXED)[:, None, None],
                       jnp.broadcast_to(jnp.asarray(rows.fixed), masks.shape), masks)
+    corrupt = (ev.corruption_rows(jnp.asarray(rows.keys), jnp.asarray(rows.scen),
+                                  jnp.asarray(rows.eta)), jnp.asarray(rows.scale))
     qpos0, qvel0 = (np.asarray(x, np.float64) for x in start_states(env, reset_k))
     step = _step_fn(policy, T)
     m = native_model(env)
@@ -131,7 +139,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: ev.SweepConfig | None =
     qpos[:], qvel[:] = qpos0, qvel0
     b.forward()
     n_frames = envs_lib.frame_skip(env)
-    carry = policy.init_carry(params, n)
+    carry = (policy.init_carry(params, n), corruptions.init_carry(n, M))
     prev_a = jnp.zeros((n, env.action_size), jnp.float32)
     prev_r = np.zeros(n, np.float32)
     ret, length = np.zeros(n, np.float64), np.zeros(n, np.int64)
@@ -143,7 +151,8 @@ def evaluate(env_name: str, policy: Policy, params, cfg: ev.SweepConfig | None =
     t0 = time.perf_counter()
     for t in range(T):
         obs = task.obs(xpos, qpos, qvel).astype(np.float32)
-        action, carry = step(params, carry, obs, masks, t, prev_a, jnp.asarray(prev_r), pol_k, mv)
+        action, carry = step(params, carry, obs, masks, t, prev_a, jnp.asarray(prev_r), pol_k, mv,
+                             corrupt)
         prev_a = action
         a = np.asarray(action, np.float64)
         ids = np.flatnonzero(live)
