@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Evaluate a run directory's policies over a sweep of partial-observability settings.
 
-    python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction[,fixed]]
+    python eval.py RUN_DIR [--env hopper] [--scenarios dynamic,reduction[,fixed,noise,...]]
                    [--fixed-mask 1,0,1,...] [--ratios 0,0.1,...,0.9] [--episodes 10] [--seeds 0,1,2,3,4]
+                   [--dataset PATH]
                    [--methods oracle,order,iql_fz,iql_fa] [--out FILE] [--max-steps N]
                    [--backend mjx|native] [--compile-cache DIR|off]
 
@@ -13,6 +14,11 @@ normalised score ± standard error (methods × η per scenario; oracles, measure
 once), and writes FILE (JSON: everything, per-episode returns included), FILE with .csv (one
 row per method, scenario, η) and FILE with .png (Figure 4/5-style curves).
 Default FILE: RUN_DIR/eval/<env>.json. See docs/EVAL.md.
+
+The corruption scenarios (noise, bias, stale, delay, stuck; order_jax.corruptions) keep every
+factor observed and corrupt the readings instead, with strength s = the --ratios values; noise
+and bias are drawn on the scale of each factor's std over the policies' training dataset
+(--dataset).
 """
 
 from __future__ import annotations
@@ -41,24 +47,44 @@ def _names(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+SCENARIO_HELP = {
+    "dynamic": "each factor missing each step w.p. η",
+    "reduction": "each factor missing for the whole episode w.p. η",
+    "official": "the authors' code: each step int(d·η)+1 factor indices, drawn with replacement, masked",
+    "fixed": "the one mask of --fixed-mask at every step (η is then only a label)",
+}
+
+
+def _scenario_lines() -> str:
+    """One line per scenario for --help (the corruption ones from order_jax.corruptions)."""
+    from order_jax import corruptions
+    from order_jax.evaluate import SCENARIOS
+
+    helps = {**SCENARIO_HELP, **corruptions.DESCRIPTIONS}
+    return "scenarios (--scenarios; η = the --ratios value, s for a corruption):\n" + "\n".join(
+        f"  {name:<10} {helps[name]}" for name in SCENARIOS)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="eval.py", description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[2],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=_scenario_lines(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory holding policies/<method>/")
     p.add_argument("--env", default=None, help="environment (default: the one the policies name)")
     from order_jax.evaluate import SCENARIOS   # the names come from order_jax.masks
 
     p.add_argument("--scenarios", type=_names, default=["dynamic", "reduction"],
-                   help=f"comma list of {', '.join(SCENARIOS)}: dynamic (each factor missing "
-                        "each step w.p. η), reduction (each factor missing for the whole episode "
-                        "w.p. η), official (the authors' code: each step int(d·η)+1 factor indices "
-                        "drawn with replacement are masked), fixed (the one mask of --fixed-mask "
-                        "at every step; η is then only a label) (default dynamic,reduction)")
+                   help=f"comma list of {', '.join(SCENARIOS)}, one line each below "
+                        "(default dynamic,reduction)")
     p.add_argument("--fixed-mask", type=_floats, default=None, metavar="M0,M1,...",
                    help="the 'fixed' scenario's observation function: one 0/1 per factor, 1 = observed")
     p.add_argument("--ratios", type=_floats, default=[round(0.1 * i, 1) for i in range(10)],
-                   help="comma list of missing ratios η in [0, 1] (default 0,0.1,...,0.9)")
+                   help="comma list of missing ratios η in [0, 1], the strengths s of the "
+                        "corruption scenarios (default 0,0.1,...,0.9)")
+    p.add_argument("--dataset", default=None, metavar="PATH",
+                   help="noise / bias scenarios: the dataset whose per-factor std scales them "
+                        "(default: the one the policies were trained on, as their spec records "
+                        "it; 'default' is the embedded one)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
     p.add_argument("--seeds", type=_ints, default=[0, 1, 2, 3, 4],
                    help="comma list of evaluation seeds (default 0,1,2,3,4)")
@@ -104,6 +130,8 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         n = envs.get_spec(a.env).obs_dim if a.env is not None else None
         if n is not None and len(a.fixed_mask) != n:
             p.error(f"--fixed-mask: {len(a.fixed_mask)} entries, but {a.env} has {n} factors")
+    if a.dataset is not None and a.dataset != "default" and not Path(a.dataset).exists():
+        p.error(f"--dataset: {a.dataset} does not exist")
     if not a.scenarios or len(set(a.scenarios)) != len(a.scenarios):
         p.error("--scenarios: give each scenario once, at least one")
     if not a.ratios:
@@ -155,9 +183,43 @@ def set_xla_flags(host_devices: int | None) -> None:
     xla_flags.single_thread_eigen()
 
 
+def scale_from_dataset(a, loaded: dict, env_name: str):
+    """(σ per factor, where it came from) for the noise / bias scenarios: the std of the
+    observations of --dataset, else of the dataset the loaded policies record (they must agree).
+    Raises ValueError naming --dataset and what is wrong."""
+    from order_jax import corruptions, pipeline
+    from order_jax.data import fingerprint, formats
+
+    recorded = sorted({str(s["dataset"]) for _, _, s in loaded.values() if "dataset" in s})
+    name = a.dataset
+    if name is None:
+        if len(recorded) != 1:
+            raise ValueError("--dataset: the noise / bias scale is the training dataset's std, but "
+                             + ("the policies record no dataset" if not recorded
+                                else f"the policies record several ({', '.join(recorded)})")
+                             + "; give --dataset PATH")
+        name = recorded[0]
+    try:
+        path = pipeline.resolve_dataset(name)
+        arrays, meta = formats.read_dataset(str(path), env=env_name)
+    except (FileNotFoundError, formats.DatasetError, OSError) as e:
+        raise ValueError(f"--dataset: {name}: {e}") from e
+    fp = fingerprint.of_arrays(arrays, meta["format"]["path"])
+    config = Path(a.run_dir) / "config.json"
+    if config.exists():
+        trained = json.loads(config.read_text()).get("dataset_fingerprint")
+        if trained and fingerprint.differences(trained, fp):
+            raise ValueError(f"--dataset: {name} is not the data {config} was trained on (differs in "
+                             f"{', '.join(fingerprint.differences(trained, fp))})")
+    source = {"dataset": name, "sha256": fp["sha256"], "transitions": fp["transitions"]}
+    return corruptions.observation_scale(arrays["observations"]), source
+
+
 def format_table(env: str, results: dict, scenarios, ratios, full_state=()) -> str:
     """Methods × η per scenario, cells 'mean ± se' of the normalised score; methods in
-    `full_state` (oracles, measured at η = 0 only) get one line each, below."""
+    `full_state` (oracles, measured at η = 0 only) get one line each, below. A corruption
+    scenario's columns are its strengths s."""
+    from order_jax import corruptions
     from order_jax.plots import method_label
 
     out = io.StringIO()
@@ -165,8 +227,9 @@ def format_table(env: str, results: dict, scenarios, ratios, full_state=()) -> s
     labels = {m: method_label(m) for m in results}
     width = max([len(v) for v in labels.values()] + [6])
     for i, scen in enumerate(scenarios if partial else ()):
+        sym = "s" if scen in corruptions.NAMES else "η"
         out.write(f"\n{env} — {scen} (normalised score ± s.e.)\n")
-        out.write(f"{'method':<{width}} " + " ".join(f"{'η=' + format(r, 'g'):>13}" for r in ratios) + "\n")
+        out.write(f"{'method':<{width}} " + " ".join(f"{sym + '=' + format(r, 'g'):>13}" for r in ratios) + "\n")
         for m, r in partial.items():
             cells = " ".join(f"{r.score_mean[i, j]:>6.1f} ± {r.score_se[i, j]:<4.1f}" for j in range(len(ratios)))
             out.write(f"{labels[m]:<{width}} {cells}\n")
@@ -234,13 +297,25 @@ def main(argv=None) -> int:
         print(f"eval.py: error: --backend native: env {env_name!r} not supported; supported: "
               f"{', '.join(native_eval.SUPPORTED)}", file=sys.stderr)
         return 2
+    from order_jax import corruptions
+
+    scale, scale_source = None, None
+    if any(s in corruptions.NAMES for s in a.scenarios):
+        try:
+            scale, scale_source = scale_from_dataset(a, loaded, env_name)
+        except ValueError as e:
+            print(f"eval.py: error: {e}", file=sys.stderr)
+            return 2
+        log(f"[eval.py] corruption scale: per-factor std of {scale_source['dataset']} "
+            f"({scale_source['transitions']} transitions): {', '.join(f'{v:.3g}' for v in scale)}")
     cfg = evaluate.SweepConfig(scenarios=tuple(a.scenarios), ratios=tuple(a.ratios),
                                seeds=tuple(a.seeds), episodes=a.episodes,
                                episode_length=a.max_steps,
                                **({} if a.block_rows is None else {
                                    "block_rows": a.block_rows,
                                    "queue_rows": max(evaluate.QUEUE_ROWS, a.block_rows)}),
-                               fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask))
+                               fixed_mask=None if a.fixed_mask is None else tuple(a.fixed_mask),
+                               corruption_scale=None if scale is None else tuple(scale.tolist()))
     log(f"[eval.py] {env_name}, methods {methods}, {len(jax.devices())} device(s), physics "
         f"{spec.physics.as_dict()}; sweep {cfg.shape[0]} scenarios x {cfg.shape[1]} ratios x "
         f"{cfg.shape[2]} seeds x {cfg.shape[3]} episodes; backend {a.backend}, compile cache "
@@ -278,6 +353,8 @@ def main(argv=None) -> int:
         "physics": spec.physics.as_dict(), "devices": len(jax.devices()),
         "scenarios": list(cfg.scenarios), "ratios": list(cfg.ratios), "seeds": list(cfg.seeds),
         "fixed_mask": None if cfg.fixed_mask is None else list(cfg.fixed_mask),
+        "corruption_scale": None if scale is None else [float(v) for v in scale],
+        "corruption_scale_source": scale_source,
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
         "total_wall_s": total, "backend": a.backend,
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})

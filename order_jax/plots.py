@@ -1,5 +1,6 @@
 """Figures 4/5 of the paper: normalised score vs missing ratio η, one line per method, shaded
-standard error, one panel per scenario (dynamic missing, factor reduction).
+standard error, one panel per scenario (dynamic missing, factor reduction; a corruption
+scenario's panel has its strength s on the x axis).
 
   method_label(method) -> str   the name a reader knows ("IQL_FA (last value)", "ORDER", ...)
   sweep_figure(curves, path, env, title=None) -> path
@@ -19,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from order_jax import atomic
+from order_jax import atomic, corruptions
 
-_TITLES = {"dynamic": "dynamic missing", "reduction": "factor reduction"}
+_TITLES = {"dynamic": "dynamic missing", "reduction": "factor reduction", "noise": "noisy readings",
+           "bias": "biased readings", "stale": "stale readings", "delay": "delayed observation",
+           "stuck": "stuck readings"}
 METHOD_LABELS = {
     "order": "ORDER",
     "oracle": "oracle (full state)",
@@ -73,7 +76,7 @@ def sweep_figure(curves: dict, path, env: str, title: str | None = None) -> Path
                     label=label + (" (same as a curve above)" if same else ""), **style)
             ax.fill_between(x + dx, m - se, m + se, color=color, alpha=0.15 if same else 0.2, lw=0)
         ax.set_title(f"{env}: {_TITLES.get(scen, scen)}")
-        ax.set_xlabel("missing ratio η")
+        ax.set_xlabel("corruption strength s" if scen in corruptions.NAMES else "missing ratio η")
         ax.set_ylabel("normalised score")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=7)

@@ -6,6 +6,11 @@ exact ones compare with a numpy loop of the definition. Readings are distinct at
 and factor (o_t^i = 1 + t + 100 i + 0.001 b), so a repeated reading is visible as equality.
 """
 
+import csv
+import json
+import re
+import subprocess
+import sys
 from decimal import ROUND_HALF_UP, Decimal
 
 import jax
@@ -221,3 +226,47 @@ def test_observation_scale_is_each_factors_population_std():
     np.testing.assert_allclose(sigma, ref, rtol=1e-6)
     with pytest.raises(ValueError, match="observations"):
         corruptions.observation_scale(obs[:1])
+
+
+# ------------------------------------------------------------------------------ eval.py
+
+
+from test_eval_cli import ROOT, _eval, _main, run_dir  # noqa: E402,F401  (run_dir: the fixture)
+
+
+def test_eval_help_lists_every_scenario_on_its_own_line():
+    out = subprocess.run([sys.executable, str(ROOT / "eval.py"), "--help"], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT).stdout
+    for name in evaluate.SCENARIOS:
+        assert re.search(rf"^  {name} +\S", out, re.M), name
+
+
+def test_noise_needs_a_dataset_for_its_scale(run_dir, monkeypatch, capsys):
+    # the test run's specs record no dataset: the error says to give one
+    assert _main(monkeypatch, run_dir, "--scenarios", "noise,stale", "--methods", "iql_fz") == 2
+    err = capsys.readouterr().err
+    assert "--dataset" in err and "record no dataset" in err, err
+    assert _main(monkeypatch, run_dir, "--scenarios", "noise", "--dataset", run_dir / "nope.hdf5") == 2
+    assert "--dataset" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_runs_the_corruption_scenarios_end_to_end(run_dir, tmp_path):
+    from order_jax import pipeline
+    from order_jax.data import formats
+
+    out = tmp_path / "c" / "hopper.json"
+    r = _eval(run_dir, "--methods", "iql_fz", "--scenarios", "noise,delay", "--ratios", "0,0.5",
+              "--max-steps", "20", "--episodes", "2", "--seeds", "0", "--block-rows", "4",
+              "--dataset", "default", "--out", out, devices=1)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "hopper — noise" in r.stdout and "s=0.5" in r.stdout
+    doc = json.loads(out.read_text())
+    obs = formats.read_dataset(str(pipeline.resolve_dataset("default")), env="hopper")[0]["observations"]
+    np.testing.assert_allclose(doc["corruption_scale"], np.asarray(obs, np.float64).std(0), rtol=1e-5)
+    ret = np.array(doc["methods"]["iql_fz"]["returns"])          # [scenario, s, seed, episode]
+    np.testing.assert_array_equal(ret[0, 0], ret[1, 0])            # s = 0: both clean
+    assert not (ret[:, 1] == ret[:, :1]).all()
+    rows = list(csv.DictReader(out.with_suffix(".csv").open()))
+    assert {r["scenario"] for r in rows} == {"noise", "delay"}
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
