@@ -74,3 +74,21 @@ def test_native_sweep_agrees_with_the_mjx_sweep(hopper):
     assert abs(diff.mean()) <= 3 * diff.std(ddof=1) / np.sqrt(diff.size) + 1e-3
     # and the same structure: η = 0 is the same cell in both scenarios, in both backends
     np.testing.assert_array_equal(nat_r.returns[0, 0], nat_r.returns[1, 0])
+
+
+@pytest.mark.slow
+def test_native_sweep_corrupts_the_readings_and_strength_zero_is_the_clean_run(hopper):
+    """The corruption scenarios on the native backend: s = 0 rows `==` the clean (dynamic,
+    η = 0) rows of the same sweep (every row steps in one batch, so no slot effect), s = 1 rows
+    differ in every scenario."""
+    cfg = iql.IQLConfig(hidden=(16, 16))
+    actor = iql.init(jax.random.PRNGKey(3), cfg, M, A).actor.params
+    policy = sweep_programs.runtime_fill_policy(cfg, M)
+    params = {"actor": actor, "fill": jnp.int32(sweep_programs.FILL_CODES["zero"])}
+    sweep = evaluate.SweepConfig(scenarios=("dynamic", "noise", "stale", "delay", "stuck"),
+                                 ratios=(0.0, 1.0), seeds=(0,), episodes=6, episode_length=60,
+                                 corruption_scale=(0.5,) * M)
+    r = native_eval.evaluate("hopper", policy, params, sweep, env=hopper, log=None)
+    for i in range(1, 5):
+        np.testing.assert_array_equal(r.returns[i, 0], r.returns[0, 0])
+        assert not np.array_equal(r.returns[i, 1], r.returns[0, 0]), sweep.scenarios[i]

@@ -272,6 +272,33 @@ def maze_umaze_quick(read) -> str:
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in MAZE_ETAS], rows)
 
 
+CORRUPT_FILE = "corrupt-hopper-quick.json"
+# Under the corruption scenarios every factor is observed: the raw fills act alike, and ORDER
+# acts as its oracle does on the corrupted readings (docs/EVAL.md, "Beyond masks").
+CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
+                  "order": "ORDER: h(Φ(õ))", "iql_fz": "IQL on õ (= IQL_FZ = IQL_FA)"}
+
+
+def corrupt_hopper_quick(read) -> str:
+    src = str(RESULTS / CORRUPT_FILE)
+    d = read(src)
+    methods = _field(d, "methods", where=src)
+    strengths = _field(d, "ratios", where=src)
+    blank = [""] * (len(strengths) - 1)
+    rows = [["clean", CORRUPT_LABELS.get(m, m), _pm(c["score_mean"][0][0], c["score_se"][0][0])] + blank
+            for m, c in methods.items() if c["full_state"]]
+    for i, scen in enumerate(_field(d, "scenarios", where=src)):
+        rows += [[scen, CORRUPT_LABELS.get(m, m)] + [_pm(c["score_mean"][i][j], c["score_se"][i][j])
+                                                     for j in range(len(strengths))]
+                 for m, c in methods.items() if not c["full_state"]]
+        pair = d["paired"].get("order-iql_fz")
+        if pair:
+            rows.append([scen, "ORDER − IQL, seed-paired"] + [
+                f"{pair['mean'][i][j]:.1f}" if pair["se"] is None else _pm(pair["mean"][i][j], pair["se"][i][j])
+                for j in range(len(strengths))])
+    return markdown(["scenario", "method"] + [f"s={s:g}" for s in strengths], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -298,6 +325,7 @@ TABLES: dict[str, Table] = {
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
+    "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
 }
 
 

@@ -1,0 +1,68 @@
+"""order_jax.experiments.corruption_study: eval.py outputs of several training seeds summarised
+(mean over training seeds, s.e. over them, seed-paired differences), checked on hand-made
+files with hand-computed numbers; files of different sweeps are refused naming the file."""
+
+import json
+import math
+
+import pytest
+
+from order_jax.experiments import corruption_study
+
+
+def _eval_doc(seed, order, iql, oracle=50.0):
+    """An eval.py JSON of one training seed: 1 scenario x 2 strengths."""
+    spec = lambda **kw: {"train_seed": seed, "kind": "x", **kw}  # noqa: E731
+    return {"env": "hopper", "scenarios": ["noise"], "ratios": [0.0, 0.5], "seeds": [0, 1],
+            "episodes": 10, "episode_length": 1000, "corruption_scale": [1.0] * 11,
+            "command": f"eval.py run{seed}", "backend": "native", "total_wall_s": 1.0,
+            "methods": {
+                "order": {"score_mean": [order], "score_se": [[1.0, 2.0]], "spec": spec()},
+                "iql_fz": {"score_mean": [iql], "score_se": [[1.5, 2.5]], "spec": spec(fill="zero")},
+                "oracle": {"score_mean": [[oracle, oracle]], "score_se": [[1.0, 1.0]],
+                           "spec": spec(full_state=True)}}}
+
+
+def test_summary_means_standard_errors_and_paired_differences(tmp_path, capsys):
+    files = []
+    for seed, order, iql in ((0, [40.0, 30.0], [45.0, 20.0]), (1, [50.0, 34.0], [47.0, 22.0]),
+                             (2, [45.0, 26.0], [46.0, 15.0])):
+        f = tmp_path / f"s{seed}.json"
+        f.write_text(json.dumps(_eval_doc(seed, order, iql)))
+        files.append(str(f))
+    out = tmp_path / "summary.json"
+    assert corruption_study.main(files + ["--out", str(out), "--note", "load 3"]) == 0
+    d = json.loads(out.read_text())
+    assert d["train_seeds"] == [0, 1, 2] and d["note"] == "load 3" and len(d["evals"]) == 3
+    o = d["methods"]["order"]
+    assert o["score_mean"] == [[45.0, 30.0]] and o["se_over"] == "training seeds"
+    # s.e. over seeds by hand: values 40, 50, 45 -> sd 5, se 5/sqrt(3); 30, 34, 26 -> sd 4
+    assert o["score_se"][0][0] == pytest.approx(5 / math.sqrt(3))
+    assert o["score_se"][0][1] == pytest.approx(4 / math.sqrt(3))
+    # ORDER − IQL_FZ per seed: s = 0.5: 10, 12, 11 -> mean 11, sd 1
+    p = d["paired"]["order-iql_fz"]
+    assert p["mean"][0][1] == pytest.approx(11.0) and p["se"][0][1] == pytest.approx(1 / math.sqrt(3))
+    assert p["mean"][0][0] == pytest.approx(-1.0)                 # 40−45, 50−47, 45−46
+    assert d["methods"]["oracle"]["full_state"] and not o["full_state"]
+    assert "per_episode" not in json.dumps(d) and "returns" not in d["methods"]["order"]
+
+
+def test_one_seed_keeps_its_episode_standard_error(tmp_path):
+    f = tmp_path / "s0.json"
+    f.write_text(json.dumps(_eval_doc(0, [40.0, 30.0], [45.0, 20.0])))
+    d = corruption_study.summarise([(str(f), json.loads(f.read_text()))])
+    assert d["methods"]["order"]["score_se"] == [[1.0, 2.0]]
+    assert d["methods"]["order"]["se_over"] == "episodes"
+
+
+def test_files_of_different_sweeps_or_a_repeated_seed_are_refused(tmp_path, capsys):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_eval_doc(0, [1.0, 2.0], [1.0, 2.0])))
+    other = _eval_doc(1, [1.0, 2.0], [1.0, 2.0])
+    other["ratios"] = [0.0, 0.25]
+    b.write_text(json.dumps(other))
+    assert corruption_study.main([str(a), str(b), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err
+    assert f"{b}: field 'ratios'" in err and not (tmp_path / "o.json").exists()
+    assert corruption_study.main([str(a), str(a), "--out", str(tmp_path / "o.json")]) == 2
+    assert "given twice" in capsys.readouterr().err
