@@ -246,7 +246,8 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
     """Runs the first `n_valid` of Q queued episodes on `slots` side-by-side slots; pure.
 
     reset_keys, policy_keys: [Q, 2]; masks: [Q, T, M]; n_valid: int scalar (rows past it are
-    never stepped); corrupt: (corruptions.Rows [Q], scale [M]) or None, as in `rollout`. A slot whose episode ends (termination, non-finite state, or T steps)
+    never stepped); corrupt: (corruptions.Rows [Q], scale [M]) or None, as in `rollout`. A
+    slot whose episode ends (termination, non-finite state, or T steps)
     writes its row's results and, once at least `refill_min` slots (default slots // 8) are
     free — or none is running, or the queue's rest fits — takes the next queued rows: a fresh
     `env.reset` from the row's key and a fresh policy carry, its own step counter from 0. The

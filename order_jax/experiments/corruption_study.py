@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     except (ValueError, KeyError) as e:
         print(f"corruption_study: error: {e}", file=sys.stderr)
         return 2
-    out["command"] = "python -m order_jax.experiments.corruption_study " + " ".join(argv if argv is not None else sys.argv[1:])
+    args = argv if argv is not None else sys.argv[1:]
+    out["command"] = "python -m order_jax.experiments.corruption_study " + " ".join(args)
     out["revision"] = git_revision()
     out["note"] = a.note
     atomic.write_text(Path(a.out), json.dumps(out, indent=1))
