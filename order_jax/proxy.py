@@ -25,6 +25,14 @@ the head's categorical ω^i (Eq. (5); `ProxyConfig.execution="sample"`, the defa
 the policy's per-row key) or taken as its argmax ("argmax"). So with nothing masked
 Φ̃(τ) = Φ(s) exactly either way. `step` is the single-step form (carry in, carry out) used
 when acting in an environment; `represent` is what the deployed policy calls.
+
+Noise-aware variant (`ProxyConfig.corruption="train"`, past the paper, not the default): a
+share of the training episodes (`corruption_share`) also get one of the reading corruptions
+of order_jax.corruptions (kind uniform over the five, strength ~ U(corruption_range), drawn
+per episode, on the scale of the VQ's per-factor std), applied on top of the masks; the
+observed factors enter as the codes of the corrupted readings, the cross-entropy covers every
+factor (the target is still each factor's clean code), and at execution every factor's code
+comes from its head, since any reading might be wrong. Episode sequences only.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from order_jax import corruptions as corruptions_lib
 from order_jax import masks as masks_lib
 from order_jax import training, vq
 from order_jax.choices import check_choice
@@ -45,6 +54,7 @@ from order_jax.nets import MLP, gru_scan
 
 SEQUENCES = ("episode", "windows")
 EXECUTIONS = ("sample", "argmax")
+CORRUPTIONS = ("none", "train")
 
 
 @dataclass(frozen=True)
@@ -68,10 +78,25 @@ class ProxyConfig:
     sequences: str = "episode"
     # A masked factor's code at execution: "sample" from ω^i (Eq. (5)) or its "argmax".
     execution: str = "sample"
+    # "train": the noise-aware variant (module docstring); "none": the paper's proxy.
+    corruption: str = "none"
+    corruption_share: float = 0.5        # share of training episodes with a corruption
+    corruption_range: tuple = (0.0, 1.0)  # their strength s ~ U(range)
 
     def __post_init__(self):
         check_choice("ProxyConfig", "sequences", self.sequences, SEQUENCES)
         check_choice("ProxyConfig", "execution", self.execution, EXECUTIONS)
+        check_choice("ProxyConfig", "corruption", self.corruption, CORRUPTIONS)
+        if self.corruption == "train" and self.sequences != "episode":
+            raise ValueError("ProxyConfig.corruption: 'train' needs sequences='episode' (the "
+                             f"corruptions read the episode from its start), got {self.sequences!r}")
+        if not 0.0 <= float(self.corruption_share) <= 1.0:
+            raise ValueError(f"ProxyConfig.corruption_share: expected a share in [0, 1], got "
+                             f"{self.corruption_share!r}")
+        lo, hi = (float(v) for v in self.corruption_range)
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError("ProxyConfig.corruption_range: expected 0 <= lo <= hi <= 1, got "
+                             f"{self.corruption_range!r}")
 
 
 class Nets:
@@ -217,7 +242,8 @@ def optimizer(cfg: ProxyConfig):
 
 class ProxyState(NamedTuple):
     """The proxy's train state with sequences="episode": TrainState's fields plus the stream
-    of the batch's rows (`draw_episodes`: row, carry, eta, scenario, keep; each [B, ...])."""
+    of the batch's rows (`draw_episodes`: row, carry, eta, scenario, keep; each [B, ...];
+    with corruption="train" also ckind, cstrength, ckey, ccarry)."""
 
     params: Any
     opt_state: Any
@@ -234,11 +260,42 @@ def draw_episodes(key, cfg: ProxyConfig, episodes: ds.Episodes, batch_size: int,
     masks_lib.check_ratio(jnp.asarray([lo, hi]), "eta_range")
     n = episodes.window_starts.shape[0]
     eta = jax.random.uniform(k_eta, (batch_size,), minval=lo, maxval=hi)
-    return {"row": episodes.window_starts[jax.random.randint(k_ep, (batch_size,), 0, n)],
-            "carry": jnp.zeros((batch_size, cfg.hidden)),
-            "eta": eta,
-            "scenario": (jax.random.uniform(k_scen, (batch_size,)) < 0.5).astype(jnp.int32),
-            "keep": (jax.random.uniform(k_keep, (batch_size, num_factors)) >= eta[:, None]).astype(jnp.float32)}
+    stream = {"row": episodes.window_starts[jax.random.randint(k_ep, (batch_size,), 0, n)],
+              "carry": jnp.zeros((batch_size, cfg.hidden)),
+              "eta": eta,
+              "scenario": (jax.random.uniform(k_scen, (batch_size,)) < 0.5).astype(jnp.int32),
+              "keep": (jax.random.uniform(k_keep, (batch_size, num_factors)) >= eta[:, None]).astype(jnp.float32)}
+    if cfg.corruption == "train":
+        # Folded from the key, so the draws above are those of the paper's proxy.
+        k_on, k_kind, k_s, k_row = jax.random.split(jax.random.fold_in(key, 7), 4)
+        on = jax.random.uniform(k_on, (batch_size,)) < cfg.corruption_share
+        kind = jax.random.randint(k_kind, (batch_size,), 1, len(corruptions_lib.NAMES) + 1)
+        c_lo, c_hi = cfg.corruption_range
+        stream.update(ckind=jnp.where(on, kind, corruptions_lib.NONE).astype(jnp.int32),
+                      cstrength=jax.random.uniform(k_s, (batch_size,), minval=c_lo, maxval=c_hi),
+                      ckey=jax.random.split(k_row, batch_size),
+                      ccarry=corruptions_lib.init_carry(batch_size, num_factors))
+    return stream
+
+
+def corrupted_codes(vq_params, vq_cfg, episodes: ds.Episodes, windows: ds.Windows, stream):
+    """(Φ codes [B, T, M] of the windows' readings as each row's corruption shows them, the
+    corruption carry after the window); the noise-aware variant's proxy inputs. A row's
+    position in its episode is its row minus the episode's first, so the corruption state
+    starts again at each episode's first step."""
+    rows = corruptions_lib.Rows(stream["ckind"], stream["cstrength"], stream["ckey"])
+    scale = jax.lax.stop_gradient(vq_params["norm"]["std"])
+    pos = windows.rows - episodes.first[windows.rows]
+
+    def step(carry, xs):
+        obs, t = xs
+        shown, carry = corruptions_lib.observe(rows, scale, carry, obs, t)
+        return carry, shown
+
+    carry, shown = jax.lax.scan(step, stream["ccarry"],
+                                (jnp.swapaxes(windows.observations, 0, 1), jnp.swapaxes(pos, 0, 1)))
+    idx = vq.encode_indices(vq_params, vq_cfg, jnp.swapaxes(shown, 0, 1))
+    return jax.lax.stop_gradient(idx), carry
 
 
 def stream_masks(key, stream, T: int, M: int):
@@ -260,20 +317,30 @@ def create_state(key, params, cfg: ProxyConfig, episodes: ds.Episodes, num_facto
     return ProxyState(params, opt_state, step, draw_episodes(key, cfg, episodes, cfg.batch_size, num_factors))
 
 
-def stream_loss(params, cfg: ProxyConfig, vq_params, windows, codes, mask, h0):
+def stream_loss(params, cfg: ProxyConfig, vq_params, windows, codes, mask, h0, inputs=None):
     """Masked CE over the rows' current windows from their stored carries h0 [B, H];
-    aux = (metrics, carry after the window)."""
-    carry, lg = run_from_indices(params, cfg, vq_params, codes, mask, windows.prev_actions,
+    aux = (metrics, carry after the window). `inputs` [B, T, M]: the codes the proxy reads
+    (default `codes`, the targets); the noise-aware variant reads corrupted ones and is
+    trained on every factor."""
+    inputs = codes if inputs is None else inputs
+    carry, lg = run_from_indices(params, cfg, vq_params, inputs, mask, windows.prev_actions,
                                  windows.starts, jax.lax.stop_gradient(h0))
     ce, acc = masked_cross_entropy(lg, codes, mask, windows.valid)
-    return ce, ({"proxy/loss": ce, "proxy/masked_acc": acc, "proxy/observed": mask.mean()}, carry)
+    metrics = {"proxy/loss": ce, "proxy/masked_acc": acc, "proxy/observed": mask.mean()}
+    if cfg.corruption == "train":
+        ce, acc_all = masked_cross_entropy(lg, codes, jnp.zeros_like(mask), windows.valid)
+        metrics.update({"proxy/loss": ce, "proxy/acc_all": acc_all})
+    return ce, (metrics, carry)
 
 
-def make_stream_update(cfg: ProxyConfig):
+def make_stream_update(cfg: ProxyConfig, vq_cfg=None):
     """update(state: ProxyState, (episodes, vq_params, codes [N, M]), key) -> (state, metrics):
     trains on each row's next `window` steps from its stored carry, then advances the rows
-    (a row past its episode's end starts a new one)."""
+    (a row past its episode's end starts a new one). vq_cfg: needed with corruption="train"
+    (the corrupted readings are encoded)."""
     opt = optimizer(cfg)
+    if cfg.corruption == "train" and vq_cfg is None:
+        raise ValueError("make_stream_update: corruption='train' needs vq_cfg")
 
     def update(state: ProxyState, batch, key):
         episodes, vq_params, all_codes = batch
@@ -283,13 +350,17 @@ def make_stream_update(cfg: ProxyConfig):
         codes = jax.lax.stop_gradient(all_codes[windows.rows])
         B, T, M = codes.shape
         mask = stream_masks(k_mask, st, T, M)
+        inputs, moved_c = None, {}
+        if cfg.corruption == "train":
+            inputs, ccarry = corrupted_codes(vq_params, vq_cfg, episodes, windows, st)
+            moved_c = {"ccarry": ccarry}
         grads, (metrics, carry) = jax.grad(stream_loss, has_aux=True)(
-            state.params, cfg, vq_params, windows, codes, mask, st["carry"])
+            state.params, cfg, vq_params, windows, codes, mask, st["carry"], inputs)
         ts = training.apply_gradients(training.TrainState(state.params, state.opt_state, state.step), grads, opt)
         nxt = st["row"] + T
         done = nxt > episodes.last[st["row"]]
         fresh = draw_episodes(k_new, cfg, episodes, B, M)
-        moved = {**st, "row": nxt, "carry": carry}
+        moved = {**st, "row": nxt, "carry": carry, **moved_c}
         stream = jax.tree.map(lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)), f, o),
                               fresh, moved)
         return ProxyState(ts.params, ts.opt_state, ts.step, stream), metrics
@@ -300,7 +371,7 @@ def make_stream_update(cfg: ProxyConfig):
 def make_update(cfg: ProxyConfig, vq_cfg):
     """The proxy phase's update for cfg.sequences: `make_stream_update` ("episode"; batch =
     (episodes, vq_params, codes [N, M])) or `make_window_update` ("windows")."""
-    return make_stream_update(cfg) if cfg.sequences == "episode" else make_window_update(cfg, vq_cfg)
+    return make_stream_update(cfg, vq_cfg) if cfg.sequences == "episode" else make_window_update(cfg, vq_cfg)
 
 
 def make_batch_sampler(cfg: ProxyConfig):
@@ -370,7 +441,8 @@ def make_stream_train(cfg: ProxyConfig, vq_params, vq_cfg, episodes: ds.Episodes
     """train(state: ProxyState, key, n) -> (state, metrics[n]) on histories from episode
     starts (`make_stream_update`); `episodes` from `sequence_index`."""
     codes = vq.encode_indices(vq_params, vq_cfg, episodes.data.observations)
-    return training.scan_updates(make_stream_update(cfg), lambda key, data: data, (episodes, vq_params, codes))
+    return training.scan_updates(make_stream_update(cfg, vq_cfg), lambda key, data: data,
+                                 (episodes, vq_params, codes))
 
 
 def init_carry(cfg: ProxyConfig, batch_size: int):
@@ -389,12 +461,14 @@ def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_act
     """Single step for acting: obs/mask [B, M], prev_action [B, A] -> (idx [B, M], carry).
 
     With `key` (one PRNG key per row, [B, 2]) masked codes follow cfg.execution (sampled from
-    ω^i, or the argmax); without it they are the argmax (the mode of ω^i)."""
+    ω^i, or the argmax); without it they are the argmax (the mode of ω^i). With
+    cfg.corruption="train" every factor's code is the head's, observed or not."""
     lg, carry = step_logits(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action)
     true = true_indices(vq_params, vq_cfg, obs, mask)
+    predicted = jnp.zeros_like(mask) if cfg.corruption == "train" else mask   # 0 = from the head
     if key is not None and cfg.execution == "sample":
-        return sample_indices(key, lg, true, mask), carry
-    return predict_indices(lg, true, mask), carry
+        return sample_indices(key, lg, true, predicted), carry
+    return predict_indices(lg, true, predicted), carry
 
 
 def represent(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action, key=None):

@@ -14,7 +14,9 @@ VARIANT is a quick-preset config with some of the paper's choices reverted (`VAR
   decoded      the head reads Σ(z) (only the head differs: reuse vq and proxy);
   windows      the proxy trains on mid-episode windows (reuse vq and head);
   recon_mean   Eq. (3)'s reconstruction averaged over factors (everything retrains);
-  old          all four reverted at once (the earlier defaults).
+  old          all four reverted at once (the earlier defaults);
+  noise_aware  past the paper: the proxy also trains under the reading corruptions of
+               order_jax.corruptions and predicts every factor's code (reuse vq and head).
 Head-only training variants of `faithful` (the head still reads z; reuse vq and proxy), the
 candidates for closing the gap between the head on z and the head on Σ(z) (`HEAD_VARIANTS`):
   head_layernorm  LayerNorm on the first hidden layer of the head's actor, critics and value;
@@ -55,6 +57,7 @@ VARIANTS = {
     "recon_mean": {"vq": {"recon": "mean"}},
     "old": {"vq": {"head_input": "decoded", "recon": "mean"},
             "proxy": {"sequences": "windows", "execution": "argmax"}},
+    "noise_aware": {"proxy": {"corruption": "train"}},
 }
 HEAD_VARIANTS = {
     "head_layernorm": {"head": {"layer_norm": True}},
