@@ -66,3 +66,15 @@ def test_files_of_different_sweeps_or_a_repeated_seed_are_refused(tmp_path, caps
     assert f"{b}: field 'ratios'" in err and not (tmp_path / "o.json").exists()
     assert corruption_study.main([str(a), str(a), "--out", str(tmp_path / "o.json")]) == 2
     assert "given twice" in capsys.readouterr().err
+
+
+def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
+    plain, tagged = tmp_path / "p.json", tmp_path / "t.json"
+    plain.write_text(json.dumps(_eval_doc(1, [40.0, 30.0], [45.0, 20.0])))
+    tagged.write_text(json.dumps(_eval_doc(1, [41.0, 36.0], [45.0, 20.0])))
+    out = tmp_path / "o.json"
+    assert corruption_study.main([str(plain), f"noise_aware={tagged}", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert {"order", "order_noise_aware", "iql_fz_noise_aware"} <= set(d["methods"])
+    assert d["train_seeds"] == [1]
+    assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]

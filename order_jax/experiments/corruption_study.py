@@ -1,11 +1,13 @@
 """The corruption study's result file: eval.py sweeps of several training seeds, summarised.
 
-    python -m order_jax.experiments.corruption_study EVAL.json [EVAL.json ...] --out FILE
+    python -m order_jax.experiments.corruption_study [TAG=]EVAL.json [...] --out FILE
         [--note TEXT]
 
 Each EVAL.json is one `eval.py RUN_DIR --scenarios noise,bias,stale,delay,stuck ...` output for
 one training seed's policies (the same sweep in each: scenarios, strengths, evaluation seeds,
-episodes). Per method, a training seed's score in a cell is the mean over its episodes; the
+episodes). `TAG=EVAL.json` names that file's methods `<method>_<TAG>` (e.g. the noise-aware
+proxy's `order` as `order_noise_aware`, beside the plain run's `order`). Per method, a
+training seed's score in a cell is the mean over its episodes; the
 file holds the mean over training seeds ± the standard error over training seeds (over the
 episodes when there is one), each seed's means, and for each pair of methods named in PAIRS
 the seed-paired difference (same training seed, same episodes). It records the eval commands,
@@ -26,7 +28,7 @@ from order_jax.revision import git_revision
 
 # (a, b): the difference a − b per training seed; IQL_FZ stands for every raw-state fill, which
 # act alike when every factor is observed.
-PAIRS = (("order", "iql_fz"),)
+PAIRS = (("order", "iql_fz"), ("order_noise_aware", "order"))
 SWEEP_FIELDS = ("env", "scenarios", "ratios", "seeds", "episodes", "episode_length", "corruption_scale")
 
 
@@ -49,13 +51,15 @@ def _grid(per_seed: dict, se_one=None) -> tuple[list, list]:
     return [[c[0] for c in row] for row in out], [[c[1] for c in row] for row in out]
 
 
-def summarise(docs: list[tuple[str, dict]]) -> dict:
-    """[(file, eval.py JSON)] of one training seed each -> the study's summary dict.
-    ValueError naming the file when sweeps differ or a training seed repeats."""
+def summarise(docs: list[tuple[str, dict]], tags=None) -> dict:
+    """[(file, eval.py JSON)] of one training seed each -> the study's summary dict; tags[k]
+    (or None) suffixes the k-th file's method names. ValueError naming the file when sweeps
+    differ or a (method, training seed) repeats."""
+    tags = tags or [None] * len(docs)
     first_file, first = docs[0]
     per_method: dict = {}
     evals = []
-    for name, d in docs:
+    for (name, d), tag in zip(docs, tags):
         for f in SWEEP_FIELDS:
             if d.get(f) != first.get(f):
                 raise ValueError(f"{name}: field {f!r} is {d.get(f)!r}, but {first_file} has "
@@ -65,9 +69,10 @@ def summarise(docs: list[tuple[str, dict]]) -> dict:
             raise ValueError(f"{name}: field 'methods.*.spec.train_seed': expected one training "
                              f"seed for every method, got {sorted(map(str, seeds))}")
         seed = seeds.pop()
-        evals.append({"file": name, "command": d.get("command"), "backend": d.get("backend"),
+        evals.append({"file": name, "tag": tag, "command": d.get("command"), "backend": d.get("backend"),
                       "train_seed": seed, "total_wall_s": d.get("total_wall_s")})
-        for m, r in d["methods"].items():
+        for m0, r in d["methods"].items():
+            m = m0 if tag is None else f"{m0}_{tag}"
             entry = per_method.setdefault(m, {"per_seed_mean": {}, "full_state": bool(
                 r["spec"].get("full_state", r["spec"].get("fill") == "none")), "se": r["score_se"]})
             if str(seed) in entry["per_seed_mean"]:
@@ -88,7 +93,8 @@ def summarise(docs: list[tuple[str, dict]]) -> dict:
                     for s in common}
             mean, se = _grid(diff) if len(common) > 1 else (diff[common[0]], None)
             paired[f"{a}-{b}"] = {"mean": mean, "se": se, "train_seeds": common}
-    return {**{f: first.get(f) for f in SWEEP_FIELDS}, "train_seeds": sorted(e["train_seed"] for e in evals),
+    return {**{f: first.get(f) for f in SWEEP_FIELDS},
+            "train_seeds": sorted({e["train_seed"] for e in evals}),
             "corruption_scale_source": first.get("corruption_scale_source"), "evals": evals,
             "methods": methods, "paired": paired}
 
@@ -100,15 +106,17 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="the summary JSON to write")
     p.add_argument("--note", default=None, help="free text stored with it (e.g. the load)")
     a = p.parse_args(argv)
-    docs = []
-    for f in a.files:
+    docs, tags = [], []
+    for arg in a.files:
+        tag, f = arg.split("=", 1) if "=" in arg else (None, arg)
+        tags.append(tag)
         try:
             docs.append((f, json.loads(Path(f).read_text())))
         except (OSError, json.JSONDecodeError) as e:
             print(f"corruption_study: error: {f}: {e}", file=sys.stderr)
             return 2
     try:
-        out = summarise(docs)
+        out = summarise(docs, tags)
     except (ValueError, KeyError) as e:
         print(f"corruption_study: error: {e}", file=sys.stderr)
         return 2

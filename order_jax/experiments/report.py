@@ -273,30 +273,44 @@ def maze_umaze_quick(read) -> str:
 
 
 CORRUPT_FILE = "corrupt-hopper-quick.json"
+NOISE_AWARE_FILE = "corrupt-noise-aware-hopper-quick.json"
 # Under the corruption scenarios every factor is observed: the raw fills act alike, and ORDER
 # acts as its oracle does on the corrupted readings (docs/EVAL.md, "Beyond masks").
 CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
-                  "order": "ORDER: h(Φ(õ))", "iql_fz": "IQL on õ (= IQL_FZ = IQL_FA)"}
+                  "order": "ORDER: h(Φ(õ))", "iql_fz": "IQL on õ (= IQL_FZ = IQL_FA)",
+                  "order_noise_aware": "ORDER, noise-aware proxy",
+                  "order-iql_fz": "ORDER − IQL, seed-paired",
+                  "order_noise_aware-order": "noise-aware − plain ORDER, seed-paired"}
 
 
-def corrupt_hopper_quick(read) -> str:
-    src = str(RESULTS / CORRUPT_FILE)
+def _corruption_table(read, name: str, sym: str = "s") -> str:
+    """Methods (and seed-paired differences) × strengths (`sym` s, or η for mask scenarios)
+    per scenario of a corruption_study file."""
+    src = str(RESULTS / name)
     d = read(src)
     methods = _field(d, "methods", where=src)
     strengths = _field(d, "ratios", where=src)
-    blank = [""] * (len(strengths) - 1)
-    rows = [["clean", CORRUPT_LABELS.get(m, m), _pm(c["score_mean"][0][0], c["score_se"][0][0])] + blank
-            for m, c in methods.items() if c["full_state"]]
+    E = len(strengths)
+
+    def cells(mean, se, i):
+        return [f"{mean[i][j]:.1f}" if se is None else _pm(mean[i][j], se[i][j]) for j in range(E)]
+
+    rows = [["clean", CORRUPT_LABELS.get(m, m), _pm(c["score_mean"][0][0], c["score_se"][0][0])]
+            + [""] * (E - 1) for m, c in methods.items() if c["full_state"]]
     for i, scen in enumerate(_field(d, "scenarios", where=src)):
-        rows += [[scen, CORRUPT_LABELS.get(m, m)] + [_pm(c["score_mean"][i][j], c["score_se"][i][j])
-                                                     for j in range(len(strengths))]
+        rows += [[scen, CORRUPT_LABELS.get(m, m)] + cells(c["score_mean"], c["score_se"], i)
                  for m, c in methods.items() if not c["full_state"]]
-        pair = d["paired"].get("order-iql_fz")
-        if pair:
-            rows.append([scen, "ORDER − IQL, seed-paired"] + [
-                f"{pair['mean'][i][j]:.1f}" if pair["se"] is None else _pm(pair["mean"][i][j], pair["se"][i][j])
-                for j in range(len(strengths))])
-    return markdown(["scenario", "method"] + [f"s={s:g}" for s in strengths], rows)
+        rows += [[scen, CORRUPT_LABELS.get(k, k)] + cells(p["mean"], p["se"], i)
+                 for k, p in d["paired"].items()]
+    return markdown(["scenario", "method"] + [f"{sym}={s:g}" for s in strengths], rows)
+
+
+def corrupt_hopper_quick(read) -> str:
+    return _corruption_table(read, CORRUPT_FILE)
+
+
+def corrupt_noise_aware(read) -> str:
+    return _corruption_table(read, NOISE_AWARE_FILE)
 
 
 TABLES: dict[str, Table] = {
