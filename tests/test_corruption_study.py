@@ -78,3 +78,9 @@ def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
     assert {"order", "order_noise_aware", "iql_fz_noise_aware"} <= set(d["methods"])
     assert d["train_seeds"] == [1]
     assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]
+
+
+def test_recorded_commands_name_no_machine_paths():
+    cmd = "eval.py /srv/x/runs/quick --scenarios noise --out /srv/x/eval/s0.json --seeds 0,1"
+    assert corruption_study.portable_command(cmd) == \
+        "eval.py RUN_DIR --scenarios noise --out s0.json --seeds 0,1"

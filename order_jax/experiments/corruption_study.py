@@ -12,7 +12,9 @@ file holds the mean over training seeds ± the standard error over training seed
 episodes when there is one), each seed's means, and for each pair of methods named in PAIRS
 the seed-paired difference (same training seed, same episodes). It records the eval commands,
 their backends and wall times, the git revision that summarised them and `--note` (e.g. the
-machine's load), small enough to commit under docs/results/ (no per-episode returns).
+machine's load), small enough to commit under docs/results/ (no per-episode returns). In
+the recorded commands the run directory is written RUN_DIR and any other absolute path by its
+file name (`portable_command`), so the file names no path of the machine it ran on.
 """
 
 from __future__ import annotations
@@ -30,6 +32,21 @@ from order_jax.revision import git_revision
 # act alike when every factor is observed.
 PAIRS = (("order", "iql_fz"), ("order_noise_aware", "order"))
 SWEEP_FIELDS = ("env", "scenarios", "ratios", "seeds", "episodes", "episode_length", "corruption_scale")
+
+
+def portable_command(command: str | None) -> str | None:
+    """eval.py's command with its RUN_DIR argument as 'RUN_DIR' and other absolute paths cut
+    to their file names."""
+    if not command:
+        return command
+    out, run_seen = [], False
+    for tok in command.split():
+        if not run_seen and not tok.startswith("-") and not tok.endswith(".py"):
+            out.append("RUN_DIR")
+            run_seen = True
+        else:
+            out.append(Path(tok).name if tok.startswith("/") else tok)
+    return " ".join(out)
 
 
 def _mean_se(values: list[float], within_se: float | None) -> tuple[float, float]:
@@ -69,7 +86,8 @@ def summarise(docs: list[tuple[str, dict]], tags=None) -> dict:
             raise ValueError(f"{name}: field 'methods.*.spec.train_seed': expected one training "
                              f"seed for every method, got {sorted(map(str, seeds))}")
         seed = seeds.pop()
-        evals.append({"file": name, "tag": tag, "command": d.get("command"), "backend": d.get("backend"),
+        evals.append({"file": Path(name).name, "tag": tag, "command": portable_command(d.get("command")),
+                      "backend": d.get("backend"),
                       "train_seed": seed, "total_wall_s": d.get("total_wall_s")})
         for m0, r in d["methods"].items():
             m = m0 if tag is None else f"{m0}_{tag}"
@@ -120,7 +138,8 @@ def main(argv=None) -> int:
     except (ValueError, KeyError) as e:
         print(f"corruption_study: error: {e}", file=sys.stderr)
         return 2
-    args = argv if argv is not None else sys.argv[1:]
+    args = [t.split("=", 1)[0] + "=" + Path(t.split("=", 1)[1]).name if "=/" in t
+            else Path(t).name if t.startswith("/") else t for t in (argv if argv is not None else sys.argv[1:])]
     out["command"] = "python -m order_jax.experiments.corruption_study " + " ".join(args)
     out["revision"] = git_revision()
     out["note"] = a.note
