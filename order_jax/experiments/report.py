@@ -273,7 +273,6 @@ def maze_umaze_quick(read) -> str:
 
 
 CORRUPT_FILE = "corrupt-hopper-quick.json"
-NOISE_AWARE_FILE = "corrupt-noise-aware-hopper-quick.json"
 # Under the corruption scenarios every factor is observed: the raw fills act alike, and ORDER
 # acts as its oracle does on the corrupted readings (docs/EVAL.md, "Beyond masks").
 CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
@@ -307,10 +306,6 @@ def _corruption_table(read, name: str, sym: str = "s") -> str:
 
 def corrupt_hopper_quick(read) -> str:
     return _corruption_table(read, CORRUPT_FILE)
-
-
-def corrupt_noise_aware(read) -> str:
-    return _corruption_table(read, NOISE_AWARE_FILE)
 
 
 TABLES: dict[str, Table] = {
