@@ -370,6 +370,42 @@ def multihost_params(read) -> str:
                       f"{d['leaves_equal']} of {d['leaves']}", f"{d['max_abs_difference']:.2g}"]])
 
 
+CORRUPT_FILE = "corrupt-hopper-quick.json"
+# Under the corruption scenarios every factor is observed: the raw fills act alike, and ORDER
+# acts as its oracle does on the corrupted readings (docs/EVAL.md, "Beyond masks").
+CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
+                  "order": "ORDER: h(Φ(õ))", "iql_fz": "IQL on õ (= IQL_FZ = IQL_FA)",
+                  "order_noise_aware": "ORDER, noise-aware proxy",
+                  "order-iql_fz": "ORDER − IQL, seed-paired",
+                  "order_noise_aware-order": "noise-aware − plain ORDER, seed-paired"}
+
+
+def _corruption_table(read, name: str, sym: str = "s") -> str:
+    """Methods (and seed-paired differences) × strengths (`sym` s, or η for mask scenarios)
+    per scenario of a corruption_study file."""
+    src = str(RESULTS / name)
+    d = read(src)
+    methods = _field(d, "methods", where=src)
+    strengths = _field(d, "ratios", where=src)
+    E = len(strengths)
+
+    def cells(mean, se, i):
+        return [f"{mean[i][j]:.1f}" if se is None else _pm(mean[i][j], se[i][j]) for j in range(E)]
+
+    rows = [["clean", CORRUPT_LABELS.get(m, m), _pm(c["score_mean"][0][0], c["score_se"][0][0])]
+            + [""] * (E - 1) for m, c in methods.items() if c["full_state"]]
+    for i, scen in enumerate(_field(d, "scenarios", where=src)):
+        rows += [[scen, CORRUPT_LABELS.get(m, m)] + cells(c["score_mean"], c["score_se"], i)
+                 for m, c in methods.items() if not c["full_state"]]
+        rows += [[scen, CORRUPT_LABELS.get(k, k)] + cells(p["mean"], p["se"], i)
+                 for k, p in d["paired"].items()]
+    return markdown(["scenario", "method"] + [f"{sym}={s:g}" for s in strengths], rows)
+
+
+def corrupt_hopper_quick(read) -> str:
+    return _corruption_table(read, CORRUPT_FILE)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -404,6 +440,7 @@ TABLES: dict[str, Table] = {
                                 multihost_overhead),
     "multihost-params": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
                               multihost_params),
+    "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
 }
 
 
