@@ -8,7 +8,7 @@ one row per chunk (mean metrics per seed) to a shared JSONL log (order_jax.run_l
 progress line with the phase's elapsed time and ETA, runs the caller's `after_chunk` hook
 (evaluation between chunks), then saves a checkpoint every `checkpoint_every` chunks and at
 the phase's end. Where the checkpoints live and how they are restored is the caller's
-(`Checkpoints`): the pipeline's are orbax folders, the extra methods' msgpack files.
+(`Checkpoints`); both the pipeline and the extra methods use order_jax.checkpoints (orbax).
 
   vmapped_chunk(update, sample, n, data_axes) -> chunk(state[S], data, keys[S]) -> (state, metrics[S, n])
   chunk_means(metrics) -> {name: [mean per seed]} ; format_means(means) -> one log line's metrics

@@ -20,9 +20,9 @@ Run directory:
                          on the run refuse it, saying so
   metrics.jsonl          one line per (phase, chunk): step, seconds, steps/s, mean metrics per seed
   eval.jsonl             with chunk_eval: one line per evaluation between chunks
-  checkpoints/<phase>/   orbax checkpoints of the vmapped phase state (the newest two); a resume
-                         falls back from an unreadable newest one to the one before, moving the
-                         unreadable one to checkpoints/<phase>.corrupt/
+  checkpoints/<phase>/   orbax checkpoints of the vmapped phase state (order_jax.checkpoints, the
+                         newest two); a resume falls back from an unreadable newest one to the
+                         one before, moving the unreadable one to checkpoints/<phase>.corrupt/
   policies/<method>/     what eval.py loads (order_jax.policy_io)
   summary.json           wall times and final metrics
 """
@@ -39,9 +39,8 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from order_jax import atomic, chunk_loop, iql, proxy, run_log, training, vq
+from order_jax import atomic, checkpoints, chunk_loop, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import fingerprint, formats
@@ -183,78 +182,7 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     }
 
 
-# ------------------------------------------------------------------- checkpoints & log
-
-
-def _manager(run_dir: Path, phase: str):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager(
-        (run_dir / "checkpoints" / phase).absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False, create=True))
-
-
-def _save(mngr, step: int, state) -> None:
-    import orbax.checkpoint as ocp
-
-    mngr.save(step, args=ocp.args.StandardSave(state), force=True)
-    mngr.wait_until_finished()
-
-
-def _short(e: BaseException, limit: int = 160) -> str:
-    """`Type: first line` of an exception, cut to `limit` characters (orbax and TensorStore
-    errors carry a multi-line spec dump that says nothing to a user)."""
-    first = (str(e).strip().splitlines() or [""])[0]
-    text = f"{type(e).__name__}: {first}"
-    return text if len(text) <= limit else text[: limit - 1] + "…"
-
-
-def _restore(mngr, step: int, like, run_dir: Path, phase: str):
-    import orbax.checkpoint as ocp
-
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-    try:
-        return mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-    except Exception as e:  # orbax raises many kinds; all mean "this checkpoint cannot be used"
-        raise CheckpointError(
-            f"{run_dir}/checkpoints/{phase}/{step}: cannot restore the {phase} checkpoint "
-            f"(corrupt, or written by another config): {_short(e)}") from e
-
-
-def _restore_newest_intact(mngr, like, run_dir: Path, phase: str, log):
-    """(manager, step, state) from the newest checkpoint of `phase` that restores; (manager,
-    None, like) when there is none. Unreadable newer ones are moved aside to
-    checkpoints/<phase>.corrupt/ (so the redone chunks can be saved under their steps again;
-    the caller holds the phase's lock). None intact: a CheckpointError naming the folder."""
-    steps = sorted(mngr.all_steps(), reverse=True)
-    bad: list[tuple[int, CheckpointError]] = []
-    for step in steps:
-        try:
-            state = _restore(mngr, step, like, run_dir, phase)
-        except CheckpointError as e:
-            bad.append((step, e))
-            log(f"[{phase}] checkpoint at step {step} cannot be restored ({_short(e.__cause__ or e)})")
-            continue
-        if bad:
-            mngr.close()
-            aside = run_dir / "checkpoints" / f"{phase}.corrupt"
-            for s, _ in bad:
-                aside.mkdir(parents=True, exist_ok=True)
-                dest, i = aside / str(s), 1
-                while dest.exists():
-                    dest, i = aside / f"{s}-{i}", i + 1
-                os.replace(run_dir / "checkpoints" / phase / str(s), dest)
-            log(f"[{phase}] falling back to the intact checkpoint at step {step}; moved the unreadable "
-                f"one(s) to {aside}")
-            mngr = _manager(run_dir, phase)  # a fresh manager: the old one still lists the moved steps
-        return mngr, step, state
-    if bad:
-        raise CheckpointError(
-            f"{run_dir / 'checkpoints' / phase}: no intact {phase} checkpoint (steps "
-            f"{', '.join(str(s) for s, _ in bad)} cannot be restored: {_short(bad[0][1].__cause__ or bad[0][1])}); "
-            f"delete that folder to train the {phase} phase again from its start (the same seeds "
-            "give the same numbers, so the phases trained on it stay valid)")
-    return mngr, None, like
+# ------------------------------------------------------------------- run directory
 
 
 CONFIG_FILE, FAILED_FILE, FINGERPRINT_KEY = "config.json", "failed.json", "dataset_fingerprint"
@@ -391,16 +319,6 @@ def _check_inputs(run_dir: Path, name: str, available, evaluating: bool) -> None
             + "; train it before, or in the same call")
 
 
-class _OrbaxCheckpoints:
-    """chunk_loop's checkpoint store for a pipeline phase: orbax, one folder per step."""
-
-    def __init__(self, mngr):
-        self.mngr = mngr
-
-    def save(self, chunks_done: int, step: int, state) -> None:
-        _save(self.mngr, step, state)
-
-
 class _Run:
     """What one `train` call shares between its phases: the config, data, compiled chunks,
     logs, the evaluator and `deps` (the states of the phases complete so far)."""
@@ -436,21 +354,21 @@ def _restore_if_complete(run: _Run, name: str) -> bool:
     if any(d not in run.deps for d in DEPENDS[name]):
         log(f"[{name}] not trained by this call (nor are the phases it reads complete)")
         return False
-    mngr, total = _manager(run_dir, name), run.cfg.phase_steps()[name]
-    latest = mngr.latest_step()
+    store, total = checkpoints.PhaseCheckpoints(run_dir, name), run.cfg.phase_steps()[name]
+    latest = store.latest_step()
     try:
         if latest == total:
-            run.deps[name] = _restore(mngr, latest, run.init_state(name), run_dir, name)
+            run.deps[name] = store.restore(latest, run.init_state(name))
             log(f"[{name}] complete in the run directory; restored")
             return True
         log(f"[{name}] not trained by this call (at step {latest or 0} of {total})")
         return False
     except CheckpointError as e:  # left as it is: only a call training the phase repairs it
-        log(f"[{name}] its final checkpoint cannot be restored ({_short(e.__cause__ or e)}); a call "
-            f"that trains {name} falls back to an intact one")
+        log(f"[{name}] its final checkpoint cannot be restored ({checkpoints.short_error(e.__cause__ or e)}); "
+            f"a call that trains {name} falls back to an intact one")
         return False
     finally:
-        mngr.close()
+        store.close()
 
 
 def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
@@ -460,19 +378,18 @@ def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
     total, chunk = cfg.phase_steps()[name], cfg.chunk_of(name)
     state = run.init_state(name)
     with run_log.phase_lock(run_dir, name):
-        mngr, done_chunks = _manager(run_dir, name), 0
+        store, done_chunks = checkpoints.PhaseCheckpoints(run_dir, name), 0
         if run.resume:
-            mngr, latest, state = _restore_newest_intact(mngr, state, run_dir, name, log)
+            latest, state = store.restore_newest_intact(state, log)
             if latest is not None:
                 done_chunks = latest // chunk
                 log(f"[{name}] resumed at step {latest}")
         run.metrics_log.keep_chunks_before(name, done_chunks)
         run.eval_log.keep_chunks_before(name, done_chunks)
         phase_data = run.inits[name][1](run.deps)
-        store = _OrbaxCheckpoints(mngr)
 
         def on_nonfinite(c, bad):
-            store.mngr.close()
+            store.close()
             _mark_failed(run_dir, name, c, bad, run.data)
 
         def evaluate(c, step, state, n_chunks):
@@ -490,7 +407,7 @@ def _train_phase(run: _Run, name: str, stop_after: int | None) -> bool:
             after_chunk=evaluate, stop_after=stop_after)
         if stopped:
             return True
-        store.mngr.close()
+        store.close()
     run.wall[name] = time.time() - t0
     run.deps[name] = state
     return False
@@ -576,53 +493,22 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     return summary
 
 
-def seed_run_dirs(run_dir: Path, seeds) -> dict[int, Path]:
-    """Where each training seed's policies live: RUN_DIR itself for a one-seed run; for
-    several seeds RUN_DIR/seed-<s> each (RUN_DIR/policies then holds the first seed's)."""
-    if len(seeds) == 1:
-        return {int(seeds[0]): Path(run_dir)}
-    return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
-
-
-def policy_targets(run_dir: Path, seeds) -> list[tuple[int, Path]]:
-    """(seed index, folder) for every folder a run saves policies into: each training seed's
-    (seed_run_dirs), and for several seeds RUN_DIR itself, holding the first seed's."""
-    targets = [(i, out) for i, out in enumerate(seed_run_dirs(run_dir, seeds).values())]
-    return targets + ([(0, Path(run_dir))] if len(seeds) > 1 else [])
-
-
-def take_seed(tree, j: int):
-    """Seed j's slice of a vmapped pytree, taken on the host: indexing device arrays leaf by
-    leaf would compile one tiny program per leaf shape (tens of seconds on this CPU)."""
-    return jax.tree.map(lambda x: np.asarray(x)[j], tree)
-
-
 def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int) -> list[str]:
     """Writes, per training seed, the policies for eval.py whose phases are in `deps`: oracle /
     order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names."""
     from order_jax import policy_io
 
-    written = (["oracle", "order"] if all(p in deps for p in ("vq", "head", "proxy")) else []) \
-        + (["iql_fz", "iql_fa", "iql_oracle"] if "raw" in deps else [])
     d = cfg.to_dict()
     common = {"env": cfg.env, "obs_dim": obs_dim, "act_dim": act_dim, "dataset": cfg.dataset}
-    order_cfgs = {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}
-    for j, out in policy_targets(run_dir, cfg.seeds):
-        take = lambda tree: take_seed(tree, j)  # noqa: E731
-        seed_meta = {**common, "train_seed": int(cfg.seeds[j])}
-        if "order" in written:
-            order_params = {"vq": take(deps["vq"].params), "proxy": take(deps["proxy"].params),
-                            "actor": take(deps["head"].actor.params)}
-            policy_io.save_policy(out, "oracle", "order", order_params,
-                                  {**seed_meta, "configs": order_cfgs, "full_state": True})
-            policy_io.save_policy(out, "order", "order", order_params, {**seed_meta, "configs": order_cfgs})
-        if "raw" not in deps:
-            continue
-        raw_params = take(deps["raw"].actor.params)
-        policy_io.save_policy(out, "iql_fz", "raw", raw_params,
-                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "zero"})
-        policy_io.save_policy(out, "iql_fa", "raw", raw_params,
-                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "last"})
-        policy_io.save_policy(out, "iql_oracle", "raw", raw_params,
-                              {**seed_meta, "configs": {"iql": d["raw"]}, "fill": "none"})
-    return written
+    exports = []
+    if all(p in deps for p in ("vq", "head", "proxy")):
+        order_params = {"vq": deps["vq"].params, "proxy": deps["proxy"].params,
+                        "actor": deps["head"].actor.params}
+        order_spec = {**common, "configs": {"vq": d["vq"], "proxy": d["proxy"], "iql": d["head"]}}
+        exports += [policy_io.Export("oracle", "order", order_params, {**order_spec, "full_state": True}),
+                    policy_io.Export("order", "order", order_params, order_spec)]
+    if "raw" in deps:
+        raw_spec = {**common, "configs": {"iql": d["raw"]}}
+        exports += [policy_io.Export(name, "raw", deps["raw"].actor.params, {**raw_spec, "fill": fill})
+                    for name, fill in (("iql_fz", "zero"), ("iql_fa", "last"), ("iql_oracle", "none"))]
+    return policy_io.export_per_seed(run_dir, cfg.seeds, exports)

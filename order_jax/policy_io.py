@@ -23,6 +23,10 @@ order_jax.experiments do:
 Method names used by the pipeline: "oracle", "order", "iql_fz", "iql_fa" (later "iql_r", ...).
 
   save_policy(run_dir, method, kind, params, spec) -> folder path
+  Export(method, kind, params, spec)   one method of a training run, params vmapped over seeds
+  export_per_seed(run_dir, seeds, exports) -> methods written   every training seed's policies,
+                                       for the pipeline's methods and the extra methods alike
+  seed_run_dirs(run_dir, seeds) ; policy_targets(run_dir, seeds) ; take_seed(tree, j)
   load_policies(run_dir, methods=None, env=None) -> {method: (Policy, params, spec)}
   full_state(spec) -> bool   whether the evaluator must hand this policy the full state
 """
@@ -34,9 +38,11 @@ import hashlib
 import json
 import re
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import serialization
 
 # policies registers the "raw" and "order" kinds; policy_io knows kinds only from the registry.
@@ -96,6 +102,48 @@ def save_policy(run_dir, method: str, kind: str, params, spec: dict) -> Path:
     atomic.write_bytes(folder / PARAMS_FILE, blob)
     atomic.write_bytes(folder / SPEC_FILE, text.encode())
     return folder
+
+
+class Export(NamedTuple):
+    """One method of a training run: `params` vmapped over its training seeds (leading axis S;
+    a leaf shared by every seed is broadcast to it), `spec` as for save_policy without the
+    seed's "train_seed"."""
+    method: str
+    kind: str
+    params: Any
+    spec: dict
+
+
+def seed_run_dirs(run_dir, seeds) -> dict[int, Path]:
+    """Where each training seed's policies live: RUN_DIR itself for a one-seed run; for
+    several seeds RUN_DIR/seed-<s> each (RUN_DIR/policies then holds the first seed's)."""
+    if len(seeds) == 1:
+        return {int(seeds[0]): Path(run_dir)}
+    return {int(s): Path(run_dir) / f"seed-{int(s)}" for s in seeds}
+
+
+def policy_targets(run_dir, seeds) -> list[tuple[int, Path]]:
+    """(seed index, folder) for every folder a run saves policies into: each training seed's
+    (seed_run_dirs), and for several seeds RUN_DIR itself, holding the first seed's."""
+    targets = [(i, out) for i, out in enumerate(seed_run_dirs(run_dir, seeds).values())]
+    return targets + ([(0, Path(run_dir))] if len(seeds) > 1 else [])
+
+
+def take_seed(tree, j: int):
+    """Seed j's slice of a vmapped pytree, taken on the host: indexing device arrays leaf by
+    leaf would compile one tiny program per leaf shape (tens of seconds on this CPU)."""
+    return jax.tree.map(lambda x: np.asarray(x)[j], tree)
+
+
+def export_per_seed(run_dir, seeds, exports) -> list[str]:
+    """Saves every Export for each training seed into policy_targets(run_dir, seeds), the
+    seed's slice of its params with spec["train_seed"]; returns the methods written."""
+    exports = [e._replace(params=jax.device_get(e.params)) for e in exports]
+    for j, out in policy_targets(run_dir, seeds):
+        for e in exports:
+            save_policy(out, e.method, e.kind, take_seed(e.params, j),
+                        {**e.spec, "train_seed": int(seeds[j])})
+    return [e.method for e in exports]
 
 
 def _json_default(o):

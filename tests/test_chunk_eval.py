@@ -77,7 +77,7 @@ def test_last_row_of_each_phase_equals_the_evaluator_on_the_saved_policy(runs):
                                      ("proxy", "order", CE.scenario, CE.eta)):
         sweep = evaluate.SweepConfig(scenarios=(scen,), ratios=(eta,), seeds=(CE.seed,),
                                      episodes=CE.episodes, episode_length=CE.episode_length)
-        for i, d in enumerate(pipeline.seed_run_dirs(run_dir, cfg.seeds).values()):
+        for i, d in enumerate(policy_io.seed_run_dirs(run_dir, cfg.seeds).values()):
             policy, params, spec = policy_io.load_policy(d, method, env="hopper")
             res = evaluate.evaluate("hopper", policy, params, sweep, env=env, log=None,
                                     full_state=policy_io.full_state(spec))

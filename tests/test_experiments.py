@@ -53,7 +53,7 @@ def trained(tmp_path_factory):
     run_dir = root / "run"
     # raw_proxy reads the pipeline's raw IQL actor (saved as iql_fz); an untrained one of the
     # tiny config stands in for it here, so the test does not train the whole pipeline.
-    for seed, d in pipeline.seed_run_dirs(run_dir, SEEDS).items():
+    for seed, d in policy_io.seed_run_dirs(run_dir, SEEDS).items():
         actor = iql.init(jax.random.PRNGKey(seed), cfg.raw, M, A).actor.params
         policy_io.save_policy(d, "iql_fz", "raw", actor, {
             "env": "hopper", "obs_dim": M, "act_dim": A, "fill": "zero",
@@ -67,7 +67,7 @@ def test_every_method_is_saved_per_seed_and_loads(trained):
     cfg, run_dir, summary = trained
     kinds = {"iql_r": "iql_r", "iql_r_fixed": "iql_r", "continuous": "continuous", "raw_proxy": "raw_proxy"}
     firsts = {}
-    for seed, d in pipeline.seed_run_dirs(run_dir, SEEDS).items():
+    for seed, d in policy_io.seed_run_dirs(run_dir, SEEDS).items():
         loaded = policy_io.load_policies(d, list(kinds), env="hopper")
         for m, (_, params, spec) in loaded.items():
             assert spec["kind"] == kinds[m] and spec["train_seed"] == seed
@@ -272,6 +272,44 @@ def test_a_killed_phase_resumes_from_its_checkpoint_and_repeats_the_uninterrupte
     assert len(runs) == 5
 
 
+def test_an_extra_phase_falls_back_from_a_corrupt_newest_checkpoint_as_the_pipeline_does(tmp_path):
+    """The extra methods' phases use the pipeline's orbax store: killed in chunk 4 of 5 (saves
+    after chunks 1 and 3, steps 20 and 40), the newest checkpoint garbled, the resumed phase
+    moves it aside, resumes at step 20 and still ends in the uninterrupted state, which the toy
+    chunk's closed form gives: x_c = 2 x_{c-1} + u_c, u_c = uniform(fold_in(key, c))."""
+    def chunk_fn(state, data, keys):
+        draw = jax.vmap(lambda k: jax.random.uniform(k))(keys)
+        return {"x": state["x"] * 2.0 + draw}, {"toy/m": jnp.stack([draw, draw], 1)}
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
+    want = np.zeros(2)
+    for c in range(5):
+        want = 2.0 * want + np.array([float(jax.random.uniform(jax.random.fold_in(k, c))) for k in keys])
+    calls = []
+
+    def killed(state, data, ks):
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return chunk_fn(state, data, ks)
+
+    log_path, lines = tmp_path / "experiments.jsonl", []
+    run = lambda fn: phases._run_phase("toy", fn, {"x": jnp.zeros(2)}, None, keys, 50, 10, log_path,  # noqa: E731
+                                       lines.append, 2, {"config": "toy"}, 2)
+    with pytest.raises(KeyboardInterrupt):
+        run(killed)
+    folder = tmp_path / "checkpoints" / "extras-toy"
+    assert sorted(p.name for p in folder.iterdir() if p.name.isdigit()) == ["20", "40"]
+    for f in (folder / "40").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    resumed = run(chunk_fn)
+    text = "\n".join(lines)
+    assert "falling back to the intact checkpoint at step 20" in text and "resumed at step 20" in text
+    assert (tmp_path / "checkpoints" / "extras-toy.corrupt" / "40").is_dir()
+    np.testing.assert_allclose(np.asarray(resumed["x"]), want, rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_generated_trajectories_record_the_full_state_the_masked_policy_drives():
     """alignment.generate against a numpy loop of ToyEnv: the policy acts on the masked state
@@ -349,7 +387,7 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
             for r in csv.DictReader((out / "results.csv").read_text().splitlines())}
     for method, folder in (("order", "main"), ("iql_r", "main"), ("order", "k5")):
         key = method if folder == "main" else "order_k5"
-        for seed, d in pipeline.seed_run_dirs(out / folder, (0, 1)).items():
+        for seed, d in policy_io.seed_run_dirs(out / folder, (0, 1)).items():
             pol, params, spec = policy_io.load_policy(d, method, env="hopper")
             res = evaluate.evaluate("hopper", pol, params, evaluate.SweepConfig(seeds=(seed,), **kw),
                                     env=ToyEnv(), full_state=policy_io.full_state(spec), log=None)

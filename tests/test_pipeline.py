@@ -241,7 +241,7 @@ def test_raw_phase_alone_writes_the_raw_state_baselines(run_a, data_path, tmp_pa
     got = pipeline.train(_cfg(data_path), out, log=lambda s: None, phases=("raw",))
     assert got["pending"] == ["vq", "head", "proxy"] and not (out / "summary.json").exists()
     assert got["policies"] == ["iql_fz", "iql_fa", "iql_oracle"]
-    for seed_dir in [out, *pipeline.seed_run_dirs(out, (0, 1)).values()]:
+    for seed_dir in [out, *policy_io.seed_run_dirs(out, (0, 1)).values()]:
         assert policy_io.list_methods(seed_dir) == ["iql_fa", "iql_fz", "iql_oracle"]
     _assert_same_policies(out, run_dir, methods=got["policies"])
 

@@ -71,7 +71,7 @@ def _data(run_dir: Path):
         raise FileNotFoundError(f"{path}: not a pipeline run directory (no config.json)")
     cfg, _ = pipeline.read_run_config(run_dir)
     data, *_ = pipeline.load_data(cfg)
-    return data, pipeline.seed_run_dirs(run_dir, cfg.seeds)
+    return data, policy_io.seed_run_dirs(run_dir, cfg.seeds)
 
 
 def _predictions(variant: str, policy_spec, params, w, mask):

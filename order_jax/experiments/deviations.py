@@ -144,11 +144,11 @@ def _order_variants(spec_cfgs):
 def evaluate_dir(run_dir: Path, seeds, sweep_kw: dict, env, log=print, methods=EVAL_METHODS) -> dict:
     """{method: curve} for oracle, order (sampled), order_argmax (those in `methods`) on
     every training seed."""
-    from order_jax import evaluate, pipeline, policy_io
+    from order_jax import evaluate, policy_io
     from order_jax.experiments.reproduce import aggregate
 
     per = {m: {} for m in methods}
-    for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
+    for seed, d in policy_io.seed_run_dirs(run_dir, seeds).items():
         if "oracle" in methods:
             oracle, params, spec = policy_io.load_policy(d, "oracle", env="hopper")
             cfg = evaluate.SweepConfig(seeds=(seed,), **{**sweep_kw, "ratios": (0.0,)})
@@ -216,7 +216,7 @@ def position_accuracy(run_dir: Path, seeds, eta: float = 0.5, batch: int = 64, l
     length = min(int(np.asarray(episodes.last - episodes.first).max()) + 1, POSITION_EDGES[-1])
     fn = _pos_fn(cfg)
     params = {s: policy_io.load_policy(d, "order", env=cfg.env)[1]
-              for s, d in pipeline.seed_run_dirs(run_dir, seeds).items()}
+              for s, d in policy_io.seed_run_dirs(run_dir, seeds).items()}
     out = {}
     for si, scen in enumerate(masks.SCENARIOS):
         correct = np.zeros((len(params), len(POSITION_EDGES) - 1))
@@ -345,7 +345,7 @@ def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
     data, *_ = pipeline.load_data(cfg)
     obs = np.asarray(data.observations)[::every]
     per = []
-    for seed, d in pipeline.seed_run_dirs(run_dir, seeds).items():
+    for seed, d in policy_io.seed_run_dirs(run_dir, seeds).items():
         vp = policy_io.load_policy(d, "oracle", env=cfg.env)[1]["vq"]
         idx = vq.encode_indices(vp, cfg.vq, jnp.asarray(obs))
         z = np.asarray(vq.lookup(vp, idx))                                     # [n, M, D]

@@ -5,7 +5,8 @@ jitted call, vmapped over training seeds — driven by the pipeline's host loop
 refuses non-finite metrics and saves resumable checkpoints every `checkpoint_every` chunks.
 
 Methods (saved with `policy_io.save_policy` under RUN_DIR/policies/<method>/, per training
-seed in `pipeline.seed_run_dirs(RUN_DIR, seeds)` exactly as the pipeline saves ORDER):
+seed in `policy_io.seed_run_dirs(RUN_DIR, seeds)` by `policy_io.export_per_seed`, as the
+pipeline saves ORDER):
 
   iql_r        recurrent IQL (baselines.recurrent_iql) on masked windows (training masks)
   iql_r_norew  iql_r without the previous reward among its inputs (RecurrentIQLConfig.prev_reward
@@ -32,13 +33,14 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from order_jax import atomic, chunk_loop, iql, pipeline, policy_io, policy_spec, proxy, run_log, training, vq
+from order_jax import (atomic, checkpoints, chunk_loop, iql, pipeline, policy_io, policy_spec, proxy,
+                       run_log, training, vq)
 from order_jax.baselines import continuous as C
 from order_jax.baselines import raw_proxy as RP
 from order_jax.baselines import recurrent_iql as R
@@ -156,47 +158,31 @@ def fixed_mask(num_factors: int, ratio: float, seed: int) -> tuple:
 # ----------------------------------------------------------------------------- the loop
 
 
-def _checkpoint_path(log_path: Path, name: str) -> Path:
-    return log_path.parent / "checkpoints" / f"extras-{name}.msgpack"
+def _ident_path(run_dir: Path, name: str) -> Path:
+    return run_dir / "checkpoints" / f"extras-{name}.json"
 
 
-def _checkpointed(name: str, state, log_path: Path, ident: dict, log: Callable):
-    """(state, chunks done) from the phase's checkpoint when it was written by the same
-    config and seeds (`ident`), else (state, 0)."""
-    from flax import serialization
-
-    path = _checkpoint_path(log_path, name)
-    meta_path = path.with_suffix(".json")
-    if not (path.exists() and meta_path.exists()):
-        return state, 0
+def _resumable(name: str, state, run_dir: Path, ident: dict, log: Callable):
+    """(checkpoint store, state, chunks done): the phase's orbax checkpoints (the pipeline's
+    store, order_jax.checkpoints, in checkpoints/extras-<name>/) resumed from the newest intact
+    one when the file beside them names this call's config and seeds (`ident`); checkpoints of
+    another config, or of none recorded, are discarded and the phase starts over."""
+    store, path = checkpoints.PhaseCheckpoints(run_dir, f"extras-{name}"), _ident_path(run_dir, name)
     try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError:
-        return state, 0
-    if meta.get("ident") != ident:
-        log(f"[{name}] checkpoint {path} is from another config or seeds; starting over")
-        return state, 0
-    saved = serialization.from_bytes({"chunks": np.int64(0), "state": state}, path.read_bytes())
-    log(f"[{name}] resumed from {path} after {int(saved['chunks'])} chunks")
-    return saved["state"], int(saved["chunks"])
-
-
-class _MsgpackCheckpoints:
-    """chunk_loop's checkpoint store for an extra method's phase: the vmapped state after
-    `chunks` chunks, with that count in the same msgpack (one atomic write, so a kill leaves
-    the state and its count together); the meta file beside it names the config and seeds
-    that wrote it (`ident`), and a later call resumes only from its own config's checkpoint."""
-
-    def __init__(self, name: str, log_path: Path, ident: dict):
-        self.path, self.ident = _checkpoint_path(log_path, name), ident
-
-    def save(self, chunks_done: int, step: int, state) -> None:
-        from flax import serialization
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        atomic.write_json(self.path.with_suffix(".json"), {"ident": self.ident})
-        atomic.write_bytes(self.path, serialization.to_bytes({"chunks": np.int64(chunks_done),
-                                                              "state": jax.device_get(state)}))
+        saved = json.loads(path.read_text()).get("ident")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        saved = None
+    if saved != ident:
+        if store.all_steps():
+            log(f"[{name}] checkpoints in {store.folder} are from another config or seeds; starting over")
+        store.discard()
+        atomic.write_json(path, {"ident": ident})   # before the first save: a save is always this ident's
+        return store, state, 0
+    step, state = store.restore_newest_intact(state, log)
+    if step is None:
+        return store, state, 0
+    log(f"[{name}] resumed at step {step}")
+    return store, state, step
 
 
 def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chunk: int,
@@ -207,18 +193,22 @@ def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chu
     many chunks and a later call with the same `ident` resumes after the last save (chunk c
     always runs with fold_in(key, c), so a resumed phase repeats the uninterrupted one's
     numbers). The log keeps each chunk's row once."""
-    rows = run_log.Log(log_path)
-    with run_log.phase_lock(log_path.parent, f"extras-{name}"):
-        start = 0
+    rows, run_dir = run_log.Log(log_path), log_path.parent
+    with run_log.phase_lock(run_dir, f"extras-{name}"):
+        store, start = None, 0
         if checkpoint_every:
-            state, start = _checkpointed(name, state, log_path, ident, log)
+            store, state, step = _resumable(name, state, run_dir, ident, log)
+            start = step // chunk
         rows.keep_chunks_before(name, start)
-        # on_nonfinite does nothing more: run_chunks then raises FloatingPointError naming them.
-        state, _ = chunk_loop.run_chunks(
-            name, chunk_fn, state, data, keys, total=total, chunk=chunk, n_seeds=n_seeds, start=start,
-            rows=rows, log=log, on_nonfinite=lambda c, bad: None,
-            checkpoints=_MsgpackCheckpoints(name, log_path, ident) if checkpoint_every else None,
-            checkpoint_every=checkpoint_every)
+        try:
+            # on_nonfinite does nothing more: run_chunks then raises FloatingPointError naming them.
+            state, _ = chunk_loop.run_chunks(
+                name, chunk_fn, state, data, keys, total=total, chunk=chunk, n_seeds=n_seeds,
+                start=start, rows=rows, log=log, on_nonfinite=lambda c, bad: None,
+                checkpoints=store, checkpoint_every=checkpoint_every)
+        finally:
+            if store is not None:
+                store.close()
     return state
 
 
@@ -234,7 +224,7 @@ def _init_keys(keys):
 def _raw_actors(train_cfg: TrainConfig, run_dir: Path):
     """The pipeline's raw IQL actor (saved as iql_fz) of every training seed, stacked [S, ...]."""
     actors, iql_cfg = [], None
-    for seed, d in pipeline.seed_run_dirs(run_dir, train_cfg.seeds).items():
+    for seed, d in policy_io.seed_run_dirs(run_dir, train_cfg.seeds).items():
         try:
             _, params, spec = policy_io.load_policy(d, "iql_fz", env=train_cfg.env)
         except policy_io.PolicyFileError as e:
@@ -339,29 +329,29 @@ def train_extras(train_cfg: TrainConfig, exp_cfg: ExperimentConfig, run_dir, met
             (None, None), init, (episodes, enc))
 
     # ---- save, per training seed (and RUN_DIR/policies = first seed for a multi-seed run)
-    common = {"env": train_cfg.env, "obs_dim": int(M), "act_dim": int(A), "dataset": train_cfg.dataset}
+    common = {"env": train_cfg.env, "obs_dim": int(M), "act_dim": int(A), "dataset": train_cfg.dataset,
+              "experiment_preset": exp_cfg.preset}
     cd = policy_io.config_dict
-    states, raw_actor = jax.device_get((states, raw_actor))
-    enc = jax.device_get(RP.encoder_from_data(obs))
-    for j, out in pipeline.policy_targets(run_dir, train_cfg.seeds):
-        take = lambda tree: pipeline.take_seed(tree, j)  # noqa: E731
-        meta = {**common, "train_seed": int(train_cfg.seeds[j]), "experiment_preset": exp_cfg.preset}
-        for name in RECURRENT:
-            if name in states:
-                extra = {"fixed_mask": list(rcfgs[name].fixed_mask)} if rcfgs[name].fixed_mask else {}
-                policy_io.save_policy(out, name, "iql_r", R.policy_params(take(states[name])),
-                                      {**meta, **extra, "configs": {"iql_r": cd(rcfgs[name])}})
-        if "cont_proxy" in states:
-            params = {"vae": take(states["vae"].params), "proxy": take(states["cont_proxy"].params),
-                      "actor": take(states["cont_head"].actor.params)}
-            policy_io.save_policy(out, "continuous", "continuous", params, {
-                **meta, "configs": {"vae": cd(exp_cfg.vae), "proxy": cd(exp_cfg.cont_proxy),
-                                    "iql": cd(exp_cfg.cont_head)}})
-        if "raw_proxy" in states:
-            params = {"enc": enc, "proxy": take(states["raw_proxy"].params),
-                      "actor": take(raw_actor)}
-            policy_io.save_policy(out, "raw_proxy", "raw_proxy", params, {
-                **meta, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}})
+    exports = []
+    for name in RECURRENT:
+        if name in states:
+            extra = {"fixed_mask": list(rcfgs[name].fixed_mask)} if rcfgs[name].fixed_mask else {}
+            exports.append(policy_io.Export(name, "iql_r", R.policy_params(states[name]),
+                                            {**common, **extra, "configs": {"iql_r": cd(rcfgs[name])}}))
+    if "cont_proxy" in states:
+        params = {"vae": states["vae"].params, "proxy": states["cont_proxy"].params,
+                  "actor": states["cont_head"].actor.params}
+        exports.append(policy_io.Export("continuous", "continuous", params, {
+            **common, "configs": {"vae": cd(exp_cfg.vae), "proxy": cd(exp_cfg.cont_proxy),
+                                  "iql": cd(exp_cfg.cont_head)}}))
+    if "raw_proxy" in states:
+        # the encoder is the data's, one for every seed: broadcast to the seeds' axis
+        enc = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (S, *np.shape(x))),
+                           RP.encoder_from_data(obs))
+        params = {"enc": enc, "proxy": states["raw_proxy"].params, "actor": raw_actor}
+        exports.append(policy_io.Export("raw_proxy", "raw_proxy", params, {
+            **common, "configs": {"proxy": cd(exp_cfg.raw_proxy), "iql": cd(raw_iql_cfg)}}))
+    policy_io.export_per_seed(run_dir, train_cfg.seeds, exports)
     # Methods trained earlier into this run dir with the same config stay listed, so methods
     # can be trained by separate calls (one per method) and reproduce still reuses them all.
     done = set(methods) | set(earlier.get("methods", ()))

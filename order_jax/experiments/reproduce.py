@@ -164,10 +164,10 @@ def _cache_key(run_dir: Path, seeds, env_name: str, env, method: str, sweep_kw: 
     import hashlib
 
     import order_jax
-    from order_jax import pipeline
+    from order_jax import policy_io
 
     specs = {}
-    for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
+    for seed, d in policy_io.seed_run_dirs(Path(run_dir), seeds).items():
         path = d / "policies" / method / "spec.json"
         if not path.exists():
             return None
@@ -183,7 +183,7 @@ def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=Non
     Each training seed s is evaluated with SweepConfig(seeds=(s,), **sweep_kw), so every method
     of one seed sees the same start states and masks. With `cache_dir`, a curve whose inputs
     (_cache_key) match a file there is read back instead of re-run; new curves are written."""
-    from order_jax import envs, evaluate, pipeline, policy_io
+    from order_jax import envs, evaluate, policy_io
 
     log = log or (lambda *_: None)
     env = env if env is not None else envs.make_env(env_name)
@@ -204,7 +204,7 @@ def evaluate_run(run_dir, seeds, env_name: str, methods, sweep_kw: dict, env=Non
                     out[m] = cached["curve"]
                     continue
         per_seed = {}
-        for seed, d in pipeline.seed_run_dirs(Path(run_dir), seeds).items():
+        for seed, d in policy_io.seed_run_dirs(Path(run_dir), seeds).items():
             policy, params, spec = policy_io.load_policy(d, m, env=env_name)
             cfg = evaluate.SweepConfig(seeds=(seed,), **sweep_kw)
             log(f"[reproduce] eval {m} seed {seed} ({d})")
