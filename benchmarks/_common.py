@@ -10,20 +10,19 @@
 * `measure_peak(sizes)` is this CPU's float32 matmul throughput in jax (the roofline peak);
 * `dense_flops` / `mlp_flops` count matmul FLOPs from layer shapes;
 * `markdown_table` renders rows as a markdown table; `machine_info` says where a run happened;
-* `git_revision()` is the short commit of the checkout a result was measured on;
-* `write_json_atomic` writes a results file atomically (temp file in the same dir + os.replace).
+
+Result files record the checkout's revision with order_jax.revision.git_revision and are
+written with order_jax.atomic.write_json, as the project's other result files are.
 
 No timing here asserts anything: these helpers only measure and print.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
 import statistics
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Sequence
@@ -212,30 +211,3 @@ def machine_info() -> dict:
         "loadavg_start": os.getloadavg(),
     }
     return info
-
-
-def write_json_atomic(path: str, obj) -> None:
-    """Writes `obj` as JSON to `path` atomically (temp file in the same directory)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, default=float)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def git_revision() -> str:
-    """Short git commit of this checkout ('unknown' outside git), for result files."""
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)),
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"

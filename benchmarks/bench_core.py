@@ -37,9 +37,9 @@ import jax.numpy as jnp  # noqa: E402
 
 from _common import (  # noqa: E402
     block, compile_aot, machine_info, markdown_table, measure, measure_group, measure_peak,
-    mlp_flops, write_json_atomic,
+    mlp_flops,
 )
-from order_jax import iql, masks, proxy, vq  # noqa: E402
+from order_jax import atomic, iql, masks, proxy, vq  # noqa: E402
 
 BLOCKS = ("peak", "quantize", "masks", "iql", "proxy")
 OBS_DIM, ACT_DIM = 11, 3  # hopper
@@ -592,8 +592,8 @@ def main(argv=None) -> Results:
     info["loadavg_end"] = os.getloadavg()
     print_tables(res, info)
     if args.json:
-        write_json_atomic(args.json, {"info": info, "rows": res.rows, "peers": res.peers,
-                                      "notes": res.notes})
+        atomic.write_json(args.json, {"info": info, "rows": res.rows, "peers": res.peers,
+                                      "notes": res.notes}, default=float)
     return res
 
 

@@ -50,7 +50,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import _common  # noqa: E402
-from order_jax import atomic, envs, evaluate, iql, policies  # noqa: E402
+from order_jax import atomic, envs, evaluate, iql, policies, revision  # noqa: E402
 
 
 def native_model(env, spec):
@@ -153,7 +153,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.batch < 1 or (a.steps is not None and a.steps < 1) or (a.repeats is not None and a.repeats < 1):
         p.error("--batch, --steps and --repeats must be >= 1")
-    revision = _common.git_revision()          # the code that runs, read before it does
+    git_rev = revision.git_revision()         # the code that runs, read before it does
     steps = a.steps or (100 if a.quick else 500)
     repeats = a.repeats or (1 if a.quick else 3)
     spec = envs.get_spec("hopper")
@@ -214,7 +214,7 @@ def main(argv=None):
     ratio = med["mjx"] / med["batch"]
     if a.out:
         doc = {"command": " ".join(["python", "benchmarks/bench_eval.py"] + list(argv if argv is not None else sys.argv[1:])),
-               "git_revision": revision, "cores": N_CORES, "devices": len(devs), "batch": a.batch,
+               "git_revision": git_rev, "cores": N_CORES, "devices": len(devs), "batch": a.batch,
                "steps": steps, "repeats": repeats, "physics": spec.physics.as_dict(),
                "block_rows": sweep_cfg.block_rows, "compile_s": compile_s,
                "env_steps_per_s": {"mjx_sweep": rates["mjx"], "mujoco_batch": rates["batch"],

@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 
-from order_jax import config, pipeline  # noqa: E402
+from order_jax import atomic, config, pipeline  # noqa: E402
 
-from _common import machine_info, markdown_table, write_json_atomic  # noqa: E402
+from _common import machine_info, markdown_table  # noqa: E402
 
 
 def phase_rates(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, log=print) -> list[dict]:
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
         print(f"\n{preset}: {total:,.0f} s = {total / 3600:.2f} h of updates for {n} seed(s) "
               "(compile, checkpoints and logging not included)")
     if a.out:
-        write_json_atomic(a.out, {"machine": info, "rows": rows})
+        atomic.write_json(a.out, {"machine": info, "rows": rows}, default=float)
     return 0
 
 

@@ -23,16 +23,18 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from order_jax import xla_flags  # noqa: E402  (imports no JAX)
+
+xla_flags.set_host_devices(1, override=False)   # one device, unless XLA_FLAGS names a count
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import _common  # noqa: E402
-from order_jax import atomic, envs  # noqa: E402
+from order_jax import atomic, envs, revision  # noqa: E402
 from order_jax.data import behaviour, collect  # noqa: E402
 
 SETTINGS = {"default": envs.MJX_DEFAULT, "fast": envs.FAST}
@@ -127,7 +129,7 @@ def main(argv=None) -> int:
                   f"  {r['env_steps_per_s']:,.0f} env-steps/s", flush=True)
         rows += got
     out = {"command": "python benchmarks/physics_fidelity.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "git_revision": _common.git_revision(), "env": a.env, "role": a.role,
+           "git_revision": revision.git_revision(), "env": a.env, "role": a.role,
            "policy_step": behaviour.load_behaviour(a.env, a.role).info.get("step"),
            "machine": _common.machine_info(), "rows": rows}
     if a.out:

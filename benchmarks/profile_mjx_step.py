@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import _common  # noqa: E402
-from order_jax import atomic, envs, iql  # noqa: E402
+from order_jax import atomic, envs, iql, revision  # noqa: E402
 
 
 def main(argv=None):
@@ -101,7 +101,7 @@ def main(argv=None):
     if a.out:
         atomic.write_text(Path(a.out), json.dumps({
             "command": "python benchmarks/profile_mjx_step.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "git_revision": _common.git_revision(), "batch": B, "load_1min": os.getloadavg()[0], "stages": rows, "env_step_cost": info}, indent=1))
+            "git_revision": revision.git_revision(), "batch": B, "load_1min": os.getloadavg()[0], "stages": rows, "env_step_cost": info}, indent=1))
     return 0
 
 
