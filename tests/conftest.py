@@ -1,24 +1,53 @@
-"""Shared test settings: CPU JAX, and XLA compiling without its expensive optimisations.
+"""Shared test settings: CPU JAX, XLA compiling without its expensive optimisations, and one
+persistent compilation cache for the whole test session.
 
 Most of the suite's time is XLA compiling many small programs, not running them. The tests
 check values, not speed, so they compile with LLVM's optimisation level 0 and without XLA's
 expensive passes (about a third less CPU per compile here). The setting goes through
-XLA_FLAGS before JAX starts, so the subprocesses the tests launch (train.py, eval.py, the
-fault-injection children) get it too. A test that needs other XLA flags passes its own
-environment; one that clears XLA_FLAGS for a child (which then sets its own device count)
-puts ORDER_JAX_TEST_XLA_FLAGS there instead. ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
+XLA_FLAGS (order_jax.xla_flags, which imports no JAX) before JAX starts, so the subprocesses
+the tests launch (train.py, eval.py, the fault-injection children) get it too. A test that
+needs other XLA flags passes its own environment; one that clears XLA_FLAGS for a child
+(which then sets its own device count) puts ORDER_JAX_TEST_XLA_FLAGS there instead.
+ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
+
+The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are
+compiled by the test process and by the train.py / eval.py / collect processes it launches;
+a cache directory made fresh for each session (never the user's, so every session starts
+cold and no earlier run decides what compiles) is handed to JAX in this process and, through
+JAX_COMPILATION_CACHE_DIR and ORDER_JAX_COMPILE_CACHE (order_jax.compile_cache), to every
+child. A cached program is the same executable XLA would build again; what the tests check
+(values, files, messages) does not depend on whether it came from the cache. A test that
+must see a compile (a kill during one) removes the variables from its child's environment
+(`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs without it.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
+
+from order_jax import compile_cache, xla_flags  # neither imports JAX
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+FAST_COMPILE = {"xla_backend_optimization_level": "0", "xla_llvm_disable_expensive_passes": "true"}
+CACHE_VARS = ("JAX_COMPILATION_CACHE_DIR", compile_cache.ENV_VAR)
 
 if os.environ.get("ORDER_JAX_TEST_FULL_OPT") != "1":
-    _flags = os.environ.get("XLA_FLAGS", "").split()
-    _names = {f.split("=")[0] for f in _flags}
-    _flags += [f for f in FAST_COMPILE if f.split("=")[0] not in _names]
-    os.environ["XLA_FLAGS"] = " ".join(_flags)
+    for _name, _value in FAST_COMPILE.items():
+        xla_flags.set_flag(_name, _value)          # a value the caller set is kept
     # what a test's subprocess gets in place of XLA_FLAGS when it clears the parent's flags
-    os.environ["ORDER_JAX_TEST_XLA_FLAGS"] = " ".join(FAST_COMPILE)
+    os.environ["ORDER_JAX_TEST_XLA_FLAGS"] = " ".join(f"--{k}={v}" for k, v in FAST_COMPILE.items())
+
+if os.environ.get("ORDER_JAX_TEST_COMPILE_CACHE", "").lower() != "off":
+    _cache = tempfile.mkdtemp(prefix="order-jax-test-jax-cache-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    for _var in CACHE_VARS:
+        os.environ[_var] = _cache
+    # Programs that compile in under a second are not worth a disk round trip (JAX's default).
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+
+def without_compile_cache(env: dict) -> dict:
+    """`env` for a child that must compile everything itself."""
+    return {k: v for k, v in env.items() if k not in CACHE_VARS}

@@ -15,7 +15,7 @@ from order_jax.chunk_eval import ChunkEvalConfig
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_experiments import ToyEnv  # noqa: E402
-from test_pipeline import _cfg, _rows, data_path  # noqa: E402,F401  (data_path: the fixture)
+from test_pipeline import _cfg, _rows, _train_script, data_path  # noqa: E402,F401  (data_path: the fixture)
 
 CE = ChunkEvalConfig(every=2, episodes=4, scenario="dynamic", eta=0.5, episode_length=12, seed=3)
 
@@ -118,7 +118,7 @@ def _script(name, *args, timeout=600):
 
 
 @pytest.mark.slow
-def test_train_cli_on_the_embedded_data_then_eval_cli_agree(tmp_path):
+def test_train_cli_on_the_embedded_data_then_eval_cli_agree(tmp_path, capsys):
     """`train.py --eval-every` on the real MJX hopper (vmapped over 2 seeds' parameters), then
     eval.py on the run directory (first seed's policies) with the same episodes."""
     run = tmp_path / "run"
@@ -136,7 +136,9 @@ def test_train_cli_on_the_embedded_data_then_eval_cli_agree(tmp_path):
     for phase, method in (("head", "oracle"), ("raw", "iql_oracle"), ("proxy", "order")):
         np.testing.assert_allclose(last[phase]["return"][0], np.mean(methods[method]["returns"][0][0][0]),
                                    rtol=1e-5, err_msg=method)
-    # bad evaluation options: refused before anything is written
-    r = _script("train.py", "--preset", "tiny", "--eval-every", "1", "--eval-eta", "2", "--out", tmp_path / "bad")
-    assert r.returncode == 2 and "--eval-* options" in r.stderr and "eta" in r.stderr
+    # bad evaluation options: refused before anything is written (in this process: no launch)
+    code = _train_script().main(["--preset", "tiny", "--eval-every", "1", "--eval-eta", "2",
+                                 "--out", str(tmp_path / "bad")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--eval-* options" in err and "eta" in err
     assert not (tmp_path / "bad").exists()

@@ -392,7 +392,7 @@ def test_stats_cli_on_the_embedded_dataset(tmp_path):
     assert collect.main(["stats", str(tmp_path / "missing.hdf5")]) == 2
 
 
-@pytest.mark.slow  # a brax PPO compile and two recorder compiles
+@pytest.mark.slow  # a brax PPO compile and one recorder compile
 def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_path):
     """The PPO path of `collect`: a toy brax PPO run (a few hundred env steps) writes one
     checkpoint per evaluation with its progress line; `medium` records the checkpoint the rule
@@ -409,10 +409,13 @@ def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_pat
     assert os.path.exists(os.path.join(run, "DONE"))
     assert all(np.isfinite(c["eval_return"]) for c in ck)
     chosen = collect.choose_checkpoints(ck, "medium")
+    # 2 envs per replayed checkpoint: medium (1 policy x 2R envs x 240/2R steps) and
+    # medium-replay (R policies x 2 envs x 240/2R steps) then share one compiled recorder.
+    num_envs = 2 * len(chosen["replay"])
     for level, n in (("medium", 240), ("medium-replay", 240)):
         out = tmp_path / f"{level}.hdf5"
         meta = collect.collect("hopper", level, n, str(out), run_dir=run, settings=settings,
-                               num_envs=4, log=logs.append)
+                               num_envs=num_envs, log=logs.append)
         arrays, m = read_dataset(str(out), env="hopper")
         assert arrays["observations"].shape == (n, 11) and m["level"] == level
         assert m["collection"]["trainer"] == "ppo" and meta["collection"]["transitions"] == n

@@ -10,11 +10,18 @@ file but not renamed. After each kill `train.py --resume` (or, when the kill cam
 config.json existed, the plain command again) must finish with exit 0 and leave the same
 policy bytes, and the same per-chunk metrics, as the uninterrupted run.
 
-Subprocesses share one JAX compilation cache, filled by the uninterrupted run, so a resume
-does not compile again; runs killed during a
-compile run without it, so that they do compile. The slow test runs 13 points, the fast one 2.
+The uninterrupted run and the killed ones are subprocesses (a SIGKILL needs its own process);
+they share one JAX compilation cache, filled by the uninterrupted run, so a killed run does
+not compile again, except the runs killed during a compile, which run without it so that
+they do compile. Each resume runs train.main in this process with the children's XLA flags
+(conftest): it reads only what the killed process left on disk, and one compile of the tiny
+preset here serves every resume instead of a process launch and cache read each. The slow
+test runs 13 points, the other 2.
 """
 
+import contextlib
+import importlib.util
+import io
 import json
 import os
 import signal
@@ -27,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import without_compile_cache
 from order_jax.data import formats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,9 +57,10 @@ def write_data(path):
 def env(cache, use_cache=True):
     e = dict(os.environ, JAX_PLATFORMS="cpu")
     e["XLA_FLAGS"] = os.environ.get("ORDER_JAX_TEST_XLA_FLAGS", "")
-    if use_cache:
-        e.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    if not use_cache:
+        return without_compile_cache(e)
+    e.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return e
 
 
@@ -75,6 +84,20 @@ def run(args, cache, spec=None, trigger=None, delay=0.0, use_cache=True):
             timer.start()
     proc.wait(timeout=TIMEOUT)
     return proc.returncode, "".join(lines)
+
+
+def resume_here(args):
+    """train.main(args) in this process: (exit code, what it printed)."""
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        try:
+            code = train.main(args)
+        except SystemExit as e:
+            code = e.code
+    return code, out.getvalue()
 
 
 def is_temporary(path):
@@ -139,7 +162,7 @@ def kill_and_resume(shared, i, point, phases=None):
                     delay=point.get("delay", 0.0), use_cache=point.get("use_cache", True))
     assert code == -signal.SIGKILL, (point, code, log[-2000:])   # the point was reached
     again = args + (["--resume"] if (out / "config.json").exists() else [])
-    code, log = run(again, cache)
+    code, log = resume_here(again)
     assert code == 0, (point, log[-3000:])
     assert set(policy_bytes(out)) == set(policy_bytes(ref)) and policy_bytes(out) == policy_bytes(ref), point
     assert chunk_metrics(out) == chunk_metrics(ref), point
