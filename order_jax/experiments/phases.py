@@ -163,10 +163,10 @@ def _ident_path(run_dir: Path, name: str) -> Path:
 
 
 def _resumable(name: str, state, run_dir: Path, ident: dict, log: Callable):
-    """(checkpoint store, state, chunks done): the phase's orbax checkpoints (the pipeline's
-    store, order_jax.checkpoints, in checkpoints/extras-<name>/) resumed from the newest intact
-    one when the file beside them names this call's config and seeds (`ident`); checkpoints of
-    another config, or of none recorded, are discarded and the phase starts over."""
+    """(checkpoint store, state, step resumed at or 0): the phase's orbax checkpoints (the
+    pipeline's store, order_jax.checkpoints, in checkpoints/extras-<name>/), resumed from the
+    newest intact one when the file beside them names this call's config and seeds (`ident`);
+    checkpoints of another config, or of none recorded, are discarded and the phase starts over."""
     store, path = checkpoints.PhaseCheckpoints(run_dir, f"extras-{name}"), _ident_path(run_dir, name)
     try:
         saved = json.loads(path.read_text()).get("ident")
