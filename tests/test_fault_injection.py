@@ -11,12 +11,13 @@ config.json existed, the plain command again) must finish with exit 0 and leave 
 policy bytes, and the same per-chunk metrics, as the uninterrupted run.
 
 The uninterrupted run and the killed ones are subprocesses (a SIGKILL needs its own process);
-they share one JAX compilation cache, filled by the uninterrupted run, so a killed run does
-not compile again, except the runs killed during a compile, which run without it so that
-they do compile. Each resume runs train.main in this process with the children's XLA flags
-(conftest): it reads only what the killed process left on disk, and one compile of the tiny
-preset here serves every resume instead of a process launch and cache read each. The slow
-test runs 13 points, the other 2.
+they share the session's JAX compilation cache (conftest), filled by the uninterrupted run,
+so a killed run does not compile again, except the runs killed during a compile, which run
+without it so that they do compile. Each resume runs train.main in this process with the
+children's XLA flags (conftest): it reads only what the killed process left on disk, and one
+compile of the tiny preset here (read from the same cache) serves every resume instead of a
+process launch each. The data are tests/test_pipeline.py's, so its tiny-preset run reuses
+these programs. The slow test runs 13 points, the other 2.
 """
 
 import contextlib
@@ -35,32 +36,22 @@ import numpy as np
 import pytest
 
 from conftest import without_compile_cache
-from order_jax.data import formats
+from order_jax.data.synthetic import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
 CHILD = Path(__file__).with_name("fault_child.py")
 TIMEOUT = 600
 
 
-def write_data(path):
-    rng = np.random.default_rng(0)
-    n, episodes = 240, 4
-    obs = rng.normal(size=(n + 1, 11)).astype(np.float32)
-    ends = np.zeros(n, bool)
-    ends[n // episodes - 1::n // episodes] = True
-    formats.write_dataset(str(path), dict(
-        observations=obs[:-1], next_observations=obs[1:], terminals=np.zeros(n, bool), timeouts=ends,
-        actions=np.tanh(rng.normal(size=(n, 3))).astype(np.float32),
-        rewards=rng.normal(size=n).astype(np.float32)), {"env": "hopper"})
-
-
 def env(cache, use_cache=True):
+    """The children's environment: the session's compilation cache (conftest; `cache` when
+    there is none), every program stored, or no cache at all."""
     e = dict(os.environ, JAX_PLATFORMS="cpu")
     e["XLA_FLAGS"] = os.environ.get("ORDER_JAX_TEST_XLA_FLAGS", "")
     if not use_cache:
         return without_compile_cache(e)
-    e.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    e.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
+    e.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return e
 
 
@@ -141,7 +132,8 @@ def points(rng, count):
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory):
     root = tmp_path_factory.mktemp("faults")
-    write_data(root / "data.hdf5")
+    # the data of tests/test_pipeline.py (same shapes, so the same compiled programs serve both)
+    write_synthetic(root / "data.hdf5")
     return root, root / "data.hdf5", root / "jax-cache"
 
 
