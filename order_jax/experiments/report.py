@@ -122,11 +122,15 @@ def datasets_d4rl_size(read) -> str:
     return _datasets(read, str(RESULTS / "datasets-hopper-d4rl-size.json"))
 
 
+def datasets_halfcheetah_medium(read) -> str:
+    return _datasets(read, str(RESULTS / "datasets-halfcheetah-medium.json"))
+
+
 def datasets_embedded(read) -> str:
     return _datasets(read, str(RESULTS / "datasets-embedded-hopper-medium.json"))
 
 
-SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json")
+SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json", "score-halfcheetah-medium.json")
 
 
 def shipped_scores(read) -> str:
@@ -413,6 +417,8 @@ TABLES: dict[str, Table] = {
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
+    "datasets-halfcheetah-medium": Table("docs/DATASETS.md", (str(RESULTS / "datasets-halfcheetah-medium.json"),),
+                                         datasets_halfcheetah_medium),
     "datasets-embedded": Table("docs/DATASETS.md",
                                (str(RESULTS / "datasets-embedded-hopper-medium.json"),), datasets_embedded),
     "shipped-scores": Table("docs/DATASETS.md", tuple(str(RESULTS / n) for n in SCORE_FILES),
