@@ -1,13 +1,14 @@
-"""Orbax checkpoints of one training phase's vmapped state: the one store every phase saves
-into and resumes from, the pipeline's (`checkpoints/<phase>/`) and the extra methods'
+"""Checkpoints of one training phase's vmapped state: the one store every phase saves into and
+resumes from, the pipeline's (`checkpoints/<phase>/`) and the extra methods'
 (`checkpoints/extras-<phase>/`) alike.
 
 A phase's folder holds one orbax step folder per save (the newest two kept), named by the
-phase's update step. Under jax.distributed each process keeps its own block of the seeds in
-its own folder, `checkpoints/process-<i>-of-<n>/<phase>/`, as plain files
-(order_jax.host_checkpoints: orbax cannot save one process's own arrays there). A resume restores the newest one that reads back; unreadable newer ones
-are moved aside to `checkpoints/<phase>.corrupt/`, so the chunks after the intact one can be
-redone and saved under their steps again (the caller holds the phase's lock, run_log.phase_lock).
+phase's update step. A resume restores the newest one that reads back; unreadable newer ones
+are moved aside to `<phase>.corrupt/` beside it, so the chunks after the intact one can be
+redone and saved under their steps again (the caller holds the phase's lock,
+run_log.phase_lock). Under jax.distributed each process keeps its own block of the seeds in its
+own folder, `checkpoints/process-<i>-of-<n>/<phase>/`, as plain files
+(order_jax.host_checkpoints: orbax cannot save one process's own arrays there).
 
   checkpoint_dir(run_dir, processes=None) -> RUN_DIR/checkpoints, or the process's folder
   PhaseCheckpoints(run_dir, phase, processes=None)
