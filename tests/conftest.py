@@ -13,9 +13,11 @@ ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
 The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are
 compiled by the test process and by the train.py / eval.py / collect processes it launches;
 a cache directory made fresh for each session (never the user's, so every session starts
-cold and no earlier run decides what compiles) is handed to JAX in this process and, through
-JAX_COMPILATION_CACHE_DIR and ORDER_JAX_COMPILE_CACHE (order_jax.compile_cache), to every
-child. A cached program is the same executable XLA would build again; what the tests check
+cold and no earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
+(order_jax.compile_cache, read by the command-line entry points), to every child. This
+process itself keeps no persistent cache: with one, jaxlib 0.10.2 aborted the whole session
+here (a fatal abort in `executable.serialize()` while caching a pipeline chunk compiled in
+tests/test_reliability.py), and an abort cannot be caught or reported as a failure. A cached program is the same executable XLA would build again; what the tests check
 (values, files, messages) does not depend on whether it came from the cache. A test that
 must see a compile (a kill during one) removes the variables from its child's environment
 (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs without it.
@@ -42,8 +44,7 @@ if os.environ.get("ORDER_JAX_TEST_FULL_OPT") != "1":
 if os.environ.get("ORDER_JAX_TEST_COMPILE_CACHE", "").lower() != "off":
     _cache = tempfile.mkdtemp(prefix="order-jax-test-jax-cache-")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
-    for _var in CACHE_VARS:
-        os.environ[_var] = _cache
+    os.environ[compile_cache.ENV_VAR] = _cache
     # Programs that compile in under a second are not worth a disk round trip (JAX's default).
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
