@@ -64,6 +64,11 @@ def _pm(mean: float, se: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {se:.{digits}f}"
 
 
+def _compile_s(seconds: float) -> str:
+    """A method's compile seconds in a sweep table; ~0 means it reused another's program."""
+    return "0 (shared)" if seconds < 1e-3 else f"{seconds:.1f}"
+
+
 # --- the tables -----------------------------------------------------------------------------
 
 def eval_default_sweep(read) -> str:
@@ -71,8 +76,7 @@ def eval_default_sweep(read) -> str:
     methods = _field(read(src), "mjx", "methods", where=src)
     rows = []
     for name, m in sorted(methods.items()):
-        compile_s = m["compile_s"]
-        rows.append([name, m["episodes"], "0 (shared)" if compile_s < 1e-3 else f"{compile_s:.1f}",
+        rows.append([name, m["episodes"], _compile_s(m["compile_s"]),
                      f"{m['run_s']:.1f}", f"{m['env_steps']:,}", f"{m['env_steps'] / m['episodes']:.0f}",
                      f"{100 * m['slot_use']:.0f} %", f"{m['env_steps_per_s']:,.0f}"])
     return markdown(["method", "episodes", "compile s", "run s", "env-steps (Σ lengths)",
@@ -300,7 +304,7 @@ def readme_quickstart(read) -> str:
 def eval_quickstart_sweep(read) -> str:
     """The quick start's `eval.py` call, per method: compile, run, throughput."""
     methods = _field(read(QUICKSTART), "eval", "methods", where=QUICKSTART)
-    rows = [[name, t["episodes"], "0 (shared)" if t["compile_s"] < 1e-3 else f"{t['compile_s']:.1f}",
+    rows = [[name, t["episodes"], _compile_s(t["compile_s"]),
              f"{t['run_s']:.1f}", f"{t['env_steps']:,}", f"{t['env_steps_per_s']:,.0f}",
              f"{t['episodes_per_s']:.1f}"]
             for name, t in ((n, m["timings"]) for n, m in sorted(methods.items()))]
