@@ -17,7 +17,10 @@ cold and no earlier run decides what compiles) is handed, through ORDER_JAX_COMP
 (order_jax.compile_cache, read by the command-line entry points), to every child. This
 process itself keeps no persistent cache: with one, jaxlib 0.10.2 aborted the whole session
 here (a fatal abort in `executable.serialize()` while caching a pipeline chunk compiled in
-tests/test_reliability.py), and an abort cannot be caught or reported as a failure. A cached program is the same executable XLA would build again; what the tests check
+tests/test_reliability.py), and an abort cannot be caught or reported as a failure. A test
+that runs eval.py's main in-process turns the cache on for the process (that is what eval.py
+does for a user), so after every test the process's cache is switched off again
+(`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would build again; what the tests check
 (values, files, messages) does not depend on whether it came from the cache. A test that
 must see a compile (a kill during one) removes the variables from its child's environment
 (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs without it.
@@ -26,7 +29,10 @@ must see a compile (a kill during one) removes the variables from its child's en
 import atexit
 import os
 import shutil
+import sys
 import tempfile
+
+import pytest
 
 from order_jax import compile_cache, xla_flags  # neither imports JAX
 
@@ -52,3 +58,16 @@ if os.environ.get("ORDER_JAX_TEST_COMPILE_CACHE", "").lower() != "off":
 def without_compile_cache(env: dict) -> dict:
     """`env` for a child that must compile everything itself."""
     return {k: v for k, v in env.items() if k not in CACHE_VARS}
+
+
+@pytest.fixture(autouse=True)
+def _no_compile_cache_in_the_test_process():
+    """After each test: the persistent cache a test's in-process eval.py main switched on for
+    this process goes off again, so no later test here serialises into it (see above)."""
+    yield
+    jax = sys.modules.get("jax")
+    if jax is not None and jax.config.jax_compilation_cache_dir:
+        from jax.experimental.compilation_cache import compilation_cache
+
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
