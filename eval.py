@@ -349,6 +349,12 @@ def main(argv=None) -> int:
     log(f"[eval.py] env built in {time.perf_counter() - t0:.1f} s")
 
     results = {}
+    compile_ahead = None
+    if a.backend == "mjx":
+        # The methods' distinct programs (one per policy kind) compile side by side first.
+        compile_ahead = evaluate.compile_ahead(
+            env_name, [(*sweep_programs.shared(*loaded[m][:2], loaded[m][2]),
+                        policy_io.full_state(loaded[m][2])) for m in methods], cfg, env=env, log=log)
     t_methods = time.perf_counter()
     for k, m in enumerate(methods):
         policy, params, pspec = loaded[m]
@@ -383,7 +389,7 @@ def main(argv=None) -> int:
         "corruption_scale": None if scale is None else [float(v) for v in scale],
         "corruption_scale_source": scale_source,
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
-        "total_wall_s": total, "backend": a.backend,
+        "total_wall_s": total, "backend": a.backend, "compile_ahead": compile_ahead,
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})
                     for m, r in results.items()},
     }

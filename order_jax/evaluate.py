@@ -43,6 +43,8 @@ Public:
   row_inputs(keys, scen, eta, T, M) -> (reset keys, policy keys, masks) of each row.
   corruption_rows(keys, scen, eta) -> corruptions.Rows of each row (kind 0 for mask scenarios).
   evaluate(env_name, policy, params, cfg, env=None, full_state=False, log=print) -> SweepResult
+  compile_ahead(env_name, [(policy, params, full_state)], cfg, env=None) -> {"programs", "compile_s"}
+                       compiles the distinct sweep programs side by side before the sweeps run.
 """
 
 from __future__ import annotations
@@ -486,30 +488,32 @@ def sweep_result(env_name: str, cfg: SweepConfig, rows: SweepRows, T: int, ret, 
                        physics)
 
 
-def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = None, *,
-             env=None, full_state: bool = False, devices=None, log: Callable | None = print,
-             physics=None) -> SweepResult:
-    """Runs the whole sweep for one policy; returns numpy results shaped [S, E, N, P].
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """One policy's sweep, laid out: its rows, the call plan, its program and first call's
+    arguments (whose shapes and dtypes, `sig`, key the compiled executable)."""
 
-    env: a prebuilt env (e.g. shared between calls); default `envs.make_env(env_name, physics)`.
-    full_state: the policy is an oracle that sees the full state — mask = 1 everywhere; its
-      results cannot depend on (scenario, η) (same keys), so one cell is run and broadcast.
-    devices: the devices to shard over (default all `jax.devices()`: under jax.distributed,
-      every process's; each process must then make the same call, and every one returns the
-      whole result).
-    """
-    cfg = cfg or SweepConfig()
-    log = log or (lambda *_: None)
+    rows: SweepRows
+    plan: list
+    program: Callable
+    compiled: dict              # sig -> executable, shared by every call of this program
+    call_args: Callable
+    first: tuple
+    sig: str
+    T: int
+    ndev: int
+    block: int
+    queue: int
+
+
+def _prepare(env_name: str, policy: Policy, params, cfg: SweepConfig, env, full_state: bool,
+             devices) -> _Prepared:
     spec = envs_lib.get_spec(env_name)
-    env = env if env is not None else envs_lib.make_env(env_name, physics)
     T = int(cfg.episode_length or spec.episode_length)
     M = spec.obs_dim
-    devices = list(devices if devices is not None else jax.devices())
     ndev, block, queue = len(devices), int(cfg.block_rows), int(cfg.queue_rows)
     rows_ = sweep_rows(env_name, cfg, full_state)
-    n = rows_.n
-    plan = _calls(n, queue, ndev)
-
+    plan = _calls(rows_.n, queue, ndev)
     program, rows, rep, compiled_cache, _ = _program(env, policy, T, M, block, queue, devices)
     # Under jax.distributed `devices` spans every process: each places (put) and runs only
     # its own devices' queues, and fetch gathers every queue's results onto every process.
@@ -524,20 +528,76 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
 
     first = call_args(plan[0])
     sig = str(jax.tree.map(lambda a: (a.shape, str(a.dtype)), first))
-    log(f"[eval] {env_name}: {n} episodes x ≤{T} steps, {ndev} device(s) x {block} slots, "
-        f"{len(plan)} call(s) of ≤{queue} episodes per device{', full state' if full_state else ''}")
+    return _Prepared(rows_, plan, program, compiled_cache, call_args, first, sig, T, ndev, block,
+                     queue)
+
+
+def _defaults(env_name, cfg, env, devices, physics):
+    cfg = cfg or SweepConfig()
+    env = env if env is not None else envs_lib.make_env(env_name, physics)
+    return cfg, env, list(devices if devices is not None else jax.devices())
+
+
+def compile_ahead(env_name: str, items: Sequence, cfg: SweepConfig | None = None, *, env=None,
+                  devices=None, log: Callable | None = print, physics=None) -> dict:
+    """Compiles the sweep programs of `items` — (policy, params, full_state) triples — that
+    are not compiled yet, each distinct program once, side by side in threads (one XLA compile
+    of a sweep program runs mostly on one core: with two programs and two cores, compiling
+    them together takes about the time of the longer one, not of both). A later `evaluate` of
+    each item with the same cfg, env and devices finds its program compiled. Tracing and
+    lowering stay on the calling thread. Returns {"programs": k, "compile_s": wall seconds}."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cfg, env, devices = _defaults(env_name, cfg, env, devices, physics)
+    log = log or (lambda *_: None)
+    todo = {}
+    for policy, params, full_state in items:
+        p = _prepare(env_name, policy, params, cfg, env, full_state, devices)
+        if p.sig not in p.compiled:
+            todo.setdefault((id(p.compiled), p.sig), p)
     t0 = time.perf_counter()
-    if sig not in compiled_cache:
+    if todo:
+        log(f"[eval] compiling {len(todo)} sweep program(s) side by side ...")
+        lowered = [(p, p.program.lower(*p.first)) for p in todo.values()]
+        with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+            done = list(pool.map(lambda pl: pl[1].compile(), lowered))
+        for (p, _), executable in zip(lowered, done, strict=True):
+            p.compiled[p.sig] = executable
+        log(f"[eval] compiled {len(todo)} program(s) in {time.perf_counter() - t0:.1f} s")
+    return {"programs": len(todo), "compile_s": time.perf_counter() - t0}
+
+
+def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = None, *,
+             env=None, full_state: bool = False, devices=None, log: Callable | None = print,
+             physics=None) -> SweepResult:
+    """Runs the whole sweep for one policy; returns numpy results shaped [S, E, N, P].
+
+    env: a prebuilt env (e.g. shared between calls); default `envs.make_env(env_name, physics)`.
+    full_state: the policy is an oracle that sees the full state — mask = 1 everywhere; its
+      results cannot depend on (scenario, η) (same keys), so one cell is run and broadcast.
+    devices: the devices to shard over (default all `jax.devices()`: under jax.distributed,
+      every process's; each process must then make the same call, and every one returns the
+      whole result).
+    """
+    cfg, env, devices = _defaults(env_name, cfg, env, devices, physics)
+    log = log or (lambda *_: None)
+    p = _prepare(env_name, policy, params, cfg, env, full_state, devices)
+    rows_, plan, first, sig, T, ndev, block = p.rows, p.plan, p.first, p.sig, p.T, p.ndev, p.block
+    n = rows_.n
+    log(f"[eval] {env_name}: {n} episodes x ≤{T} steps, {ndev} device(s) x {block} slots, "
+        f"{len(plan)} call(s) of ≤{p.queue} episodes per device{', full state' if full_state else ''}")
+    t0 = time.perf_counter()
+    if sig not in p.compiled:
         log("[eval] compiling sweep program ...")
-        compiled_cache[sig] = program.lower(*first).compile()
+        p.compiled[sig] = p.program.lower(*first).compile()
         log(f"[eval] compiled in {time.perf_counter() - t0:.1f} s")
-    compiled = compiled_cache[sig]
+    compiled = p.compiled[sig]
     t_compile = time.perf_counter() - t0
     ret, length, bad = (np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, bool))
     loop_steps = 0
     t0 = time.perf_counter()
     for c, shards in enumerate(plan):
-        args = first if c == 0 else call_args(shards)
+        args = first if c == 0 else p.call_args(shards)
         r, l_, b, it = (distributed.fetch(x) for x in jax.block_until_ready(compiled(*args)))
         flat_idx = shards.reshape(-1)
         ok = flat_idx >= 0
@@ -557,7 +617,7 @@ def evaluate(env_name: str, policy: Policy, params, cfg: SweepConfig | None = No
                "episodes_per_s": n / t_run, "slot_steps": int(slot_steps),
                "slot_use": env_steps / max(slot_steps, 1), "devices": ndev,
                "processes": jax.process_count(), "calls": len(plan),
-               "block_rows": block, "queue_rows": queue, "full_state": bool(full_state),
+               "block_rows": block, "queue_rows": p.queue, "full_state": bool(full_state),
                "backend": "mjx"}
     try:
         physics = envs_lib.physics_of(env).as_dict()

@@ -122,7 +122,14 @@ def test_head_variant_reuses_vq_and_proxy_but_not_the_head(tmp_path, name):
     assert (out / "checkpoints" / "proxy" / "1" / "marker").read_text() == "faithful/proxy"
     assert (out / "checkpoints" / "vq" / "1" / "marker").read_text() == "faithful/vq"
     assert not (out / "checkpoints" / "head").exists()
-    assert json.loads((out / "config.json").read_text()) == cfg.to_dict()
+    assert json.loads((out / "config.json").read_text()) == cfg.to_dict()   # none to pass on
+    # A source that records its data's fingerprint hands it on with the reused phases.
+    fp = {"sha256": "ab" * 32, "rows": 7}
+    cfg_src = json.loads((src / "config.json").read_text())
+    (src / "config.json").write_text(json.dumps({**cfg_src, "dataset_fingerprint": fp}))
+    deviations.reuse_phases(cfg, tmp_path / "with-fp", src, ("vq", "proxy"))
+    assert json.loads((tmp_path / "with-fp" / "config.json").read_text()) == {
+        **cfg.to_dict(), "dataset_fingerprint": fp}
 
 
 def test_eval_methods_flag_rejects_unknown_methods(capsys):

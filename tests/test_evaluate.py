@@ -190,6 +190,26 @@ def test_results_do_not_depend_on_the_slot_count_and_a_rerun_reuses_the_program(
     np.testing.assert_array_equal(res.returns, again.returns)
 
 
+def test_programs_compiled_ahead_side_by_side_are_the_ones_evaluate_runs(toy_sweep):
+    """compile_ahead compiles each distinct program once (two policies on one program and one
+    on its own: 2 programs), in threads; evaluate then compiles nothing and returns what a
+    plain evaluate of a freshly built program returns."""
+    res, env, frac, cfg = toy_sweep
+    cfg4 = dataclasses.replace(cfg, block_rows=4)              # programs no other test compiled
+    other = _spy_policy(lambda o, m: jnp.mean(m, -1) + 1.0)   # +1 per step: another program
+    info = evaluate.compile_ahead("hopper", [(frac, None, False), (frac, None, True),
+                                             (other, None, False)], cfg4, env=env, log=None)
+    assert info["programs"] == 2
+    assert evaluate.compile_ahead("hopper", [(frac, None, False)], cfg4, env=env,
+                                  log=None)["programs"] == 0
+    lines = []
+    ahead = evaluate.evaluate("hopper", frac, None, cfg4, env=env, log=lines.append)
+    plus = evaluate.evaluate("hopper", other, None, cfg4, env=env, log=lines.append)
+    assert lines and not any("compiling" in line for line in lines), lines
+    np.testing.assert_array_equal(ahead.returns, res.returns)      # toy_sweep: 32 slots
+    np.testing.assert_allclose(plus.returns, res.returns + res.lengths, rtol=1e-6)
+
+
 def test_sweep_config_rejects_bad_values():
     with pytest.raises(ValueError, match="outside"):
         evaluate.SweepConfig(ratios=(0.1, 1.5))

@@ -99,10 +99,11 @@ def _reads(cfg, phase: str):
 def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
     """Copies `phases`' checkpoints from `source` into a new run_dir and writes cfg there.
     Each reused phase must be trained identically in both configs (same seeds and the same
-    config sections it reads, `READS`); a ValueError names the phase otherwise."""
+    config sections it reads, `READS`); a ValueError names the phase otherwise. The source's
+    dataset fingerprint is recorded with cfg."""
     from order_jax import pipeline
 
-    src, _ = pipeline.read_run_config(source)
+    src, src_fp = pipeline.read_run_config(source)
     for p in phases:
         if p not in READS:
             raise ValueError(f"--reuse: expected phases from {', '.join(READS)}, got {p!r}")
@@ -111,7 +112,10 @@ def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
     run_dir.mkdir(parents=True, exist_ok=False)
     for p in phases:
         shutil.copytree(source / "checkpoints" / p, run_dir / "checkpoints" / p)
-    atomic.write_json(run_dir / "config.json", cfg.to_dict())
+    # The reused phases were trained on the source's data: its fingerprint goes along, so
+    # training here checks the dataset against it.
+    fp = {} if src_fp is None else {pipeline.FINGERPRINT_KEY: src_fp}
+    atomic.write_json(run_dir / "config.json", {**cfg.to_dict(), **fp})
 
 
 def cmd_train(a) -> int:
