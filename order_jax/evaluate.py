@@ -45,6 +45,7 @@ Public:
   evaluate(env_name, policy, params, cfg, env=None, full_state=False, log=print) -> SweepResult
   compile_ahead(env_name, [(policy, params, full_state)], cfg, env=None) -> {"programs", "compile_s"}
                        compiles the distinct sweep programs side by side before the sweeps run.
+  clear_programs()     drops the compiled sweep programs this module holds.
 """
 
 from __future__ import annotations
@@ -393,6 +394,12 @@ def _program(env, policy, T, M, block, queue, devices):
     # The env rides along so its id() cannot be reused by another env while cached.
     _PROGRAMS[cache_key] = (program, rows, rep, {}, env)
     return _PROGRAMS[cache_key]
+
+
+def clear_programs() -> None:
+    """Drops the compiled sweep programs held here (a long-lived process that has evaluated
+    many policy kinds frees their executables; with `jax.clear_caches()`, everything)."""
+    _PROGRAMS.clear()
 
 
 def _calls(n: int, queue: int, ndev: int):

@@ -15,18 +15,27 @@ compiled by the test process and by the train.py / eval.py / collect processes i
 a cache directory made fresh for each session (never the user's, so every session starts
 cold and no earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
 (order_jax.compile_cache, read by the command-line entry points), to every child. This
-process itself keeps no persistent cache: with one, jaxlib 0.10.2 aborted the whole session
-here (a fatal abort in `executable.serialize()` while caching a pipeline chunk compiled in
-tests/test_reliability.py), and an abort cannot be caught or reported as a failure. A test
-that runs eval.py's main in-process turns the cache on for the process (that is what eval.py
-does for a user), so after every test the process's cache is switched off again
+process itself keeps no persistent cache, so what it compiles never depends on earlier runs
+(one of the two crashes described below came while it serialised a program into such a
+cache). A test that runs eval.py's main in-process turns the cache on for the process (that is
+what eval.py does for a user), so after every test it is switched off again
 (`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would build again; what the tests check
 (values, files, messages) does not depend on whether it came from the cache. A test that
 must see a compile (a kill during one) removes the variables from its child's environment
 (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs without it.
+
+Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and
+the suite compiles thousands of programs in this one process; unreleased, they passed Linux's
+per-process limit (vm.max_map_count, 65,530 by default) near the end of the full suite, and
+the next compile crashed the process (a segfault inside XLA, not a test failure; the fast
+tier alone ends at about 24,000 mappings). So after a test module, once the process holds more
+than half the limit, it drops its compiled programs (`_release_compiled_programs`): JAX's
+caches and the evaluator's, which frees their code; the next module compiles what it needs.
+(Dropping them after every module instead cost the fast tier 9 % more time.)
 """
 
 import atexit
+import gc
 import os
 import shutil
 import sys
@@ -71,3 +80,30 @@ def _no_compile_cache_in_the_test_process():
 
         jax.config.update("jax_compilation_cache_dir", None)
         compilation_cache.reset_cache()
+
+
+def _memory_mappings() -> tuple[int, int] | None:
+    """(mappings this process holds, the per-process limit), or None where /proc lacks them."""
+    try:
+        with open("/proc/self/maps") as f:
+            held = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            return held, int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After a test module, past half the mapping limit: JAX's compiled programs (and the
+    evaluator's) are dropped, so their code mappings are freed (see above)."""
+    yield
+    maps = _memory_mappings()
+    if "jax" in sys.modules and (maps is None or maps[0] > maps[1] // 2):
+        import jax
+
+        from order_jax import evaluate
+
+        jax.clear_caches()
+        evaluate.clear_programs()
+        gc.collect()

@@ -312,6 +312,30 @@ def eval_quickstart_sweep(read) -> str:
                      "episodes/s"], rows)
 
 
+COMPILE_AHEAD = str(RESULTS / "eval_compile_ahead_hopper_quick.json")
+
+
+def eval_compile_ahead(read) -> str:
+    """The default sweep before and after compiling its programs side by side."""
+    d = read(COMPILE_AHEAD)
+    rows = []
+    for name in ("before", "after"):
+        r = _field(d, "runs", name, where=COMPILE_AHEAD)
+        ahead = r.get("compile_ahead") or {}
+        compile_s = ahead.get("compile_s", sum(m["compile_s"] for m in r["methods"].values()))
+        run_s = sum(m["run_s"] for m in r["methods"].values())
+        cpu = r["cpu"]["user_s"] + r["cpu"]["system_s"]
+        load = r["load_1min_start_end"]
+        rows.append([f"{name} ({r['git_revision']})",
+                     "side by side, first" if ahead.get("programs") else "one after the other",
+                     f"{compile_s:.1f}", f"{run_s:.1f}", f"{r['total_wall_s']:.1f}", f"{cpu:.0f}",
+                     f"{min(load):.2f}–{max(load):.2f}"])
+    rows.append(["returns of the two runs", "", "", "", "", "",
+                 "equal (`==`)" if d["returns_equal"] else "differ"])
+    return markdown(["run", "the 2 programs compiled", "compile s", "sweeps s", "total s",
+                     "CPU s", "load"], rows)
+
+
 def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
     """One row per (expectile, β) of an experiments.iql_settings file: the full-state score at
     each evaluated step (mean ± s.e. over training seeds) and V at rest at the goal cell, one
@@ -379,6 +403,7 @@ def multihost_params(read) -> str:
 
 
 CORRUPT_FILE = "corrupt-hopper-quick.json"
+NOISE_AWARE_FILE = "corrupt-noise-aware-hopper-quick.json"
 # Under the corruption scenarios every factor is observed: the raw fills act alike, and ORDER
 # acts as its oracle does on the corrupted readings (docs/EVAL.md, "Beyond masks").
 CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
@@ -414,10 +439,15 @@ def corrupt_hopper_quick(read) -> str:
     return _corruption_table(read, CORRUPT_FILE)
 
 
+def corrupt_noise_aware(read) -> str:
+    return _corruption_table(read, NOISE_AWARE_FILE)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
     "eval-quickstart-sweep": Table("docs/EVAL.md", (QUICKSTART,), eval_quickstart_sweep),
+    "eval-compile-ahead": Table("docs/EVAL.md", (COMPILE_AHEAD,), eval_compile_ahead),
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
@@ -451,6 +481,7 @@ TABLES: dict[str, Table] = {
     "multihost-params": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
                               multihost_params),
     "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
+    "corrupt-noise-aware": Table("docs/RESULTS.md", (str(RESULTS / NOISE_AWARE_FILE),), corrupt_noise_aware),
 }
 
 
