@@ -8,6 +8,7 @@ accounting of the compiled program's temporary memory: it must not grow with the
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from order_jax import config, training, vq
 
@@ -19,6 +20,7 @@ def _vq_params(seeds: int):
     return cfg, jax.vmap(lambda k: vq.init_from_data(k, cfg, obs))(keys)
 
 
+@pytest.mark.slow   # 7-10 s of compiling: the full suite runs it
 def test_blocks_equal_the_whole_map_with_a_ragged_last_block():
     cfg, params = _vq_params(2)
     rows = 3 * jax.random.normal(jax.random.PRNGKey(2), (1000, 4))   # 1000 = 7 * 128 + 104
@@ -37,6 +39,7 @@ def test_blocks_equal_the_whole_map_with_a_ragged_last_block():
     np.testing.assert_allclose(np.asarray(sq), np.asarray((3.0 * rows) ** 2), rtol=1e-6)
 
 
+@pytest.mark.slow   # 7-10 s of compiling: the full suite runs it
 def test_encoder_memory_over_the_dataset_does_not_grow_with_its_rows():
     """The head's representation of a dataset at 3 seeds: XLA's temp buffers at 4x the rows
     stay within 1.25x (mapped over all rows at once they grow 4x: 6 KB per row)."""
