@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import statistics
 import sys
@@ -217,6 +218,67 @@ def deviations_scores(read) -> str:
                   _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
     return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
                      "reduction η = 0.5"], rows)
+
+
+RERUN_FILE = "deviations-hopper-quick-rerun.json"
+# The same commands on another machine (the faithful preset, then variants reusing its phases).
+RERUN_RUNS = (
+    ("faithful", RERUN_FILE, {"order": "`faithful`: head on z; masked codes sampled",
+                              "order_argmax": "the same policies, masked codes argmax"}),
+    ("windows", RERUN_FILE, {"order": "`windows`: proxy on mid-episode windows (faithful VQ, head); sampled",
+                             "order_argmax": "the same policies, masked codes argmax"}),
+    ("noise_aware", RERUN_FILE, {"order": "`noise_aware` proxy (faithful VQ, head); sampled",
+                                 "order_argmax": "the same policies, masked codes argmax"}),
+)
+# (a, b): seed-paired a − b rows of the rerun table, sampled execution
+RERUN_PAIRS = (("windows", "faithful"), ("noise_aware", "faithful"))
+
+
+def _paired_cell(a: dict, b: dict, scenario: str, eta: float) -> str:
+    """Mean ± s.e. over training seeds of a − b (each seed's mean over the same episodes)."""
+    i, j = a["scenarios"].index(scenario), a["ratios"].index(eta)
+    diffs = [a["per_seed_mean"][k][i][j] - b["per_seed_mean"][k][i][j]
+             for k in sorted(a["per_seed_mean"], key=int)]
+    n = len(diffs)
+    mean = sum(diffs) / n
+    se = math.sqrt(sum((x - mean) ** 2 for x in diffs) / (n - 1) / n) if n > 1 else 0.0
+    return _pm(mean, se)
+
+
+def deviations_rerun(read) -> str:
+    rows = []
+    for run, name, labels in RERUN_RUNS:
+        curves = _run_curves(read, run, name)
+        oracle = _cell(curves, "oracle", "dynamic", 0.0)
+        rows += [[label, oracle, _cell(curves, m, "dynamic", 0.0), _cell(curves, m, "dynamic", 0.5),
+                  _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
+    for a, b in RERUN_PAIRS:
+        ca, cb = _run_curves(read, a, RERUN_FILE)["order"], _run_curves(read, b, RERUN_FILE)["order"]
+        rows.append([f"`{a}` − `{b}`, seed-paired (sampled)", "",
+                     _paired_cell(ca, cb, "dynamic", 0.0), _paired_cell(ca, cb, "dynamic", 0.5),
+                     _paired_cell(ca, cb, "reduction", 0.5)])
+    return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
+                     "reduction η = 0.5"], rows)
+
+
+POSITIONS_RERUN_FILE = "deviations-positions-hopper-quick-rerun.json"
+
+
+def deviations_positions_rerun(read) -> str:
+    """Masked-code accuracy by position in the episode, per run and scenario (mean over the
+    training seeds, and the seeds' range)."""
+    src = str(RESULTS / POSITIONS_RERUN_FILE)
+    d = read(src)
+    rows, edges = [], None
+    for run, per in _field(d, "runs", where=src).items():
+        for scen in ("dynamic", "reduction"):
+            r = per[scen]
+            edges = r["edges"]
+            seeds = list(zip(*r["per_seed"]))
+            rows.append([f"`{run}`", scen] + [f"{100 * m:.1f} % ({100 * min(v):.1f}–{100 * max(v):.1f})"
+                                             for m, v in zip(r["mean"], seeds)])
+    return markdown(["proxy", f"η = {d['eta']:g}"] + [f"steps [{a}, {b})" for a, b in zip(edges, edges[1:])],
+                    rows)
 
 
 def deviations_head(read) -> str:
@@ -465,6 +527,9 @@ TABLES: dict[str, Table] = {
                                tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                                deviations_scores),
     "readme-quickstart": Table("README.md", (QUICKSTART,), readme_quickstart),
+    "deviations-positions-rerun": Table("docs/RESULTS.md", (str(RESULTS / POSITIONS_RERUN_FILE),),
+                                        deviations_positions_rerun),
+    "deviations-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE),), deviations_rerun),
     "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                              deviations_scores),
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
