@@ -229,9 +229,11 @@ RERUN_RUNS = (
                              "order_argmax": "the same policies, masked codes argmax"}),
     ("noise_aware", RERUN_FILE, {"order": "`noise_aware` proxy (faithful VQ, head); sampled",
                                  "order_argmax": "the same policies, masked codes argmax"}),
+    ("decoded", RERUN_FILE, {"order": "`decoded`: head on Σ(z) (faithful VQ, proxy); sampled",
+                             "order_argmax": "the same policies, masked codes argmax"}),
 )
 # (a, b): seed-paired a − b rows of the rerun table, sampled execution
-RERUN_PAIRS = (("windows", "faithful"), ("noise_aware", "faithful"))
+RERUN_PAIRS = (("windows", "faithful"), ("noise_aware", "faithful"), ("decoded", "faithful"))
 
 
 def _paired_cell(a: dict, b: dict, scenario: str, eta: float) -> str:
