@@ -548,9 +548,9 @@ def _defaults(env_name, cfg, env, devices, physics):
 def compile_ahead(env_name: str, items: Sequence, cfg: SweepConfig | None = None, *, env=None,
                   devices=None, log: Callable | None = print, physics=None) -> dict:
     """Compiles the sweep programs of `items` — (policy, params, full_state) triples — that
-    are not compiled yet, each distinct program once, side by side in threads (one XLA compile
-    of a sweep program runs mostly on one core: with two programs and two cores, compiling
-    them together takes about the time of the longer one, not of both). A later `evaluate` of
+    are not compiled yet, each distinct program once, side by side in threads (XLA releases
+    the GIL while compiling; on 2 cores the default sweep's two programs took 80 s together
+    against 51 + 52 s one after the other, docs/EVAL.md). A later `evaluate` of
     each item with the same cfg, env and devices finds its program compiled. Tracing and
     lowering stay on the calling thread. Returns {"programs": k, "compile_s": wall seconds}."""
     from concurrent.futures import ThreadPoolExecutor
