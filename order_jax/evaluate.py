@@ -564,13 +564,14 @@ def compile_ahead(env_name: str, items: Sequence, cfg: SweepConfig | None = None
             todo.setdefault((id(p.compiled), p.sig), p)
     t0 = time.perf_counter()
     if todo:
-        log(f"[eval] compiling {len(todo)} sweep program(s) side by side ...")
+        k = len(todo)
+        log(f"[eval] compiling sweep program{'s' if k > 1 else ''} ({k}{', side by side' if k > 1 else ''}) ...")
         lowered = [(p, p.program.lower(*p.first)) for p in todo.values()]
         with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
             done = list(pool.map(lambda pl: pl[1].compile(), lowered))
         for (p, _), executable in zip(lowered, done, strict=True):
             p.compiled[p.sig] = executable
-        log(f"[eval] compiled {len(todo)} program(s) in {time.perf_counter() - t0:.1f} s")
+        log(f"[eval] compiled {k} program{'s' if k > 1 else ''} in {time.perf_counter() - t0:.1f} s")
     return {"programs": len(todo), "compile_s": time.perf_counter() - t0}
 
 

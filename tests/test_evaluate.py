@@ -197,9 +197,11 @@ def test_programs_compiled_ahead_side_by_side_are_the_ones_evaluate_runs(toy_swe
     res, env, frac, cfg = toy_sweep
     cfg4 = dataclasses.replace(cfg, block_rows=4)              # programs no other test compiled
     other = _spy_policy(lambda o, m: jnp.mean(m, -1) + 1.0)   # +1 per step: another program
+    said = []
     info = evaluate.compile_ahead("hopper", [(frac, None, False), (frac, None, True),
-                                             (other, None, False)], cfg4, env=env, log=None)
+                                             (other, None, False)], cfg4, env=env, log=said.append)
     assert info["programs"] == 2
+    assert any("compiling sweep programs (2, side by side)" in line for line in said), said
     assert evaluate.compile_ahead("hopper", [(frac, None, False)], cfg4, env=env,
                                   log=None)["programs"] == 0
     lines = []
