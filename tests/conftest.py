@@ -29,9 +29,10 @@ the suite compiles thousands of programs in this one process; unreleased, they p
 per-process limit (vm.max_map_count, 65,530 by default) near the end of the full suite, and
 the next compile crashed the process (a segfault inside XLA, not a test failure; the fast
 tier alone ends at about 24,000 mappings). So after a test module, once the process holds more
-than half the limit, it drops its compiled programs (`_release_compiled_programs`): JAX's
+than a third of the limit, it drops its compiled programs (`_release_compiled_programs`): JAX's
 caches and the evaluator's, which frees their code; the next module compiles what it needs.
-(Dropping them after every module instead cost the fast tier 9 % more time.)
+(Dropping them after every module instead cost the fast tier 9 % more time. With the check at
+half the limit, a full run peaked at 42,691 mappings: one module added about 13,000.)
 """
 
 import atexit
@@ -95,11 +96,11 @@ def _memory_mappings() -> tuple[int, int] | None:
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """After a test module, past half the mapping limit: JAX's compiled programs (and the
-    evaluator's) are dropped, so their code mappings are freed (see above)."""
+    """After a test module, past a third of the mapping limit: JAX's compiled programs (and
+    the evaluator's) are dropped, so their code mappings are freed (see above)."""
     yield
     maps = _memory_mappings()
-    if "jax" in sys.modules and (maps is None or maps[0] > maps[1] // 2):
+    if "jax" in sys.modules and (maps is None or maps[0] > maps[1] // 3):
         import jax
 
         from order_jax import evaluate
