@@ -10,29 +10,32 @@ needs other XLA flags passes its own environment; one that clears XLA_FLAGS for 
 (which then sets its own device count) puts ORDER_JAX_TEST_XLA_FLAGS there instead.
 ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
 
-The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are
-compiled by the test process and by the train.py / eval.py / collect processes it launches;
-a cache directory made fresh for each session (never the user's, so every session starts
-cold and no earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
-(order_jax.compile_cache, read by the command-line entry points), to every child. This
-process itself keeps no persistent cache, so what it compiles never depends on earlier runs
-(one of the two crashes described below came while it serialised a program into such a
-cache). A test that runs eval.py's main in-process turns the cache on for the process (that is
-what eval.py does for a user), so after every test it is switched off again
-(`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would build again; what the tests check
-(values, files, messages) does not depend on whether it came from the cache. A test that
-must see a compile (a kill during one) removes the variables from its child's environment
-(`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs without it.
+The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are compiled
+by the test process and by the train.py / eval.py / collect processes it launches; a cache
+directory made fresh for each session (never the user's, so every session starts cold and no
+earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
+(order_jax.compile_cache, read by the command-line entry points), to every child. This process
+itself keeps no persistent cache, so what it compiles never depends on earlier runs (one of the
+two crashes described below came while it serialised a program into such a cache). A test that
+runs eval.py's main in-process turns the cache on for the process (that is what eval.py does
+for a user), so after every test it is switched off again
+(`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would
+build again; what the tests check (values, files, messages) does not depend on whether it came
+from the cache. A test that must see a compile (a kill during one) removes the variables from
+its child's environment (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs
+without it.
 
-Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and
-the suite compiles thousands of programs in this one process; unreleased, they passed Linux's
-per-process limit (vm.max_map_count, 65,530 by default) near the end of the full suite, and
-the next compile crashed the process (a segfault inside XLA, not a test failure; the fast
-tier alone ends at about 24,000 mappings). So after a test module, once the process holds more
-than a third of the limit, it drops its compiled programs (`_release_compiled_programs`): JAX's
-caches and the evaluator's, which frees their code; the next module compiles what it needs.
-(Dropping them after every module instead cost the fast tier 9 % more time. With the check at
-half the limit, a full run peaked at 42,691 mappings: one module added about 13,000.)
+Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and the
+suite compiles thousands of programs in this one process; unreleased, they head for Linux's
+per-process limit (vm.max_map_count, 65,530 by default), and a compile that cannot map its code
+crashes the process (a segfault, not a test failure). Twice the full suite died so inside XLA
+at about 89 % of its tests, where the count, growing about 3 per program compiled, would pass
+the limit; the fast tier alone ends at about 24,000 mappings. So after a test module, once the
+process holds more than a third of the limit, it drops its compiled programs
+(`_release_compiled_programs`): JAX's caches and the evaluator's, which frees their code; the
+next module compiles what it needs. (Dropping them after every module instead cost the fast
+tier 9 % more time. With the check at half the limit, a full run peaked at 42,691 mappings: one
+module added about 13,000.)
 """
 
 import atexit
