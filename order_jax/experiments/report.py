@@ -231,9 +231,12 @@ RERUN_RUNS = (
                                  "order_argmax": "the same policies, masked codes argmax"}),
     ("decoded", RERUN_FILE, {"order": "`decoded`: head on Σ(z) (faithful VQ, proxy); sampled",
                              "order_argmax": "the same policies, masked codes argmax"}),
+    ("recon_mean", RERUN_FILE, {"order": "`recon_mean`: Eq. (3) averaged (all phases retrained); sampled",
+                                "order_argmax": "the same policies, masked codes argmax"}),
 )
 # (a, b): seed-paired a − b rows of the rerun table, sampled execution
-RERUN_PAIRS = (("windows", "faithful"), ("noise_aware", "faithful"), ("decoded", "faithful"))
+RERUN_PAIRS = (("windows", "faithful"), ("noise_aware", "faithful"), ("decoded", "faithful"),
+               ("recon_mean", "faithful"))
 
 
 def _paired_cell(a: dict, b: dict, scenario: str, eta: float) -> str:
