@@ -286,6 +286,25 @@ def deviations_positions_rerun(read) -> str:
                     rows)
 
 
+HEAD_RERUN_FILE = "deviations-hopper-quick-rerun-head_layernorm-oracle.json"
+
+
+def deviations_head_rerun(read) -> str:
+    """The LayerNorm head's full-state score beside the rerun's faithful head (same VQ)."""
+    base = _run_curves(read, "faithful", RERUN_FILE)["oracle"]
+    rows = []
+    for run, name, option in (("faithful", RERUN_FILE, "reference IQL, z standardised per factor"),
+                              ("head_layernorm", HEAD_RERUN_FILE,
+                               "LayerNorm on the first hidden layer (`IQLConfig.layer_norm`)")):
+        c = _run_curves(read, run, name)["oracle"]
+        seeds = c["per_seed_mean"]
+        per_seed = " / ".join(f"{seeds[k][0][0]:.1f}" for k in sorted(seeds, key=int))
+        paired = "" if run == "faithful" else _paired_cell(c, base, "dynamic", 0.0)
+        rows.append([f"`{run}`", option, f"{_cell({'oracle': c}, 'oracle', 'dynamic', 0.0)} "
+                     f"(seeds {per_seed})", paired])
+    return markdown(["head (rerun)", "option", "oracle (full state)", "− faithful, seed-paired"], rows)
+
+
 def deviations_head(read) -> str:
     rows = []
     for run, name, option in HEAD_VARIANT_RUNS:
@@ -534,6 +553,8 @@ TABLES: dict[str, Table] = {
     "readme-quickstart": Table("README.md", (QUICKSTART,), readme_quickstart),
     "deviations-positions-rerun": Table("docs/RESULTS.md", (str(RESULTS / POSITIONS_RERUN_FILE),),
                                         deviations_positions_rerun),
+    "deviations-head-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE), str(RESULTS / HEAD_RERUN_FILE)),
+                                   deviations_head_rerun),
     "deviations-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE),), deviations_rerun),
     "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                              deviations_scores),
