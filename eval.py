@@ -351,16 +351,18 @@ def main(argv=None) -> int:
     results = {}
     compile_ahead = None
     if a.backend == "mjx":
-        # The methods' distinct programs (one per policy kind) compile side by side first.
+        # One compiled program per policy kind: the raw fills share one (run-time fill). The
+        # distinct programs compile side by side before any sweep runs.
+        swept = {m: sweep_programs.shared(*loaded[m]) for m in methods}
         compile_ahead = evaluate.compile_ahead(
-            env_name, [(*sweep_programs.shared(*loaded[m][:2], loaded[m][2]),
-                        policy_io.full_state(loaded[m][2])) for m in methods], cfg, env=env, log=log)
+            env_name, [(*swept[m], policy_io.full_state(loaded[m][2])) for m in methods], cfg,
+            env=env, log=log)
     t_methods = time.perf_counter()
     for k, m in enumerate(methods):
         policy, params, pspec = loaded[m]
         done_s = time.perf_counter() - t_methods
-        # The ETA extrapolates the mean time of the methods done so far (each compiles its own
-        # program unless it shares one with an earlier method, so it is rough).
+        # The ETA extrapolates the mean time of the methods done so far (rough: their episode
+        # counts and lengths differ).
         eta = f", ETA {done_s / k * (len(methods) - k):.0f} s" if k else ""
         log(f"[eval.py] method {k + 1} of {len(methods)}: {m} (kind {pspec['kind']}"
             f"{', fill ' + pspec['fill'] if 'fill' in pspec else ''}); {done_s:.0f} s on methods so far{eta}")
@@ -369,10 +371,8 @@ def main(argv=None) -> int:
             results[m] = native_eval.evaluate(env_name, policy, params, cfg, env=env,
                                               full_state=full, log=log)
         else:
-            # One compiled program per policy kind: the raw fills share one (run-time fill).
-            policy, params = sweep_programs.shared(policy, params, pspec)
-            results[m] = evaluate.evaluate(env_name, policy, params, cfg, env=env,
-                                           full_state=full, log=log)
+            results[m] = evaluate.evaluate(env_name, *swept[m], cfg, env=env, full_state=full,
+                                           log=log)
     total = time.perf_counter() - t_start
     if not lead:
         return 0

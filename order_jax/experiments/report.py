@@ -209,15 +209,24 @@ def _cell(curves: dict, method: str, scenario: str, eta: float) -> str:
     return _pm(c["score_mean"][i][j], c["score_se"][i][j])
 
 
-def deviations_scores(read) -> str:
+SCORE_HEADERS = ["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
+                 "reduction η = 0.5"]
+
+
+def _score_rows(read, runs) -> list:
+    """One row per (run, method) of `runs` ((run, file, {method: label})): the oracle and the
+    method at dynamic η = 0, 0.5 and reduction η = 0.5."""
     rows = []
-    for run, name, labels in DEVIATION_SCORE_RUNS:
+    for run, name, labels in runs:
         curves = _run_curves(read, run, name)
         oracle = _cell(curves, "oracle", "dynamic", 0.0)
         rows += [[label, oracle, _cell(curves, m, "dynamic", 0.0), _cell(curves, m, "dynamic", 0.5),
                   _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
-    return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
-                     "reduction η = 0.5"], rows)
+    return rows
+
+
+def deviations_scores(read) -> str:
+    return markdown(SCORE_HEADERS, _score_rows(read, DEVIATION_SCORE_RUNS))
 
 
 RERUN_FILE = "deviations-hopper-quick-rerun.json"
@@ -245,25 +254,18 @@ def _paired_cell(a: dict, b: dict, scenario: str, eta: float) -> str:
     diffs = [a["per_seed_mean"][k][i][j] - b["per_seed_mean"][k][i][j]
              for k in sorted(a["per_seed_mean"], key=int)]
     n = len(diffs)
-    mean = sum(diffs) / n
-    se = math.sqrt(sum((x - mean) ** 2 for x in diffs) / (n - 1) / n) if n > 1 else 0.0
-    return _pm(mean, se)
+    se = statistics.stdev(diffs) / math.sqrt(n) if n > 1 else 0.0
+    return _pm(statistics.fmean(diffs), se)
 
 
 def deviations_rerun(read) -> str:
-    rows = []
-    for run, name, labels in RERUN_RUNS:
-        curves = _run_curves(read, run, name)
-        oracle = _cell(curves, "oracle", "dynamic", 0.0)
-        rows += [[label, oracle, _cell(curves, m, "dynamic", 0.0), _cell(curves, m, "dynamic", 0.5),
-                  _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
+    rows = _score_rows(read, RERUN_RUNS)
     for a, b in RERUN_PAIRS:
         ca, cb = _run_curves(read, a, RERUN_FILE)["order"], _run_curves(read, b, RERUN_FILE)["order"]
         rows.append([f"`{a}` − `{b}`, seed-paired (sampled)", "",
                      _paired_cell(ca, cb, "dynamic", 0.0), _paired_cell(ca, cb, "dynamic", 0.5),
                      _paired_cell(ca, cb, "reduction", 0.5)])
-    return markdown(["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
-                     "reduction η = 0.5"], rows)
+    return markdown(SCORE_HEADERS, rows)
 
 
 POSITIONS_RERUN_FILE = "deviations-positions-hopper-quick-rerun.json"
@@ -296,11 +298,11 @@ def deviations_head_rerun(read) -> str:
     for run, name, option in (("faithful", RERUN_FILE, "reference IQL, z standardised per factor"),
                               ("head_layernorm", HEAD_RERUN_FILE,
                                "LayerNorm on the first hidden layer (`IQLConfig.layer_norm`)")):
-        c = _run_curves(read, run, name)["oracle"]
-        seeds = c["per_seed_mean"]
+        curves = _run_curves(read, run, name)
+        seeds = curves["oracle"]["per_seed_mean"]
         per_seed = " / ".join(f"{seeds[k][0][0]:.1f}" for k in sorted(seeds, key=int))
-        paired = "" if run == "faithful" else _paired_cell(c, base, "dynamic", 0.0)
-        rows.append([f"`{run}`", option, f"{_cell({'oracle': c}, 'oracle', 'dynamic', 0.0)} "
+        paired = "" if run == "faithful" else _paired_cell(curves["oracle"], base, "dynamic", 0.0)
+        rows.append([f"`{run}`", option, f"{_cell(curves, 'oracle', 'dynamic', 0.0)} "
                      f"(seeds {per_seed})", paired])
     return markdown(["head (rerun)", "option", "oracle (full state)", "− faithful, seed-paired"], rows)
 
