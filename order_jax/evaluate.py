@@ -19,9 +19,11 @@ Shapes are fixed (block_rows slots, queue_rows rows per device per call, whateve
 size), so the compiled program does not depend on the sweep: a larger sweep runs several
 calls of the same program, a smaller one leaves queue entries empty (never stepped). Rows
 are cut into queues from one fixed order, queue k on device k % D, so a row's slot and step
-do not depend on the device count. A row's float32 result does depend on its slot in MJX's
-vmapped step (benchmarks/slot_dependence.py), so a cell can end differently in a sweep of
-another composition; docs/EVAL.md has the measurement and the fix not built yet.
+do not depend on the device count. Each device steps SLOT_PAD rows more than its slots, never
+used: XLA:CPU rounds the last rows of a vectorised batch loop differently (its scalar
+remainder), and with the pad no slot is among them, so a row's result does not depend on its
+slot and a cell's returns are the same alone or inside any sweep (docs/EVAL.md,
+"Reproducibility").
 
 Keys: row (seed s, episode e) uses k = fold_in(PRNGKey(s), e); its reset state, its mask
 uniforms and its policy keys are all derived from k alone, so every (scenario, η) sees the same
@@ -79,6 +81,14 @@ SCALED = ("noise", "bias")        # the corruptions drawn on the scale of corrup
 # behind them). Results depend on BLOCK_ROWS (the vmapped width), not on QUEUE_ROWS.
 BLOCK_ROWS = 64
 QUEUE_ROWS = 512
+# Rows stepped after the slots and never used. XLA:CPU's vectorised loops over the batch run
+# their last rows in a scalar remainder (measured on MJX hopper's vmapped step, 2-core AMD EPYC:
+# of B rows, the last B - 8·⌊(B−1)/8⌋ — 1 to 8 — round differently from the rest), so
+# a row's float32 result depended on its slot and a cell on the sweep around it (docs/EVAL.md,
+# "A finding"). With 8 rows more than the 64 slots, the remainder falls on the pad for
+# vector widths up to 8 in either layout of the batch; tests/test_evaluate.py checks that every
+# slot computes a row alike under the sweep's compile settings. It costs 8/64 more stepping.
+SLOT_PAD = 8
 
 
 def scenario_index(name) -> int:
@@ -248,8 +258,8 @@ def rollout(env, policy: Policy, params, reset_keys, policy_keys, masks, *,
 
 
 def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n_valid, *,
-                  slots: int, masked_value: float = 0.0, refill_min: int | None = None,
-                  corrupt=None):
+                  slots: int, pad: int = 0, masked_value: float = 0.0,
+                  refill_min: int | None = None, corrupt=None):
     """Runs the first `n_valid` of Q queued episodes on `slots` side-by-side slots; pure.
 
     reset_keys, policy_keys: [Q, 2]; masks: [Q, T, M]; n_valid: int scalar (rows past it are
@@ -258,35 +268,40 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
     writes its row's results and, once at least `refill_min` slots (default slots // 8) are
     free — or none is running, or the queue's rest fits — takes the next queued rows: a fresh
     `env.reset` from the row's key and a fresh policy carry, its own step counter from 0. The
-    rollout semantics are `rollout`'s, row by row. Returns (returns [Q], lengths [Q],
-    nonfinite [Q], loop steps).
+    rollout semantics are `rollout`'s, row by row. `pad` more rows are stepped after the slots
+    and never take a row (they hold a fresh start state, re-stepped and discarded): XLA:CPU
+    runs the last few rows of a vectorised loop over the batch in its scalar remainder,
+    which rounds differently, so without them a row's result would depend on its slot
+    (`SLOT_PAD`). Returns (returns [Q], lengths [Q], nonfinite [Q], loop steps).
     """
     Q, T, M = masks.shape
     B = int(slots)
+    W = B + int(pad)                                  # rows stepped: the slots, then the pad
+    real = jnp.arange(W) < B
     refill_min = max(1, B // 8) if refill_min is None else int(refill_min)
     n_valid = jnp.asarray(n_valid, jnp.int32)
 
     def fresh(row):
-        """Start-of-episode slot state for rows `row` [B] (clipped into the queue)."""
+        """Start-of-episode slot state for rows `row` [W] (clipped into the queue)."""
         r = jnp.clip(row, 0, Q - 1)
         # The corruption carry is re-initialised at each row's step 0 (corruptions.observe).
-        return (jax.vmap(env.reset)(reset_keys[r]), policy.init_carry(params, B),
-                jnp.zeros((B, env.action_size), jnp.float32), jnp.zeros((B,), jnp.float32),
-                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), jnp.float32),
-                jnp.zeros((B,), jnp.int32), jnp.zeros((B,), bool),
-                () if corrupt is None else corruptions.init_carry(B, M))
+        return (jax.vmap(env.reset)(reset_keys[r]), policy.init_carry(params, W),
+                jnp.zeros((W, env.action_size), jnp.float32), jnp.zeros((W,), jnp.float32),
+                jnp.zeros((W,), jnp.int32), jnp.zeros((W,), jnp.float32),
+                jnp.zeros((W,), jnp.int32), jnp.zeros((W,), bool),
+                () if corrupt is None else corruptions.init_carry(W, M))
 
     # The loop starts with every slot empty and fills them in its first step, so env.reset
     # appears once in the program (compile time); empty slots hold zeros and are never read.
     slots0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                          jax.eval_shape(fresh, jnp.zeros((B,), jnp.int32)))
-    row0 = jnp.full((B,), -1, jnp.int32)
+                          jax.eval_shape(fresh, jnp.zeros((W,), jnp.int32)))
+    row0 = jnp.full((W,), -1, jnp.int32)
     out0 = (jnp.zeros((Q,), jnp.float32), jnp.zeros((Q,), jnp.int32), jnp.zeros((Q,), bool))
-    c0 = (slots0, row0, jnp.zeros((B,), bool), jnp.int32(0), out0, jnp.int32(0))
+    c0 = (slots0, row0, jnp.zeros((W,), bool), jnp.int32(0), out0, jnp.int32(0))
 
     def refill(c):
         slots_c, row, active, nxt, out, it = c
-        free = ~active
+        free = ~active & real
         new_row = nxt + jnp.cumsum(free.astype(jnp.int32)) - 1
         take = free & (new_row < n_valid)
         n_take = jnp.sum(take.astype(jnp.int32))
@@ -296,7 +311,8 @@ def rollout_queue(env, policy: Policy, params, reset_keys, policy_keys, masks, n
         def load(args):
             slots_c, row, active, nxt = args
             new_row_c = jnp.where(take, new_row, row)
-            slots_c = _where_rows(take, fresh(new_row_c), slots_c)
+            # the pad rows take queue row 0's start state (never active, never written)
+            slots_c = _where_rows(take | ~real, fresh(new_row_c), slots_c)
             return slots_c, new_row_c, active | take, nxt + n_take
 
         slots_c, row, active, nxt = jax.lax.cond(go, load, lambda a: a, (slots_c, row, active, nxt))
@@ -395,7 +411,7 @@ def _program(env, policy, T, M, block, queue, devices):
         m = jnp.where((scen == FIXED)[:, None, None], jnp.broadcast_to(fixed, m.shape), m)
         corrupt = (corruption_rows(keys, scen, eta), scale)
         ret, length, bad, it = rollout_queue(env, policy, params, reset_k, pol_k, m, n_valid[0],
-                                             slots=block, masked_value=masked_value,
+                                             slots=block, pad=SLOT_PAD, masked_value=masked_value,
                                              corrupt=corrupt)
         return ret, length, bad, it[None]
 
@@ -441,7 +457,7 @@ class SweepRows:
     """The episodes a sweep runs: C cells (scenario, η) × N seeds × P episodes, flattened."""
 
     shape: tuple               # (S, E, N, P) of the result
-    cells: int                 # C: cells actually run (oracles and "fixed" run one per η row)
+    cells: int                 # C: cells actually run (oracles, "fixed" and η = 0 share cells)
     keys: np.ndarray           # [n, 2] episode keys
     scen: np.ndarray           # [n] scenario index
     eta: np.ndarray            # [n] missing ratio
@@ -457,7 +473,8 @@ class SweepRows:
 def sweep_rows(env_name: str, cfg: SweepConfig, full_state: bool) -> SweepRows:
     """The rows of `cfg`'s sweep. An oracle (full_state) sees every factor: its result cannot
     depend on (scenario, η) (same keys), so one cell (dynamic, η = 0) is run and copied; a
-    fixed scenario's cannot depend on η, so it runs once per scenario row."""
+    fixed scenario's cannot depend on η, so it runs once per scenario row; dynamic missing and
+    factor reduction at η = 0 are the same full-state episodes, run once."""
     M = envs_lib.get_spec(env_name).obs_dim
     S, E, N, P = cfg.shape
     if cfg.fixed_mask is not None and len(cfg.fixed_mask) != M:
@@ -475,10 +492,18 @@ def sweep_rows(env_name: str, cfg: SweepConfig, full_state: bool) -> SweepRows:
         cells = [(0, 0)]
         cell_s, cell_e = np.array([masks_lib.DYNAMIC], np.int32), np.zeros(1, np.float32)  # η = 0
     else:
-        cells = [(i, j) for i in range(S) for j in range(E) if not (scen_ids[i] == FIXED and j > 0)]
+        # At η = 0 dynamic missing and factor reduction both observe everything: the same
+        # episodes, run once (the first such cell) and copied, as the oracle's.
+        full = [(i, j) for i in range(S) for j in range(E) if etas[j] == 0
+                and scen_ids[i] in (masks_lib.DYNAMIC, masks_lib.REDUCTION)]
+
+        def runs_as(i, j):
+            return (i, 0) if scen_ids[i] == FIXED else full[0] if (i, j) in full else (i, j)
+
+        cells = list(dict.fromkeys(runs_as(i, j) for i in range(S) for j in range(E)))
         cell_s = np.array([scen_ids[i] for i, _ in cells], np.int32)
         cell_e = np.array([etas[j] for _, j in cells], np.float32)
-    source = {(i, j): 0 if full_state else cells.index((i, 0) if scen_ids[i] == FIXED else (i, j))
+    source = {(i, j): 0 if full_state else cells.index(runs_as(i, j))
               for i in range(S) for j in range(E)}
     C = len(cells)
     keys = np.asarray(episode_keys(cfg.seeds, P))                       # [N, P, 2]

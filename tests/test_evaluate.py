@@ -384,30 +384,32 @@ def test_runtime_fill_policy_acts_as_each_fixed_fill_policy():
 
 
 @pytest.mark.slow
-def test_hopper_cell_return_does_not_depend_on_the_rest_of_the_sweep():
-    """The real physics (float32 rounding is where shapes would show): one (seed, episode,
-    scenario, η) cell evaluated alone and inside a larger sweep — several program calls, other
-    cells in the neighbouring slots — gives == returns. This small case (8 slots, 60 steps)
-    holds; over longer episodes the slot a row runs in can change its float32 rounding
-    (docs/EVAL.md, 'A finding')."""
-    from order_jax import sweep_programs
+def test_every_slot_steps_a_hopper_episode_alike_under_the_sweep_compile_settings():
+    """One episode put in every slot of a sweep block ends with the same return and length in
+    each, bit for bit. XLA:CPU runs the last rows of a vectorised loop over the batch in its
+    scalar remainder, which rounds differently: without `evaluate.SLOT_PAD` the last 8 of the
+    64 slots end this episode with another return (checked on this machine), so a cell's
+    returns would depend on the slots its rows got and so on the sweep around them. The
+    shipped hopper-medium behaviour policy under dynamic missing keeps the episode going long
+    enough through contact for 1e-6 to show; compiled as eval.py compiles it."""
+    from order_jax.data import behaviour
 
+    bp = behaviour.load_behaviour("hopper", "medium")
+    act = jax.vmap(bp.act, in_axes=(None, 0, 0))
+    policy = policies.Policy(lambda p, b: (), lambda p, c, o, mk, pa, k: (act(p, o, k), c))
     env = envs.make_env("hopper")
-    cfg = iql.IQLConfig(hidden=(16, 16))
-    actor = iql.init(jax.random.PRNGKey(3), cfg, M, A).actor.params
-    policy = sweep_programs.runtime_fill_policy(cfg, M)
-    params = {"actor": actor, "fill": jnp.int32(sweep_programs.FILL_CODES["last"])}
-    shapes = dict(episode_length=60, block_rows=8, queue_rows=16)
-    big = evaluate.SweepConfig(scenarios=("dynamic", "reduction"), ratios=(0.0, 0.5, 0.9),
-                               seeds=(0, 1), episodes=5, **shapes)
-    small = evaluate.SweepConfig(scenarios=("reduction",), ratios=(0.5,), seeds=(1,), episodes=3,
-                                 **shapes)
-    rb = evaluate.evaluate("hopper", policy, params, big, env=env, log=None)
-    rs = evaluate.evaluate("hopper", policy, params, small, env=env, log=None)
-    assert rb.timings["calls"] > 1 and rs.timings["calls"] == 1
-    assert (rs.returns[0, 0, 0] == rb.returns[1, 1, 1, :3]).all()
-    assert (rs.lengths[0, 0, 0] == rb.lengths[1, 1, 1, :3]).all()
-    assert len(np.unique(rb.returns)) > 10 and (rb.lengths < 60).any()
+    B, T = evaluate.BLOCK_ROWS, 60
+    same = lambda k: jnp.broadcast_to(jax.random.PRNGKey(k), (B, 2))
+    m = jnp.broadcast_to(masks.sample_masks(jax.random.PRNGKey(7), "dynamic", 0.3, 1, T, M), (B, T, M))
+    run = jax.jit(lambda: evaluate.rollout_queue(env, policy, bp.params, same(5), same(6), m, B,
+                                                 slots=B, pad=evaluate.SLOT_PAD))
+    # eval.py's settings: the sweep's compiler options and single-threaded Eigen (set by flag
+    # there, per compile here; the suite's own process runs Eigen multi-threaded)
+    opts = {**evaluate.SWEEP_COMPILER_OPTIONS, "xla_cpu_multi_thread_eigen": False}
+    ret, length, bad, _ = run.lower().compile(opts)()
+    ret, length = np.asarray(ret), np.asarray(length)
+    assert not np.asarray(bad).any() and length[0] >= 20             # long enough to diverge
+    assert (ret == ret[0]).all() and (length == length[0]).all()
 
 
 def test_sweep_compiler_options_give_way_to_xla_flags(monkeypatch):
@@ -443,3 +445,13 @@ def test_queues_do_not_depend_on_the_device_count():
     assert queues(one) == queues(two)                     # the same queues, in the same order
     assert len(one) == 3 and len(two) == 2 and two[1][1].max() == -1   # 3 queues, one empty slot
     assert sorted(np.concatenate(queues(one))) == list(range(n))       # every row exactly once
+
+
+def test_dynamic_and_reduction_at_eta_0_run_once_and_are_copied():
+    cfg = evaluate.SweepConfig(scenarios=("dynamic", "reduction", "official"), ratios=(0.5, 0.0),
+                               seeds=(0,), episodes=3)
+    r = evaluate.sweep_rows("hopper", cfg, full_state=False)
+    assert r.cells == 5 and r.n == 15                        # 6 cells, one of them copied
+    assert r.source[0, 1] == r.source[1, 1] != r.source[2, 1]  # official at η = 0 masks one factor
+    assert len({r.source[i, j] for i in range(3) for j in range(2)}) == 5
+    assert (r.eta[r.scen == evaluate.scenario_index("reduction")] == 0.5).all()
