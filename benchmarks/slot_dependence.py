@@ -7,7 +7,15 @@ and by how much; then keeps the even slots' rows and puts other states and actio
 odd slots, and prints how many of the kept rows change. One host device, single-threaded Eigen.
 
     python benchmarks/slot_dependence.py
+    python benchmarks/slot_dependence.py --classes 16,48,64,72 [--out FILE.json]
+
+`--classes B1,B2,...`: for each batch width B, B copies of one start state stepped 60 times
+with one action sequence (3 start states), compiled with the sweep's compiler options
+(evaluate.SWEEP_COMPILER_OPTIONS); positions whose observations end bitwise equal form a class.
+Prints each class as a range of positions, and writes them to FILE.json.
 """
+import json
+import os
 import sys
 from pathlib import Path
 
@@ -17,8 +25,45 @@ from order_jax import xla_flags  # noqa: E402  (imports no JAX)
 xla_flags.set_host_devices(1)
 xla_flags.single_thread_eigen()
 import jax, jax.numpy as jnp, numpy as np  # noqa: E402, E401
-from order_jax import envs  # noqa: E402
+from order_jax import atomic, envs, evaluate, revision  # noqa: E402
 env = envs.make_env("hopper")
+
+
+def position_classes(B: int, states: int = 3, steps: int = 60) -> list:
+    """[(first, last) position ranges of each class] per start state, for batch width B."""
+    spec = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), B))
+    step = jax.jit(jax.vmap(env.step)).lower(spec, jax.ShapeDtypeStruct((B, 3), jnp.float32)) \
+        .compile(evaluate.compiler_options())
+    out = []
+    for seed in range(states):
+        s = jax.vmap(env.reset)(jnp.broadcast_to(jax.random.PRNGKey(seed), (B, 2)))
+        acts = jax.random.uniform(jax.random.PRNGKey(100 + seed), (steps, 1, 3), minval=-1, maxval=1)
+        for t in range(steps):
+            s = step(s, jnp.broadcast_to(acts[t], (B, 3)))
+        _, cls = np.unique(np.asarray(s.obs), axis=0, return_inverse=True)
+        cls = cls.reshape(-1)
+        runs, start = [], 0
+        for k in range(1, B + 1):
+            if k == B or cls[k] != cls[start]:
+                runs.append((start, k - 1))
+                start = k
+        out.append(runs)
+    return out
+
+
+if "--classes" in sys.argv:
+    widths = [int(b) for b in sys.argv[sys.argv.index("--classes") + 1].split(",")]
+    result = {"command": "python benchmarks/slot_dependence.py " + " ".join(sys.argv[1:]),
+              "git_revision": revision.git_revision(),
+              "load_1min": os.getloadavg()[0], "steps": 60,
+              "compile": evaluate.compiler_options(), "classes": {}}
+    for B in widths:
+        runs = position_classes(B)
+        result["classes"][str(B)] = runs
+        print(f"B = {B}: classes per start state {runs}", flush=True)
+    if "--out" in sys.argv:
+        atomic.write_json(sys.argv[sys.argv.index("--out") + 1], result, indent=1)
+    sys.exit(0)
 B = 64
 keys = jax.random.split(jax.random.PRNGKey(1), B)
 st = jax.jit(jax.vmap(env.reset))(keys)

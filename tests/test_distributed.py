@@ -5,13 +5,14 @@ The fast cases check the launch options and the cross-process helpers (a gather 
 different sizes, a global array placed from host data and fetched back) against hand-written
 values. The slow ones run eval.py and train.py as 2 processes and as 1 and compare their
 outputs with `==`:
-  * the sweep: a row's float32 result depends on its slot in MJX's vmapped step (docs/EVAL.md,
-    "A finding"), so the layouts must give every row the same slot. They do by construction:
+  * the sweep: a row's float32 result could depend on its slot in MJX's vmapped step
+    (docs/EVAL.md, "A finding"; evaluate.SLOT_PAD removes that), and the layouts give every
+    row the same slot and step anyway, by construction:
     the rows are put in one fixed order and cut into queues of --queue-rows rows, each queue
     is a fresh slot-refilling loop on one device, and which device (or process) runs a queue
     does not enter its loop. With the same --block-rows and --queue-rows, 2 processes of one
     device each and 1 process of one device run the same queues, so the returns must be equal.
-    Four queues make both processes run rows.
+    Three queues make both processes run rows.
   * training: each process trains a block of the seeds, vmapped over its block, with the
     program a one-process run of that block runs; the 2-process run must write, byte for byte,
     the policy files one-process runs of its blocks write.
@@ -193,7 +194,8 @@ def test_two_process_sweep_returns_equal_one_process_sweep(run_dir, tmp_path):
     a, b = (json.loads(p.read_text()) for p in (tmp_path / "two-0" / "hopper.json", one))
     assert (a["processes"], a["devices"], b["processes"], b["devices"]) == (2, 2, 1, 1)
     ma, mb = a["methods"]["iql_fz"], b["methods"]["iql_fz"]
-    assert ma["timings"]["calls"] == 2 and mb["timings"]["calls"] == 4   # 4 queues of 4 rows
+    # 12 rows (η = 0 runs once for both scenarios) in 3 queues of 4: 3 calls, or 2 on 2 processes
+    assert ma["timings"]["calls"] == 2 and mb["timings"]["calls"] == 3
     ra, rb = np.array(ma["returns"]), np.array(mb["returns"])
     assert ra.shape == (2, 2, 2, 2) and len(np.unique(ra)) > 8           # the episodes differ
     assert ra.tolist() == rb.tolist()                                    # ==, episode by episode
