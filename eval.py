@@ -107,8 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-rows", type=int, default=None,
                    help="episodes queued per device per program call, at least --block-rows "
                         "(default 512): the sweep is cut into queues of this many episodes in "
-                        "one fixed order, each run by one device (of any process); a row's slot "
-                        "depends on its queue, so results can change with it")
+                        "one fixed order, each run by one device (of any process); the slot a "
+                        "row gets does not change its result (evaluate.SLOT_PAD), but another "
+                        "queue length is another compiled program")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="JAX's persistent compilation cache: a later run with the same sweep "
                         "shapes skips compiling (default: $ORDER_JAX_COMPILE_CACHE, else "
