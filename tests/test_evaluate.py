@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import envs, evaluate, iql, masks, policies
+from order_jax import envs, evaluate, iql, masks, policies, xla_flags
 
 M, A = 11, 3          # the toy env has hopper's sizes so evaluate("hopper", ...) specs fit
 
@@ -405,7 +405,7 @@ def test_every_slot_steps_a_hopper_episode_alike_under_the_sweep_compile_setting
                                                  slots=B, pad=evaluate.SLOT_PAD))
     # eval.py's settings: the sweep's compiler options and single-threaded Eigen (set by flag
     # there, per compile here; the suite's own process runs Eigen multi-threaded)
-    opts = {**evaluate.SWEEP_COMPILER_OPTIONS, "xla_cpu_multi_thread_eigen": False}
+    opts = {**evaluate.SWEEP_COMPILER_OPTIONS, xla_flags.MULTI_THREAD_EIGEN: False}
     ret, length, bad, _ = run.lower().compile(opts)()
     ret, length = np.asarray(ret), np.asarray(length)
     assert not np.asarray(bad).any() and length[0] >= 20             # long enough to diverge
