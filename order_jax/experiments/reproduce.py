@@ -16,7 +16,9 @@ across the η of --ratios; per training seed the score is the mean over its epis
 curve is the mean over training seeds ± the standard error over training seeds (over the
 episodes when only one seed is given; the JSON says which).
 
-Writes OUT/results.json (everything, per-seed means included), OUT/results.csv,
+Writes OUT/results.json (everything, per-seed means included, and per cell `seed_stats`:
+mean, s.e., interquartile mean and their bootstrap intervals over training seeds, see
+experiments/stats.py), OUT/results.csv,
 OUT/fig4_5.png (Figure 4 = dynamic panel, Figure 5 = reduction panel: order, iql_fa, iql_fz,
 iql_r, iql_r_fixed), OUT/fig6bc.png (discrete vs continuous vs raw, both scenarios) and
 OUT/fig6d.png (score averaged over η vs K, per scenario), and OUT/results.md (the same numbers
@@ -144,6 +146,17 @@ def aggregate(per_seed: dict) -> dict:
             "se_over": over, "episodes_per_seed": int(first.config.episodes),
             "episode_length": int(first.episode_length),
             "eval_wall_s": float(sum(r.timings["compile_s"] + r.timings["run_s"] for r in results))}
+
+
+def seed_statistics(curve: dict, **bootstrap) -> list:
+    """[scenario][η] of `stats.seed_summary` over a curve's training seeds (each seed's mean
+    over its episodes): n, mean, s.e., IQM and the 95 % stratified-bootstrap intervals of
+    the mean and the IQM. `bootstrap` (reps, confidence, seed) goes to seed_summary."""
+    from order_jax.experiments import stats
+
+    seeds = [curve["per_seed_mean"][k] for k in sorted(curve["per_seed_mean"], key=int)]
+    return [[stats.seed_summary([s[i][j] for s in seeds], **bootstrap) for j in range(len(curve["ratios"]))]
+            for i in range(len(curve["scenarios"]))]
 
 
 def _env_id(env) -> dict:
@@ -444,6 +457,10 @@ def run(a, env=None, log=print) -> dict:
              "methods": evaluate_run(out / "main", seeds, a.env, fixed_methods, fixed_kw, env=env,
                                      log=log, cache_dir=cache)}
     wall["evaluate_fixed"] = time.time() - t
+    # Derived from per_seed_mean here, not in aggregate, so curves read back from the eval
+    # cache get them too.
+    methods = {k: dict(c, seed_stats=seed_statistics(c)) for k, c in methods.items()}
+    fixed["methods"] = {k: dict(c, seed_stats=seed_statistics(c)) for k, c in fixed["methods"].items()}
     wall["total"] = time.time() - t0
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
