@@ -131,6 +131,10 @@ def parse_args(argv=None):
     p.add_argument("--host-devices", type=int, default=None, metavar="N",
                    help="expose N CPU devices to XLA (sets --xla_force_host_platform_device_count "
                         "before JAX starts); training itself runs on one")
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="JAX's persistent compilation cache: a resumed run, or another of the same "
+                        "shapes, reads its compiled programs back (default: $ORDER_JAX_COMPILE_CACHE, "
+                        "else ~/.cache/order-jax/jax; 'off' turns it off)")
     distributed.add_arguments(p)
     args = p.parse_args(args_in)
     if args.resume and args.out is None:
@@ -178,7 +182,7 @@ def main(argv=None) -> int:
         xla_flags.set_host_devices(args.host_devices)
     distributed.initialize(args.launch)   # before the first computation
     import order_jax.baselines  # noqa: F401  (registers the baselines' policy kinds)
-    from order_jax import config, pipeline  # after XLA_FLAGS: JAX reads them at start
+    from order_jax import compile_cache, config, pipeline  # after XLA_FLAGS: JAX reads them at start
     from order_jax.data.formats import DatasetError
     from order_jax.envs import get_spec
 
@@ -197,6 +201,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"train.py: error: --phases: {e}", file=sys.stderr)
         return 2
+    compile_cache.enable(args.compile_cache if args.compile_cache is not None else compile_cache.default_dir())
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
     procs = distributed.current()

@@ -1,10 +1,12 @@
-"""JAX's persistent compilation cache for the evaluator: on by default, in a user cache dir.
+"""JAX's persistent compilation cache for eval.py and train.py: on by default, in a user cache dir.
 
 A sweep program of MJX hopper takes tens of seconds to compile; with the cache a later run
 with the same shapes (any run directory, any η, seeds or params of the same shapes) reads it
-back instead. Default location `$XDG_CACHE_HOME/order-jax/jax` (`~/.cache/order-jax/jax`);
-the environment variable ORDER_JAX_COMPILE_CACHE moves it (a directory) or turns it off
-("off"); eval.py's --compile-cache does the same for one run.
+back instead; so does a resumed or repeated training run its phases' programs. Default
+location `$XDG_CACHE_HOME/order-jax/jax` (`~/.cache/order-jax/jax`); the environment
+variable ORDER_JAX_COMPILE_CACHE moves it (a directory) or turns it off ("off"); the
+scripts' --compile-cache does the same for one run. A cached program is the executable XLA
+would compile again (the cache key covers the program, the compile options and XLA_FLAGS).
 
   default_dir() -> Path | None
   enable(path) -> Path | None       path None or "off": leaves the cache off
@@ -29,7 +31,8 @@ def default_dir() -> Path | None:
 
 def enable(path) -> Path | None:
     """Points JAX's persistent cache at `path` (created); programs compiling in under a
-    second are not stored. Returns the directory, or None when off."""
+    second are not stored (unless JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise).
+    Returns the directory, or None when off."""
     if path is None or str(path).strip().lower() == OFF:
         return None
     import jax
@@ -37,5 +40,6 @@ def enable(path) -> Path | None:
     path = Path(path).expanduser()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path

@@ -145,12 +145,18 @@ def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
 
 
 def phase_inits(cfg: TrainConfig, data: ds.Transitions):
-    """phase -> (init(keys[S], deps) -> state[S], phase_data(deps)); deps = earlier phases' states."""
+    """phase -> (init(keys[S], deps) -> state[S], phase_data(deps)); deps = earlier phases' states.
+
+    Each init is one jitted program, the data it reads passed as arguments (not closed over,
+    which would put a dataset into the program as a constant). Run eagerly, a vmapped init is
+    some hundred single-op programs, each compiled on first use: most of a small run's start-up
+    time (a tiny-preset train.py spent about half its wall time there)."""
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
     batch = iql.as_batch(data)
 
-    def vq_init(keys, deps):
-        params = jax.vmap(lambda k: vq.init_from_data(k, cfg.vq, data.observations))(keys)
+    @jax.jit
+    def _vq_init(keys, observations):
+        params = jax.vmap(lambda k: vq.init_from_data(k, cfg.vq, observations))(keys)
         return jax.vmap(lambda p: training.create(p, vq.optimizer(cfg.vq)))(params)
 
     def head_data(deps):
@@ -162,10 +168,12 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
                               next_observations=rep(vq_params, data.next_observations))
 
     def iql_init(icfg, dim):
-        return lambda keys, deps: jax.vmap(lambda k: iql.init(k, icfg, dim, act_dim))(keys)
+        init = jax.jit(lambda keys: jax.vmap(lambda k: iql.init(k, icfg, dim, act_dim))(keys))
+        return lambda keys, deps: init(keys)
 
-    def proxy_init(keys, deps):
-        m, k, d = deps["vq"].params["codebook"].shape[-3:]
+    @functools.partial(jax.jit, static_argnums=(1,))
+    def _proxy_init(keys, sizes, episodes):
+        m, k, d = sizes
         params = jax.vmap(lambda key: proxy.init(key, cfg.proxy, m, k, d, act_dim))(keys)
         stream_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1))(keys)
         return jax.vmap(lambda p, key: proxy.create_state(key, p, cfg.proxy, episodes, m))(params, stream_keys)
@@ -177,10 +185,11 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
 
     episodes = proxy.sequence_index(cfg.proxy, data)
     return {
-        "vq": (vq_init, lambda deps: data.observations),
+        "vq": (lambda keys, deps: _vq_init(keys, data.observations), lambda deps: data.observations),
         "head": (iql_init(cfg.head, vq.head_dim(cfg.vq, obs_dim)), head_data),
         "raw": (iql_init(cfg.raw, obs_dim), lambda deps: batch),
-        "proxy": (proxy_init, proxy_data),
+        "proxy": (lambda keys, deps: _proxy_init(keys, tuple(deps["vq"].params["codebook"].shape[-3:]), episodes),
+                  proxy_data),
     }
 
 

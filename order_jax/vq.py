@@ -106,7 +106,8 @@ def init(key, cfg: VQConfig, obs_dim: int, mean=None, std=None):
     dec_params = _decoder(cfg, obs_dim).init(k_dec, jnp.zeros((1, obs_dim * cfg.code_dim)))
     mean = jnp.zeros(obs_dim) if mean is None else jnp.asarray(mean, jnp.float32)
     std = jnp.ones(obs_dim) if std is None else jnp.maximum(jnp.asarray(std, jnp.float32), 1e-6)
-    usage = jnp.full((obs_dim, cfg.num_codes), 1.0 / cfg.num_codes)
+    usage = jnp.full((obs_dim, cfg.num_codes), 1.0 / cfg.num_codes, jnp.float32)  # not weak-typed:
+    # a weak-typed leaf makes the first chunk's program differ from the next ones' (two compiles)
     return {"norm": {"mean": mean, "std": std}, "enc": enc_params, "codebook": codebook,
             "dec": dec_params, "usage": usage}
 

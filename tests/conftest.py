@@ -17,13 +17,14 @@ earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
 (order_jax.compile_cache, read by the command-line entry points), to every child. This process
 itself keeps no persistent cache, so what it compiles never depends on earlier runs (one of the
 two crashes described below came while it serialised a program into such a cache). A test that
-runs eval.py's main in-process turns the cache on for the process (that is what eval.py does
+runs eval.py's or train.py's main in-process turns the cache on for the process (as it does
 for a user), so after every test it is switched off again
 (`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would
 build again; what the tests check (values, files, messages) does not depend on whether it came
-from the cache. A test that must see a compile (a kill during one) removes the variables from
+from the cache. A test that must see a compile (a kill during one) turns the cache off in
 its child's environment (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs
-without it.
+without it. train.py and eval.py use the cache by default, so neither ever falls back to the
+user's directory here.
 
 Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and the
 suite compiles thousands of programs in this one process; unreleased, they head for Linux's
@@ -71,11 +72,14 @@ if os.environ.get("ORDER_JAX_TEST_COMPILE_CACHE", "").lower() != "off":
     os.environ[compile_cache.ENV_VAR] = _cache
     # Programs that compile in under a second are not worth a disk round trip (JAX's default).
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+else:
+    os.environ[compile_cache.ENV_VAR] = compile_cache.OFF   # not the user's cache either
 
 
 def without_compile_cache(env: dict) -> dict:
-    """`env` for a child that must compile everything itself."""
-    return {k: v for k, v in env.items() if k not in CACHE_VARS}
+    """`env` for a child that must compile everything itself (the scripts' default, the
+    user's cache directory, turned off too)."""
+    return {**{k: v for k, v in env.items() if k not in CACHE_VARS}, compile_cache.ENV_VAR: compile_cache.OFF}
 
 
 @pytest.fixture(autouse=True)
