@@ -66,10 +66,12 @@ if os.environ.get("ORDER_JAX_TEST_FULL_OPT") != "1":
     # what a test's subprocess gets in place of XLA_FLAGS when it clears the parent's flags
     os.environ["ORDER_JAX_TEST_XLA_FLAGS"] = " ".join(f"--{k}={v}" for k, v in FAST_COMPILE.items())
 
+_CACHE = None
 if os.environ.get("ORDER_JAX_TEST_COMPILE_CACHE", "").lower() != "off":
-    _cache = tempfile.mkdtemp(prefix="order-jax-test-jax-cache-")
-    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
-    os.environ[compile_cache.ENV_VAR] = _cache
+    _CACHE = tempfile.mkdtemp(prefix="order-jax-test-jax-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ[compile_cache.ENV_VAR] = _CACHE
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE   # this process too (read when JAX starts)
     # Programs that compile in under a second are not worth a disk round trip (JAX's default).
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 else:
@@ -83,15 +85,15 @@ def without_compile_cache(env: dict) -> dict:
 
 
 @pytest.fixture(autouse=True)
-def _no_compile_cache_in_the_test_process():
-    """After each test: the persistent cache a test's in-process eval.py main switched on for
-    this process goes off again, so no later test here serialises into it (see above)."""
+def _session_compile_cache_in_the_test_process():
+    """After each test: the persistent cache is the session's again (or off), whatever a test's
+    in-process train.py / eval.py main switched it to."""
     yield
     jax = sys.modules.get("jax")
-    if jax is not None and jax.config.jax_compilation_cache_dir:
+    if jax is not None and jax.config.jax_compilation_cache_dir != _CACHE:
         from jax.experimental.compilation_cache import compilation_cache
 
-        jax.config.update("jax_compilation_cache_dir", None)
+        jax.config.update("jax_compilation_cache_dir", _CACHE)
         compilation_cache.reset_cache()
 
 
