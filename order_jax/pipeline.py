@@ -125,9 +125,10 @@ def chunk_fns(cfg: TrainConfig, chunks: tuple[int, ...] | None = None) -> dict[s
     return _chunk_fns(cfg.vq, cfg.head, cfg.raw, cfg.proxy, chunks)
 
 
-@functools.lru_cache(maxsize=8)
-def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
-    n = dict(zip(PHASES, chunks))
+def update_and_sampler(vq_cfg, head_cfg, raw_cfg, pc) -> dict[str, tuple[Callable, Callable]]:
+    """phase -> (update(state, batch, key) -> (state, metrics), sample(key, data) -> batch):
+    one seed's step of each phase, the pieces a chunk scans (benchmarks/profile_phases.py
+    times them apart)."""
 
     def iql_update(icfg):
         return lambda s, b, k: iql.update(icfg, s, b, k)
@@ -135,13 +136,19 @@ def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
     def iql_sample(icfg):
         return lambda k, d: ds.sample_batch(k, d, icfg.batch_size)
 
-    window_sampler = proxy.make_batch_sampler(pc)
     return {
-        "vq": chunk_loop.vmapped_chunk(vq.make_update(vq_cfg), vq.make_sampler(vq_cfg), n["vq"], DATA_AXES["vq"]),
-        "head": chunk_loop.vmapped_chunk(iql_update(head_cfg), iql_sample(head_cfg), n["head"], DATA_AXES["head"]),
-        "raw": chunk_loop.vmapped_chunk(iql_update(raw_cfg), iql_sample(raw_cfg), n["raw"], DATA_AXES["raw"]),
-        "proxy": chunk_loop.vmapped_chunk(proxy.make_update(pc, vq_cfg), window_sampler, n["proxy"], DATA_AXES["proxy"]),
+        "vq": (vq.make_update(vq_cfg), vq.make_sampler(vq_cfg)),
+        "head": (iql_update(head_cfg), iql_sample(head_cfg)),
+        "raw": (iql_update(raw_cfg), iql_sample(raw_cfg)),
+        "proxy": (proxy.make_update(pc, vq_cfg), proxy.make_batch_sampler(pc)),
     }
+
+
+@functools.lru_cache(maxsize=8)
+def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
+    n = dict(zip(PHASES, chunks))
+    steps = update_and_sampler(vq_cfg, head_cfg, raw_cfg, pc)
+    return {p: chunk_loop.vmapped_chunk(*steps[p], n[p], DATA_AXES[p]) for p in PHASES}
 
 
 def phase_inits(cfg: TrainConfig, data: ds.Transitions):
