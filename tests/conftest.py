@@ -13,18 +13,20 @@ ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
 The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are compiled
 by the test process and by the train.py / eval.py / collect processes it launches; a cache
 directory made fresh for each session (never the user's, so every session starts cold and no
-earlier run decides what compiles) is handed, through ORDER_JAX_COMPILE_CACHE
-(order_jax.compile_cache, read by the command-line entry points), to every child. This process
-itself keeps no persistent cache, so what it compiles never depends on earlier runs (one of the
-two crashes described below came while it serialised a program into such a cache). A test that
-runs eval.py's or train.py's main in-process turns the cache on for the process (as it does
-for a user), so after every test it is switched off again
-(`_no_compile_cache_in_the_test_process`). A cached program is the same executable XLA would
-build again; what the tests check (values, files, messages) does not depend on whether it came
-from the cache. A test that must see a compile (a kill during one) turns the cache off in
-its child's environment (`without_compile_cache`). ORDER_JAX_TEST_COMPILE_CACHE=off runs
-without it. train.py and eval.py use the cache by default, so neither ever falls back to the
-user's directory here.
+earlier run decides what compiles) serves them all: this process reads it from
+JAX_COMPILATION_CACHE_DIR (set here, before JAX starts), the children from
+ORDER_JAX_COMPILE_CACHE (order_jax.compile_cache, read by the command-line entry points). A
+program two tests compile alike is then compiled once per worker. A test that runs eval.py's
+or train.py's main in-process may point the process at another cache, so after every test it
+is set back (`_session_compile_cache_in_the_test_process`). A cached program is the same
+executable XLA would build again; what the tests check (values, files, messages) does not
+depend on whether it came from the cache. A test that must see a compile (a kill during one)
+turns the cache off in its child's environment (`without_compile_cache`).
+ORDER_JAX_TEST_COMPILE_CACHE=off runs without it (train.py and eval.py then get "off" too,
+never the user's directory). The full suite (fresh clone, `.ci/run`, 2 cores, nothing else
+running) took 2,215 s with only the children on the cache and 1,774 s with this process on
+it too, an hour apart; the PPO toy test, which shares no program with another test, was 19 %
+faster in the second run as well, so part of that gap is the machine, not the cache.
 
 Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and the
 suite compiles thousands of programs in this one process; unreleased, they head for Linux's

@@ -131,8 +131,9 @@ def test_train_cli_on_the_embedded_data_then_eval_cli_agree(tmp_path, capsys):
     last = {row["phase"]: row for row in _eval_rows(run)}
     assert set(last) == {"head", "raw", "proxy"}
     out = tmp_path / "eval.json"
+    # 2 slots per device (not 64): the 2 episodes need no more, and each slot is stepped
     r = _script("eval.py", run, "--seeds", "0", "--episodes", "2", "--max-steps", "20", "--ratios", "0.5",
-                "--scenarios", "dynamic", "--methods", "order", "--out", out, "--quiet")
+                "--scenarios", "dynamic", "--methods", "order", "--block-rows", "2", "--out", out, "--quiet")
     assert r.returncode == 0, r.stderr[-3000:]
     methods = json.loads(out.read_text())["methods"]
     np.testing.assert_allclose(last["proxy"]["return"][0], np.mean(methods["order"]["returns"][0][0][0]),
