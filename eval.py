@@ -293,8 +293,12 @@ def main(argv=None) -> int:
     from order_jax import (compile_cache, envs, evaluate, native_eval, plots, policy_io,
                            sweep_programs)
 
-    cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
-                                     else compile_cache.default_dir())
+    try:
+        cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
+                                         else compile_cache.default_dir())
+    except ValueError as e:
+        print(f"eval.py: error: --compile-cache: {e}", file=sys.stderr)
+        return 2
 
     # Every process runs the same sweep; process 0 alone reports and writes (the lead).
     lead = distributed.current().lead

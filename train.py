@@ -201,7 +201,11 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"train.py: error: --phases: {e}", file=sys.stderr)
         return 2
-    compile_cache.enable(args.compile_cache if args.compile_cache is not None else compile_cache.default_dir())
+    try:
+        compile_cache.enable(args.compile_cache if args.compile_cache is not None else compile_cache.default_dir())
+    except ValueError as e:
+        print(f"train.py: error: --compile-cache: {e}", file=sys.stderr)
+        return 2
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
     procs = distributed.current()

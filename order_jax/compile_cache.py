@@ -9,7 +9,8 @@ scripts' --compile-cache does the same for one run. A cached program is the exec
 would compile again (the cache key covers the program, the compile options and XLA_FLAGS).
 
   default_dir() -> Path | None
-  enable(path) -> Path | None       path None or "off": leaves the cache off
+  enable(path) -> Path | None       path None or "off": leaves the cache off; ValueError when
+                                    the directory cannot be made
 """
 
 from __future__ import annotations
@@ -38,7 +39,11 @@ def enable(path) -> Path | None:
     import jax
 
     path = Path(path).expanduser()
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot hold the compilation cache ({e.strerror or e}); "
+                         "expected a directory that can be created, or 'off'") from e
     jax.config.update("jax_compilation_cache_dir", str(path))
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -149,3 +149,25 @@ def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
     np.testing.assert_allclose(float(row["score_mean"]), m2["score_mean"][1][1], atol=1e-3)
     png = (tmp_path / "two" / "hopper.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_a_compile_cache_that_cannot_be_made_is_refused_by_both_scripts(run_dir, tmp_path, monkeypatch, capsys):
+    """--compile-cache under a file: one line naming the option and the path, exit 2, no run
+    directory or result written (train.py refuses before training, eval.py before evaluating)."""
+    import importlib.util
+
+    (tmp_path / "file").write_text("x")
+    bad = tmp_path / "file" / "cache"
+    out = tmp_path / "out" / "hopper.json"
+    assert _main(monkeypatch, run_dir, "--methods", "iql_fz", "--compile-cache", bad, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert f"eval.py: error: --compile-cache: {bad}: cannot hold the compilation cache" in err
+    assert not out.parent.exists()
+
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    assert train.main(["--preset", "tiny", "--compile-cache", str(bad), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"train.py: error: --compile-cache: {bad}: cannot hold the compilation cache" in err
+    assert not (tmp_path / "run").exists()

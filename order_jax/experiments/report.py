@@ -576,6 +576,27 @@ def corrupt_noise_aware(read) -> str:
     return _corruption_table(read, NOISE_AWARE_FILE)
 
 
+PROFILE_FILES = ("profile_phases_quick.json", "profile_phases_paper.json")
+
+
+def profile_phases(read) -> str:
+    """benchmarks/profile_phases.py per preset and phase: rates, the sampler's and the update's
+    share of a step, XLA's counts and the share of the matmul peak measured in the same run."""
+    rows = []
+    for name in PROFILE_FILES:
+        src = str(RESULTS / name)
+        d = read(src)
+        peak = _field(d, "peak", "gflops", where=src)
+        for r in _field(d, "rows", where=src):
+            hours = r["phase_steps"] / r["updates_per_s"] / 3600
+            rows.append([r["preset"], r["phase"], f"{r['updates_per_s']:.1f}", f"{r['ms_per_update']['step']:.2f}",
+                         f"{r['sample_share']:.0%}", f"{r['update_share']:.0%}", f"{r['mflop_per_update']:,.0f}",
+                         f"{r['gflops']:.1f} of {peak:.0f}", f"{r['share_of_peak']:.0%}",
+                         f"{r['phase_steps']:,} = {hours:.2f} h"])
+    return markdown(["preset", "phase", "updates/s", "ms per update", "sampler alone", "update alone",
+                     "XLA MFLOP per update", "GFLOP/s of peak", "share", "steps = hours at this rate"], rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -583,6 +604,7 @@ TABLES: dict[str, Table] = {
     "eval-compile-ahead": Table("docs/EVAL.md", (COMPILE_AHEAD,), eval_compile_ahead),
     "eval-compile-settings": Table("docs/EVAL.md", (COMPILE_SETTINGS,), eval_compile_settings),
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
+    "profile-phases": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_FILES), profile_phases),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
     "datasets-halfcheetah-medium": Table("docs/DATASETS.md", (str(RESULTS / "datasets-halfcheetah-medium.json"),),
