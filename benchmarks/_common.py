@@ -10,6 +10,8 @@
 * `measure_peak(sizes)` is this CPU's float32 matmul throughput in jax (the roofline peak);
 * `dense_flops` / `mlp_flops` count matmul FLOPs from layer shapes;
 * `markdown_table` renders rows as a markdown table; `machine_info` says where a run happened;
+* `tiny_synthetic_preset()` and `phase_updates(n)` are the training-phase benchmarks' smoke-test
+  preset and their updates per timed call;
 
 Result files record the checkout's revision with order_jax.revision.git_revision and are
 written with order_jax.atomic.write_json, as the project's other result files are.
@@ -211,3 +213,23 @@ def machine_info() -> dict:
         "loadavg_start": os.getloadavg(),
     }
     return info
+
+
+def tiny_synthetic_preset():
+    """The tiny preset on a synthetic hopper-shaped dataset written to a fresh temporary folder
+    (the `--quick` smoke test of the training-phase benchmarks)."""
+    import tempfile
+    from pathlib import Path
+
+    from order_jax import config
+    from order_jax.data.synthetic import write_synthetic
+
+    path = Path(tempfile.mkdtemp()) / "synthetic.hdf5"
+    write_synthetic(path)
+    return config.preset("tiny", dataset=str(path))
+
+
+def phase_updates(n: int) -> dict[str, int]:
+    """Updates per timed call of each training phase: n, the proxy a quarter (its update scans
+    a whole window)."""
+    return {"vq": n, "head": n, "raw": n, "proxy": max(n // 4, 1)}

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import jax  # noqa: E402
 
 from order_jax import atomic, config, pipeline  # noqa: E402
 
-from _common import machine_info, markdown_table  # noqa: E402
+from _common import machine_info, markdown_table, phase_updates, tiny_synthetic_preset  # noqa: E402
 
 
 def phase_rates(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, log=print) -> list[dict]:
@@ -72,15 +71,11 @@ def main(argv=None) -> int:
         p.error("--updates must be >= 4 and --repeats >= 1")
     info = machine_info()
     if a.quick:
-        from order_jax.data.synthetic import write_synthetic
-
-        path = Path(tempfile.mkdtemp()) / "synthetic.hdf5"
-        write_synthetic(path)
-        presets = {"tiny": config.preset("tiny", dataset=str(path))}
+        presets = {"tiny": tiny_synthetic_preset()}
         updates = {k: 4 for k in pipeline.PHASES}
     else:
         presets = {name: config.preset(name) for name in ("quick", "paper")}
-        updates = {"vq": a.updates, "head": a.updates, "raw": a.updates, "proxy": max(a.updates // 4, 1)}
+        updates = phase_updates(a.updates)
     rows = []
     for cfg in presets.values():
         rows += phase_rates(cfg, updates, a.repeats)

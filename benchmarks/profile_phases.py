@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -37,7 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 from order_jax import atomic, config, pipeline, training  # noqa: E402
 from order_jax.revision import git_revision  # noqa: E402
 
-from _common import block, machine_info, markdown_table, measure_group, measure_peak  # noqa: E402
+from _common import (block, machine_info, markdown_table, measure_group, measure_peak, phase_updates,  # noqa: E402
+                     tiny_synthetic_preset)
 
 
 def _cost(compiled) -> dict:
@@ -108,7 +108,7 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
             f"sample {row['sample_share']:.0%} / update {row['update_share']:.0%} of a step, "
             f"{row['mflop_per_update']:.1f} MFLOP/update = {row['gflops']:.1f} GFLOP/s "
             f"({row['share_of_peak']:.0%} of the matmul peak)")
-        deps[name] = step(state, phase_data, keys)[0]
+        deps[name] = state   # an untrained encoder for the next phases (see the docstring)
     return rows
 
 
@@ -124,16 +124,12 @@ def main(argv=None) -> int:
         p.error("--updates must be >= 4 and --repeats >= 1")
     info = machine_info()
     if a.quick:
-        from order_jax.data.synthetic import write_synthetic
-
-        path = Path(tempfile.mkdtemp()) / "synthetic.hdf5"
-        write_synthetic(path)
-        cfg = config.preset("tiny", dataset=str(path))
+        cfg = tiny_synthetic_preset()
         updates = {k: 4 for k in pipeline.PHASES}
         peak = measure_peak((256,), repeats=1, min_time=0.05)
     else:
         cfg = config.preset(a.preset)
-        updates = {"vq": a.updates, "head": a.updates, "raw": a.updates, "proxy": max(a.updates // 4, 1)}
+        updates = phase_updates(a.updates)
         peak = measure_peak()
     print(f"[profile] float32 matmul peak here: {peak['gflops']:.1f} GFLOP/s (n = {peak['size']})")
     rows = profile(cfg, updates, a.repeats, peak["gflops"])
