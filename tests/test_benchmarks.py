@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -172,3 +173,88 @@ def test_bench_eval_quick_prints_the_three_peers_and_the_ratio(tmp_path):
     assert _finite_positive(rates["one_at_a_time"])
     ratio = float(lines[-1].split("=")[1])
     assert abs(ratio - doc["sweep_over_mujoco_batch"]) < 0.006
+
+
+def _np_gru(g, h0, xs, resets):
+    """flax GRUCell's equations as a numpy loop over time: r, z gates, n with r on the recurrent
+    part (its bias inside), h' = (1 - z) n + z h; h zeroed where an episode starts."""
+    sig = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731
+    k = {n: np.asarray(g[n]["kernel"], np.float64) for n in ("ir", "iz", "in", "hr", "hz", "hn")}
+    b = {n: np.asarray(g[n]["bias"], np.float64) for n in ("ir", "iz", "in", "hn")}
+    h, out = np.asarray(h0, np.float64), []
+    for t in range(xs.shape[1]):
+        x = np.asarray(xs[:, t], np.float64)
+        h = np.where(np.asarray(resets[:, t])[:, None] > 0, 0.0, h)
+        r = sig(x @ k["ir"] + b["ir"] + h @ k["hr"])
+        z = sig(x @ k["iz"] + b["iz"] + h @ k["hz"])
+        n = np.tanh(x @ k["in"] + b["in"] + r * (h @ k["hn"] + b["hn"]))
+        h = (1 - z) * n + z * h
+        out.append(h)
+    return h, np.stack(out, axis=1)
+
+
+def test_fused_gru_gates_follow_the_gru_equations():
+    """training_levers.fused_gru_scan (the cuDNN-layout form it times) against the GRU written
+    out in numpy, on a flax GRUCell's parameters, with an episode start inside the window."""
+    import flax.linen as nn
+    import jax
+    import training_levers
+
+    B, T, F, H = 3, 6, 5, 4
+    cell = nn.GRUCell(features=H)
+    params = cell.init(jax.random.PRNGKey(0), np.zeros((1, H), np.float32), np.zeros((1, F), np.float32))
+    # non-zero biases, so a bias in the wrong place shows
+    params = jax.tree.map(lambda v: v + 0.3 * np.ones_like(v), params)
+    rng = np.random.default_rng(0)
+    xs = rng.normal(size=(B, T, F)).astype(np.float32)
+    h0 = rng.normal(size=(B, H)).astype(np.float32)
+    resets = np.zeros((B, T), np.float32)
+    resets[1, 3] = 1.0
+    carry, ys = training_levers.fused_gru_scan(params, h0, xs, resets)
+    want_h, want_ys = _np_gru(params["params"], h0, xs, resets)
+    np.testing.assert_allclose(np.asarray(ys), want_ys, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(carry), want_h, rtol=1e-5, atol=1e-6)
+
+
+def test_stacked_twin_q_is_two_relu_mlps():
+    """training_levers.stacked_twin_q against each critic's MLP written out in numpy."""
+    import jax
+    import training_levers
+    from order_jax.nets import TwinQ
+
+    rng = np.random.default_rng(1)
+    s, a = rng.normal(size=(7, 4)).astype(np.float32), rng.normal(size=(7, 2)).astype(np.float32)
+    params = TwinQ((8, 6)).init(jax.random.PRNGKey(2), s, a)
+    q1, q2 = training_levers.stacked_twin_q((8, 6))(params, s, a)
+    sa = np.concatenate([s, a], axis=1).astype(np.float64)
+    for q, name in ((q1, "q1"), (q2, "q2")):
+        layers = params["params"][name]
+        x = sa
+        for i in range(3):
+            d = layers[f"Dense_{i}"]
+            x = x @ np.asarray(d["kernel"], np.float64) + np.asarray(d["bias"], np.float64)
+            x = np.maximum(x, 0.0) if i < 2 else x
+        np.testing.assert_allclose(np.asarray(q), x[:, 0], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_training_levers_quick_times_every_form_on_the_same_gradients(tmp_path):
+    """training_levers.py --quick (in this process): a row per form, preset and shape; every
+    float32 form's gradient within float rounding of the project's, the bfloat16 ones within
+    bfloat16's; the project's form is its own reference (speed-up 1, same bits)."""
+    import training_levers
+
+    out = tmp_path / "levers.json"
+    assert training_levers.main(["--quick", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    forms = {(r["group"], r["form"]) for r in rows}
+    assert forms == {(g, f) for g in ("proxy gradient", "proxy logits (forward)")
+                     for f in ("today", "step_scan", "fused_gates", "bf16")} | \
+        {("twin-critic gradient", f) for f in ("today", "stacked", "bf16")}
+    for r in rows:
+        # bfloat16 keeps 8 bits of mantissa: through the GRU's steps its gradients drift by up to
+        # ~8 % of the largest entry (tiny shapes); a wrong formula is off by the entry's size
+        assert r["max_rel_diff"] < (0.25 if r["form"] == "bf16" else 1e-5), r
+        assert _finite_positive(r["ms_median"]) and _finite_positive(r["speedup_median"])
+        if r["form"] == "today":
+            assert r["bitwise_equal"] and r["speedup_median"] == 1.0

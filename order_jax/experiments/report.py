@@ -289,16 +289,23 @@ def deviations_positions_rerun(read) -> str:
                     rows)
 
 
-HEAD_RERUN_FILE = "deviations-hopper-quick-rerun-head_layernorm-oracle.json"
+#: head-only variants over the rerun's faithful VQ and proxy: (run, result file, option)
+HEAD_RERUN_VARIANTS = (
+    ("head_layernorm", "deviations-hopper-quick-rerun-head_layernorm-oracle.json",
+     "LayerNorm on the first hidden layer (`IQLConfig.layer_norm`)"),
+    ("head_lr_high", "deviations-hopper-quick-rerun-head_lr_high-oracle.json",
+     "actor, critic and value learning rates 1e-3"),
+    ("head_lr_low", "deviations-hopper-quick-rerun-head_lr_low-oracle.json",
+     "actor, critic and value learning rates 1e-4"),
+)
 
 
 def deviations_head_rerun(read) -> str:
-    """The LayerNorm head's full-state score beside the rerun's faithful head (same VQ)."""
+    """The head-only variants' full-state scores beside the rerun's faithful head (same VQ)."""
     base = _run_curves(read, "faithful", RERUN_FILE)["oracle"]
     rows = []
-    for run, name, option in (("faithful", RERUN_FILE, "reference IQL, z standardised per factor"),
-                              ("head_layernorm", HEAD_RERUN_FILE,
-                               "LayerNorm on the first hidden layer (`IQLConfig.layer_norm`)")):
+    for run, name, option in (("faithful", RERUN_FILE, "reference IQL (learning rates 3e-4), z standardised per factor"),
+                              *HEAD_RERUN_VARIANTS):
         curves = _run_curves(read, run, name)
         seeds = curves["oracle"]["per_seed_mean"]
         per_seed = " / ".join(f"{seeds[k][0][0]:.1f}" for k in sorted(seeds, key=int))
@@ -597,6 +604,20 @@ def profile_phases(read) -> str:
                      "XLA MFLOP per update", "GFLOP/s of peak", "share", "steps = hours at this rate"], rows)
 
 
+LEVERS_FILE = "training_levers.json"
+
+
+def training_levers(read) -> str:
+    """benchmarks/training_levers.py: each form's time beside the project's, interleaved."""
+    src = str(RESULTS / LEVERS_FILE)
+    rows = [[r["group"], r["preset"], r["shape"], f"`{r['form']}`", f"{r['ms_median']:.2f} ({r['ms_best']:.2f})",
+             f"{r['speedup_median']:.2f} ({r['speedup_best']:.2f})", "yes" if r["bitwise_equal"] else "no",
+             f"{r['max_rel_diff']:.1e}"] for r in _field(read(src), "rows", where=src)]
+    return markdown(["gradient / output", "preset", "shape", "form", "ms per call, median (best)",
+                     "speed-up over `today`, median (best)", "same bits", "largest difference / largest entry"],
+                    rows)
+
+
 TABLES: dict[str, Table] = {
     "eval-default-sweep": Table("docs/EVAL.md", (str(RESULTS / "eval_default_sweep_hopper_quick.json"),),
                                 eval_default_sweep),
@@ -605,6 +626,7 @@ TABLES: dict[str, Table] = {
     "eval-compile-settings": Table("docs/EVAL.md", (COMPILE_SETTINGS,), eval_compile_settings),
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "profile-phases": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_FILES), profile_phases),
+    "training-levers": Table("docs/BENCHMARKS.md", (str(RESULTS / LEVERS_FILE),), training_levers),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
     "datasets-halfcheetah-medium": Table("docs/DATASETS.md", (str(RESULTS / "datasets-halfcheetah-medium.json"),),
@@ -623,7 +645,8 @@ TABLES: dict[str, Table] = {
     "readme-quickstart": Table("README.md", (QUICKSTART,), readme_quickstart),
     "deviations-positions-rerun": Table("docs/RESULTS.md", (str(RESULTS / POSITIONS_RERUN_FILE),),
                                         deviations_positions_rerun),
-    "deviations-head-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE), str(RESULTS / HEAD_RERUN_FILE)),
+    "deviations-head-rerun": Table("docs/RESULTS.md",
+                                   (str(RESULTS / RERUN_FILE), *(str(RESULTS / f) for _, f, _ in HEAD_RERUN_VARIANTS)),
                                    deviations_head_rerun),
     "deviations-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE),), deviations_rerun),
     "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
