@@ -78,3 +78,29 @@ def test_the_physics_table_shows_the_file_rows(tmp_path):
     path.write_text(json.dumps({"rows": [row]}))
     table = report.render("physics-fidelity", tmp_path)
     assert table.splitlines()[2] == "| 1 / 4 (FAST, hopper's) | stochastic | 1234.6 ± 7.9 | 38.5 | 512.2 | 12,346 |"
+
+
+def test_the_seed_statistics_table_from_a_hand_made_file(tmp_path):
+    """report._seed_stats_table on three seeds per method: the mean by hand, the IQM of three
+    seeds is their mean (a quarter of 3 trims none), P(order > method) counted over the 9 seed
+    pairs by hand, and the full-state row shows the oracle only."""
+    def curve(per_seed):   # [scenario][η] per seed: dynamic η = 0, 0.5; reduction η = 0, 0.5
+        return {"ratios": [0.0, 0.5], "scenarios": ["dynamic", "reduction"],
+                "per_seed_mean": {str(k): v for k, v in enumerate(per_seed)}}
+    doc = {"methods": {
+        "oracle": curve([[[40, 0], [40, 0]], [[44, 0], [44, 0]], [[48, 0], [48, 0]]]),
+        "order": curve([[[40, 3], [40, 9]], [[44, 4], [44, 9]], [[48, 5], [48, 9]]]),
+        "iql_fz": curve([[[30, 1], [30, 1]], [[31, 2], [31, 2]], [[32, 6], [32, 10]]])}}
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(doc))
+    table = report._seed_stats_table(lambda p: json.loads(open(p).read()), str(path), report.STATS_CELLS)
+    rows = {(r[0], r[1]): r for r in ([c.strip() for c in line.strip("|").split("|")]
+                                      for line in table.splitlines()[2:])}
+    assert set(rows) == {("full state", "oracle"), ("dynamic η = 0.5", "order"), ("dynamic η = 0.5", "iql_fz"),
+                         ("reduction η = 0.5", "order"), ("reduction η = 0.5", "iql_fz")}
+    assert rows["full state", "oracle"][3].startswith("44.0 [") and rows["full state", "oracle"][5] == ""
+    assert rows["dynamic η = 0.5", "iql_fz"][3].startswith("3.0 [") and rows["dynamic η = 0.5", "iql_fz"][4].startswith("3.0 [")
+    # order 3, 4, 5 against 1, 2, 6: each beats 1 and 2, none beats 6 -> 6 of 9 pairs
+    assert rows["dynamic η = 0.5", "iql_fz"][5].startswith("0.67 [")
+    # reduction: 9, 9, 9 against 1, 2, 10 -> 6 of 9 again; order's own row has no P
+    assert rows["reduction η = 0.5", "iql_fz"][5].startswith("0.67 [") and rows["reduction η = 0.5", "order"][5] == ""

@@ -378,12 +378,57 @@ def _reproduce_table(read, src: str, etas: Sequence[float]) -> str:
     return markdown(["scenario", "method"] + [f"η={e:g}" for e in etas], rows)
 
 
+def _seeds(curve: dict, scenario: str, eta: float) -> list[float]:
+    """A cell's per-training-seed means (each over its episodes), seeds in order."""
+    i, j = curve["scenarios"].index(scenario), curve["ratios"].index(eta)
+    return [curve["per_seed_mean"][k][i][j] for k in sorted(curve["per_seed_mean"], key=int)]
+
+
+def _interval(est: float, low: float, high: float) -> str:
+    return f"{est:.1f} [{low:.1f}, {high:.1f}]"
+
+
+def _seed_stats_table(read, src: str, cells: Sequence[tuple[str, str, float]], reference: str = "order") -> str:
+    """Per method and cell ((label, scenario, η); the full-state rows at dynamic η = 0): the mean
+    and the IQM over training seeds with 95 % stratified-bootstrap intervals, and the probability
+    that `reference` beats the method (P(X > Y) over seed pairs) with its interval
+    (order_jax.experiments.stats; 50,000 resamples, fixed seed)."""
+    from order_jax.experiments import stats
+
+    methods = _field(read(src), "methods", where=src)
+    full = {"oracle", "iql_oracle"}
+    rows = []
+    for label, scenario, eta in cells:
+        for name, curve in methods.items():
+            if (name in full) != (label == "full state"):
+                continue
+            x = _seeds(curve, scenario, eta)
+            cell = stats.seed_summary(x)
+            poi = ""
+            if name != reference and reference in methods and label != "full state":
+                p = stats.probability_of_improvement_ci(_seeds(methods[reference], scenario, eta), x)
+                poi = f"{p.estimate:.2f} [{p.low:.2f}, {p.high:.2f}]"
+            rows.append([label, name, cell["n"], _interval(cell["mean"], cell["mean_ci_low"], cell["mean_ci_high"]),
+                         _interval(cell["iqm"], cell["iqm_ci_low"], cell["iqm_ci_high"]), poi])
+    return markdown(["cell", "method", "seeds", "mean [95 % CI]", "IQM [95 % CI]",
+                     f"P({reference} > method) [95 % CI]"], rows)
+
+
 def maze_umaze_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "maze-umaze-quick.json"), MAZE_ETAS)
 
 
 def repro_halfcheetah_medium_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), (0.0, 0.3, 0.5, 0.7))
+
+
+#: the cells the statistics tables show: the full state, then η = 0.5 under each scenario
+STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0.5),
+               ("reduction η = 0.5", "reduction", 0.5))
+
+
+def repro_halfcheetah_medium_quick_stats(read) -> str:
+    return _seed_stats_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), STATS_CELLS)
 
 
 QUICKSTART = str(RESULTS / "quickstart-hopper.json")
@@ -658,6 +703,9 @@ TABLES: dict[str, Table] = {
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
+    "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
+                                                  (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
+                                                  repro_halfcheetah_medium_quick_stats),
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _maze_iql_settings(str(RESULTS / f)))
        for name, f in MAZE_IQL_SETTINGS.items()},
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
