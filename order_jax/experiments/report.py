@@ -422,6 +422,31 @@ def repro_halfcheetah_medium_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), (0.0, 0.3, 0.5, 0.7))
 
 
+def _fixed_table(read, src: str) -> str:
+    """A `reproduce` file's fixed observation function: which factors it hides, and every
+    method's score on it."""
+    fixed = _field(read(src), "fixed", where=src)
+    share = fixed["hidden_share"]
+    rows = [[name, _cell(fixed["methods"], name, "fixed", share)] for name in fixed["methods"]]
+    hidden = ", ".join(fixed["hidden_factors"])
+    return markdown(["method", f"fixed observation function: {hidden} hidden ({share:.0%})"], rows)
+
+
+REPRO_HOPPER = "repro-hopper-medium-quick.json"
+
+
+def repro_hopper_medium_quick(read) -> str:
+    return _reproduce_table(read, str(RESULTS / REPRO_HOPPER), (0.0, 0.3, 0.5, 0.7))
+
+
+def repro_hopper_medium_quick_fixed(read) -> str:
+    return _fixed_table(read, str(RESULTS / REPRO_HOPPER))
+
+
+def repro_hopper_medium_quick_stats(read) -> str:
+    return _seed_stats_table(read, str(RESULTS / REPRO_HOPPER), STATS_CELLS)
+
+
 #: the cells the statistics tables show: the full state, then η = 0.5 under each scenario
 STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0.5),
                ("reduction η = 0.5", "reduction", 0.5))
@@ -703,6 +728,10 @@ TABLES: dict[str, Table] = {
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
+    **{name: Table("docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER),), fn) for name, fn in (
+        ("repro-hopper-medium-quick", repro_hopper_medium_quick),
+        ("repro-hopper-medium-quick-fixed", repro_hopper_medium_quick_fixed),
+        ("repro-hopper-medium-quick-stats", repro_hopper_medium_quick_stats))},
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
