@@ -22,6 +22,8 @@ candidates for closing the gap between the head on z and the head on Σ(z) (`HEA
   head_layernorm  LayerNorm on the first hidden layer of the head's actor, critics and value;
   head_lr_high    the head's three learning rates 1e-3 (reference IQL: 3e-4);
   head_lr_low     the head's three learning rates 1e-4;
+  head_long       the head's 60k updates, three times the quick preset's 20k (its actor's
+                  cosine schedule stretched to match);
   head_state_scale  z of factor i times the data std of s_i (VQConfig.head_input
                   "state_scaled": the per-factor scale the raw state and Σ(z) have).
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
@@ -63,6 +65,7 @@ HEAD_VARIANTS = {
     "head_layernorm": {"head": {"layer_norm": True}},
     "head_lr_high": {"head": {"actor_lr": 1e-3, "critic_lr": 1e-3, "value_lr": 1e-3}},
     "head_lr_low": {"head": {"actor_lr": 1e-4, "critic_lr": 1e-4, "value_lr": 1e-4}},
+    "head_long": {"head": {"steps": 60_000}},
     "head_state_scale": {"vq": {"head_input": "state_scaled"}},
 }
 VARIANTS.update(HEAD_VARIANTS)
