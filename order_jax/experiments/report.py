@@ -432,6 +432,11 @@ def _fixed_table(read, src: str) -> str:
     return markdown(["method", f"fixed observation function: {hidden} hidden ({share:.0%})"], rows)
 
 
+#: the cells the statistics tables show: the full state, then η = 0.5 under each scenario
+STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0.5),
+               ("reduction η = 0.5", "reduction", 0.5))
+
+
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 
 
@@ -445,11 +450,6 @@ def repro_hopper_medium_quick_fixed(read) -> str:
 
 def repro_hopper_medium_quick_stats(read) -> str:
     return _seed_stats_table(read, str(RESULTS / REPRO_HOPPER), STATS_CELLS)
-
-
-#: the cells the statistics tables show: the full state, then η = 0.5 under each scenario
-STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0.5),
-               ("reduction η = 0.5", "reduction", 0.5))
 
 
 def repro_halfcheetah_medium_quick_stats(read) -> str:
