@@ -297,6 +297,8 @@ HEAD_RERUN_VARIANTS = (
      "actor, critic and value learning rates 1e-3"),
     ("head_lr_low", "deviations-hopper-quick-rerun-head_lr_low-oracle.json",
      "actor, critic and value learning rates 1e-4"),
+    ("head_long", "deviations-hopper-quick-rerun-head_long-oracle.json",
+     "60k updates, three times the preset's 20k"),
 )
 
 
