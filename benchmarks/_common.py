@@ -233,3 +233,23 @@ def phase_updates(n: int) -> dict[str, int]:
     """Updates per timed call of each training phase: n, the proxy a quarter (its update scans
     a whole window)."""
     return {"vq": n, "head": n, "raw": n, "proxy": max(n // 4, 1)}
+
+
+def add_phase_options(p, *, quick_help: str, updates: int, updates_help: str, repeats: int,
+                      repeats_help: str) -> None:
+    """--quick, --updates, --repeats, --out: the options the training-phase benchmarks
+    (bench_paper.py, profile_phases.py) share, with each script's defaults and wording."""
+    p.add_argument("--quick", action="store_true", help=quick_help)
+    p.add_argument("--updates", type=int, default=updates, help=updates_help)
+    p.add_argument("--repeats", type=int, default=repeats, help=repeats_help)
+    p.add_argument("--out", default=None, help="JSON output (default: print only)")
+
+
+def parse_phase_options(p, argv):
+    """(args, updates per timed call of each phase): 4 each with --quick, else
+    phase_updates(--updates); --updates below 4 or --repeats below 1 is a usage error."""
+    a = p.parse_args(argv)
+    if a.updates < 4 or a.repeats < 1:
+        p.error("--updates must be >= 4 and --repeats >= 1")
+    per_phase = phase_updates(a.updates)
+    return a, (dict.fromkeys(per_phase, 4) if a.quick else per_phase)

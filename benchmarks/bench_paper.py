@@ -26,7 +26,8 @@ import jax  # noqa: E402
 
 from order_jax import atomic, config, pipeline  # noqa: E402
 
-from _common import machine_info, markdown_table, phase_updates, tiny_synthetic_preset  # noqa: E402
+from _common import (add_phase_options, machine_info, markdown_table, parse_phase_options,  # noqa: E402
+                     tiny_synthetic_preset)
 
 
 def phase_rates(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, log=print) -> list[dict]:
@@ -62,20 +63,15 @@ def phase_rates(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="tiny preset on a synthetic dataset (smoke test)")
-    p.add_argument("--updates", type=int, default=200, help="updates per timed call (proxy: a quarter)")
-    p.add_argument("--repeats", type=int, default=2, help="timed calls per phase after the first")
-    p.add_argument("--out", default=None, help="JSON output (default: print only)")
-    a = p.parse_args(argv)
-    if a.updates < 4 or a.repeats < 1:
-        p.error("--updates must be >= 4 and --repeats >= 1")
+    add_phase_options(p, quick_help="tiny preset on a synthetic dataset (smoke test)", updates=200,
+                      updates_help="updates per timed call (proxy: a quarter)", repeats=2,
+                      repeats_help="timed calls per phase after the first")
+    a, updates = parse_phase_options(p, argv)
     info = machine_info()
     if a.quick:
         presets = {"tiny": tiny_synthetic_preset()}
-        updates = {k: 4 for k in pipeline.PHASES}
     else:
         presets = {name: config.preset(name) for name in ("quick", "paper")}
-        updates = phase_updates(a.updates)
     rows = []
     for cfg in presets.values():
         rows += phase_rates(cfg, updates, a.repeats)

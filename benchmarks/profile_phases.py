@@ -36,8 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 from order_jax import atomic, config, pipeline, training  # noqa: E402
 from order_jax.revision import git_revision  # noqa: E402
 
-from _common import (block, machine_info, markdown_table, measure_group, measure_peak, phase_updates,  # noqa: E402
-                     tiny_synthetic_preset)
+from _common import (add_phase_options, block, machine_info, markdown_table, measure_group, measure_peak,  # noqa: E402
+                     parse_phase_options, tiny_synthetic_preset)
 
 
 def _cost(compiled) -> dict:
@@ -115,21 +115,16 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="quick", choices=["quick", "paper"], help="preset to profile (default quick)")
-    p.add_argument("--quick", action="store_true", help="smoke test: the tiny preset on a synthetic dataset")
-    p.add_argument("--updates", type=int, default=100, help="scanned updates per timed call (proxy: a quarter)")
-    p.add_argument("--repeats", type=int, default=3, help="interleaved timed repeats per program")
-    p.add_argument("--out", default=None, help="JSON output (default: print only)")
-    a = p.parse_args(argv)
-    if a.updates < 4 or a.repeats < 1:
-        p.error("--updates must be >= 4 and --repeats >= 1")
+    add_phase_options(p, quick_help="smoke test: the tiny preset on a synthetic dataset", updates=100,
+                      updates_help="scanned updates per timed call (proxy: a quarter)", repeats=3,
+                      repeats_help="interleaved timed repeats per program")
+    a, updates = parse_phase_options(p, argv)
     info = machine_info()
     if a.quick:
         cfg = tiny_synthetic_preset()
-        updates = {k: 4 for k in pipeline.PHASES}
         peak = measure_peak((256,), repeats=1, min_time=0.05)
     else:
         cfg = config.preset(a.preset)
-        updates = phase_updates(a.updates)
         peak = measure_peak()
     print(f"[profile] float32 matmul peak here: {peak['gflops']:.1f} GFLOP/s (n = {peak['size']})")
     rows = profile(cfg, updates, a.repeats, peak["gflops"])
