@@ -294,8 +294,7 @@ def main(argv=None) -> int:
                            sweep_programs)
 
     try:
-        cache_dir = compile_cache.enable(a.compile_cache if a.compile_cache is not None
-                                         else compile_cache.default_dir())
+        cache_dir = compile_cache.enable_option(a.compile_cache)
     except ValueError as e:
         print(f"eval.py: error: --compile-cache: {e}", file=sys.stderr)
         return 2

@@ -202,7 +202,7 @@ def main(argv=None) -> int:
         print(f"train.py: error: --phases: {e}", file=sys.stderr)
         return 2
     try:
-        compile_cache.enable(args.compile_cache if args.compile_cache is not None else compile_cache.default_dir())
+        compile_cache.enable_option(args.compile_cache)
     except ValueError as e:
         print(f"train.py: error: --compile-cache: {e}", file=sys.stderr)
         return 2

@@ -11,6 +11,8 @@ would compile again (the cache key covers the program, the compile options and X
   default_dir() -> Path | None
   enable(path) -> Path | None       path None or "off": leaves the cache off; ValueError when
                                     the directory cannot be made
+  enable_option(value) -> Path | None   the scripts' --compile-cache: enable(value), or
+                                    enable(default_dir()) when the option was not given
 """
 
 from __future__ import annotations
@@ -48,3 +50,9 @@ def enable(path) -> Path | None:
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
+
+
+def enable_option(value) -> Path | None:
+    """train.py's and eval.py's --compile-cache DIR|off: `value` None (not given) means
+    default_dir(). Raises ValueError as `enable` does."""
+    return enable(default_dir() if value is None else value)

@@ -436,6 +436,8 @@ def test_compile_cache_directory_and_switch(monkeypatch, tmp_path):
     monkeypatch.setenv(compile_cache.ENV_VAR, "OFF")
     assert compile_cache.default_dir() is None
     assert compile_cache.enable(None) is None and compile_cache.enable("off") is None
+    # the scripts' option: not given -> default_dir() (off here), "off" -> off
+    assert compile_cache.enable_option(None) is None and compile_cache.enable_option("off") is None
 
 
 def test_queues_do_not_depend_on_the_device_count():
