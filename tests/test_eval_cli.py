@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from order_jax import iql, policy_io
+from script_modules import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = iql.IQLConfig(hidden=(16, 16))
@@ -43,12 +44,8 @@ def _eval(*args, devices=None, timeout=300):
 
 def _main(monkeypatch, *args):
     """eval.main in-process (argument errors need no compile); XLA_FLAGS restored after."""
-    import importlib.util
-
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
-    spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("eval.py")
     try:
         return mod.main([str(a) for a in args])
     except SystemExit as e:
@@ -89,11 +86,7 @@ def test_missing_run_dir_and_env_mismatch(tmp_path, run_dir, monkeypatch, capsys
 
 def _check_args(*args):
     """eval.check_args alone: None when accepted, the exit code when refused."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("eval.py")
     p = mod.build_parser()
     try:
         mod.check_args(p, p.parse_args([str(a) for a in args]))
@@ -154,8 +147,6 @@ def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
 def test_a_compile_cache_that_cannot_be_made_is_refused_by_both_scripts(run_dir, tmp_path, monkeypatch, capsys):
     """--compile-cache under a file: one line naming the option and the path, exit 2, no run
     directory or result written (train.py refuses before training, eval.py before evaluating)."""
-    import importlib.util
-
     (tmp_path / "file").write_text("x")
     bad = tmp_path / "file" / "cache"
     out = tmp_path / "out" / "hopper.json"
@@ -164,9 +155,7 @@ def test_a_compile_cache_that_cannot_be_made_is_refused_by_both_scripts(run_dir,
     assert f"eval.py: error: --compile-cache: {bad}: cannot hold the compilation cache" in err
     assert not out.parent.exists()
 
-    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = load_script("train.py")
     assert train.main(["--preset", "tiny", "--compile-cache", str(bad), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
     assert f"train.py: error: --compile-cache: {bad}: cannot hold the compilation cache" in err

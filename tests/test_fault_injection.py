@@ -22,7 +22,6 @@ launch, so each extra point adds about 20 s to the suite), the other 2 in the ra
 """
 
 import contextlib
-import importlib.util
 import io
 import json
 import os
@@ -37,6 +36,7 @@ import numpy as np
 import pytest
 
 from conftest import without_compile_cache
+from script_modules import load_script
 from order_jax.data.synthetic import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,9 +80,7 @@ def run(args, cache, spec=None, trigger=None, delay=0.0, use_cache=True):
 
 def resume_here(args):
     """train.main(args) in this process: (exit code, what it printed)."""
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = load_script("train.py")
     out = io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
         try:

@@ -166,12 +166,9 @@ def test_the_official_scheme_leaves_the_other_draws_unchanged():
 def test_eval_cli_lists_and_accepts_every_mask_scenario(tmp_path, capsys):
     """eval.py's --scenarios help names every scenario of masks.EVAL_SCENARIOS, and parses
     'official' (argparse exits 2 on an unknown one)."""
-    import importlib.util
-    from pathlib import Path
+    from script_modules import load_script
 
-    spec = importlib.util.spec_from_file_location("eval_cli", Path(__file__).parent.parent / "eval.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    cli = load_script("eval.py")
     p = cli.build_parser()
     text = " ".join(p.format_help().split())
     for name in masks.EVAL_SCENARIOS:

@@ -277,14 +277,9 @@ def test_log_rewrite_keeps_rows_another_process_appended(tmp_path):
 
 
 def _train_script():
-    import importlib.util
-    from pathlib import Path
+    from script_modules import load_script
 
-    spec = importlib.util.spec_from_file_location(
-        "train_script", Path(__file__).resolve().parents[1] / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("train.py")
 
 
 @pytest.mark.slow  # compiles the tiny preset for one seed (the rest of the file trains two)

@@ -10,7 +10,6 @@ reports about the reader. The kill -9 fault injection is in test_fault_injection
 """
 
 import dataclasses
-import importlib.util
 import json
 import os
 import shutil
@@ -22,15 +21,11 @@ import pytest
 
 from order_jax import config, pipeline
 from order_jax.data import formats
-
-ROOT = Path(__file__).resolve().parents[1]
+from script_modules import load_script
 
 
 def train_script():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("train.py")
 
 
 def main(*args):
