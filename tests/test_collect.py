@@ -398,26 +398,32 @@ def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_pat
     checkpoint per evaluation with its progress line; `medium` records the checkpoint the rule
     picks (choose_checkpoints, tested above) and `medium-replay` every checkpoint up to it, an
     equal share each; the metadata's returns equal a numpy loop over the recorded arrays, and a
-    second call reuses the finished run instead of training again."""
+    second call reuses the finished run instead of training again. The env is the point mass of
+    maze2d-umaze-dense (the driver is the same for every env; its reward is dense, so returns
+    differ): at the tests' XLA level 0 this run took 75 s against hopper's 148 s, most of it
+    brax's compiles (the collect CLI sends maze2d to its waypoint planner instead)."""
     settings = collect.PPOSettings(num_timesteps=480, num_evals=3, num_envs=8, unroll_length=5,
                                    batch_size=8, num_minibatches=2, num_updates_per_batch=1,
                                    hidden=(16, 16), num_eval_envs=4, episode_length=50)
     run = str(tmp_path / "ppo")
     logs = []
-    ck = collect.train_behaviour("hopper", run, settings, seed=0, log=logs.append)
+    env = "maze2d-umaze-dense"
+    ck = collect.train_behaviour(env, run, settings, seed=0, log=logs.append)
     assert len(ck) >= 2 and [c["step"] for c in ck] == sorted({c["step"] for c in ck})
     assert os.path.exists(os.path.join(run, "DONE"))
     assert all(np.isfinite(c["eval_return"]) for c in ck)
     chosen = collect.choose_checkpoints(ck, "medium")
-    # 2 envs per replayed checkpoint: medium (1 policy x 2R envs x 240/2R steps) and
-    # medium-replay (R policies x 2 envs x 240/2R steps) then share one compiled recorder.
+    # 2 envs per replayed checkpoint: medium (1 policy x 2R envs x 320 steps) and medium-replay
+    # (R policies x 2 envs x 320 steps) then share one compiled recorder; 320 steps a stream
+    # hold a whole 300-step maze2d-umaze episode, so the returns check below has episodes.
     num_envs = 2 * len(chosen["replay"])
-    for level, n in (("medium", 240), ("medium-replay", 240)):
+    n = 320 * num_envs
+    for level in ("medium", "medium-replay"):
         out = tmp_path / f"{level}.hdf5"
-        meta = collect.collect("hopper", level, n, str(out), run_dir=run, settings=settings,
+        meta = collect.collect(env, level, n, str(out), run_dir=run, settings=settings,
                                num_envs=num_envs, log=logs.append)
-        arrays, m = read_dataset(str(out), env="hopper")
-        assert arrays["observations"].shape == (n, 11) and m["level"] == level
+        arrays, m = read_dataset(str(out), env=env)
+        assert arrays["observations"].shape == (n, 4) and m["level"] == level
         assert m["collection"]["trainer"] == "ppo" and meta["collection"]["transitions"] == n
         parts = m["behaviour"]["parts"]
         if level == "medium":
@@ -426,9 +432,9 @@ def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_pat
             want = [c["step"] for c in chosen["replay"]]
             assert [p["checkpoint_step"] for p in parts] == want
             assert [p["n"] for p in parts] == [n // len(want) + (i < n % len(want)) for i in range(len(want))]
-        rets, _ = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
-        if len(rets):
-            np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
+        rets, _ = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"], limit=300)
+        assert len(rets) == num_envs                   # one whole episode per stream
+        np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)
         assert m["behaviour"]["episodes_complete"] == len(rets)
-    again = collect.train_behaviour("hopper", run, settings, seed=0, log=logs.append)
+    again = collect.train_behaviour(env, run, settings, seed=0, log=logs.append)
     assert [c["step"] for c in again] == [c["step"] for c in ck]

@@ -231,7 +231,13 @@ def test_observation_scale_is_each_factors_population_std():
 # ------------------------------------------------------------------------------ eval.py
 
 
-from test_eval_cli import ROOT, _eval, _main, run_dir  # noqa: E402,F401  (run_dir: the fixture)
+from test_eval_cli import ROOT, _eval, _main, random_policy_run  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """Random hopper policies: the noise scale below is the embedded hopper dataset's std."""
+    return random_policy_run(tmp_path_factory.mktemp("run"), "hopper")
 
 
 def test_eval_help_lists_every_scenario_on_its_own_line():

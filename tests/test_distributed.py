@@ -16,6 +16,9 @@ outputs with `==`:
   * training: each process trains a block of the seeds, vmapped over its block, with the
     program a one-process run of that block runs; the 2-process run must write, byte for byte,
     the policy files one-process runs of its blocks write.
+The sweep steps maze2d-umaze-dense, not hopper: the layout argument holds for any env, and the
+point mass compiles in about half the time and runs ~400x faster at the tests' XLA level 0
+(tests/test_eval_cli.py); hopper's slot effect and SLOT_PAD are tests/test_evaluate.py's.
 """
 
 from __future__ import annotations
@@ -33,8 +36,10 @@ import numpy as np
 import pytest
 
 from order_jax import distributed
+from order_jax.envs import get_spec
 
 ROOT = Path(__file__).resolve().parents[1]
+MAZE = get_spec("maze2d-umaze-dense")
 
 
 def _free_port() -> int:
@@ -172,9 +177,9 @@ def run_dir(tmp_path_factory):
 
     cfg = iql.IQLConfig(hidden=(16, 16))
     run = tmp_path_factory.mktemp("run")
-    actor = iql.init(jax.random.PRNGKey(0), cfg, 11, 3).actor.params
+    actor = iql.init(jax.random.PRNGKey(0), cfg, MAZE.obs_dim, MAZE.act_dim).actor.params
     policy_io.save_policy(run, "iql_fz", "raw", actor, {
-        "env": "hopper", "obs_dim": 11, "act_dim": 3, "fill": "zero",
+        "env": MAZE.name, "obs_dim": MAZE.obs_dim, "act_dim": MAZE.act_dim, "fill": "zero",
         "configs": {"iql": policy_io.config_dict(cfg)}})
     return run
 
@@ -184,14 +189,14 @@ def test_two_process_sweep_returns_equal_one_process_sweep(run_dir, tmp_path):
     sweep = ["--methods", "iql_fz", "--max-steps", "25", "--episodes", "2", "--seeds", "0,1",
              "--ratios", "0,0.5", "--block-rows", "2", "--queue-rows", "4", "--host-devices", "1",
              "--compile-cache", "off"]
-    one = tmp_path / "one" / "hopper.json"
+    one = tmp_path / "one" / "maze.json"
     _ok(_job("eval.py", [run_dir, *sweep, "--out", one], 1))
     # each process names its own --out: only process 0's may appear
-    two = _job("eval.py", [run_dir, *sweep], 2, lambda i: ["--out", tmp_path / f"two-{i}" / "hopper.json"])
+    two = _job("eval.py", [run_dir, *sweep], 2, lambda i: ["--out", tmp_path / f"two-{i}" / "maze.json"])
     _ok(two)
-    assert "hopper — dynamic" in two[0].stdout and "hopper" not in two[1].stdout
+    assert f"{MAZE.name} — dynamic" in two[0].stdout and MAZE.name not in two[1].stdout
     assert not (tmp_path / "two-1").exists()
-    a, b = (json.loads(p.read_text()) for p in (tmp_path / "two-0" / "hopper.json", one))
+    a, b = (json.loads(p.read_text()) for p in (tmp_path / "two-0" / "maze.json", one))
     assert (a["processes"], a["devices"], b["processes"], b["devices"]) == (2, 2, 1, 1)
     ma, mb = a["methods"]["iql_fz"], b["methods"]["iql_fz"]
     # 12 rows (η = 0 runs once for both scenarios) in 3 queues of 4: 3 calls, or 2 on 2 processes
@@ -201,7 +206,7 @@ def test_two_process_sweep_returns_equal_one_process_sweep(run_dir, tmp_path):
     assert ra.tolist() == rb.tolist()                                    # ==, episode by episode
     assert ma["lengths"] == mb["lengths"] and ma["nonfinite"] == mb["nonfinite"]
     for f in (".csv", ".png"):
-        assert (tmp_path / "two-0" / f"hopper{f}").stat().st_size > 0
+        assert (tmp_path / "two-0" / f"maze{f}").stat().st_size > 0
 
 
 def _policy_bytes(run: Path) -> dict:

@@ -1,7 +1,13 @@
 """eval.py end to end on a tiny run directory (random IQL actors saved with save_policy), its
 argument errors, and sharded = unsharded on the real MJX physics: the same sweep run with 2
 host devices and with 1 must give bitwise-identical returns (each run is a fresh process,
-because the XLA device count is fixed when JAX starts)."""
+because the XLA device count is fixed when JAX starts).
+
+The env is maze2d-umaze-dense: nothing here depends on which env is stepped, and its point
+mass compiles in about half the time of hopper's MJX program and runs ~400x faster at the
+tests' XLA optimisation level 0 (8 x 50 steps: 5.9 s + 0.02 s against 10.5 s + 6.9 s). The
+dense reward makes every episode's return differ. The hopper path through eval.py is
+tests/test_chunk_eval.py's."""
 
 import csv
 import json
@@ -16,21 +22,28 @@ import numpy as np
 import pytest
 
 from order_jax import iql, policy_io
+from order_jax.envs import get_spec
 from script_modules import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = iql.IQLConfig(hidden=(16, 16))
+ENV = get_spec("maze2d-umaze-dense")
+
+
+def random_policy_run(run: Path, env: str) -> Path:
+    """A run directory holding one random IQL actor for `env`, saved as `oracle` and `iql_fz`."""
+    spec = get_spec(env)
+    actor = iql.init(jax.random.PRNGKey(0), CFG, spec.obs_dim, spec.act_dim).actor.params
+    for method, fill in (("oracle", "none"), ("iql_fz", "zero")):
+        policy_io.save_policy(run, method, "raw", actor, {
+            "env": env, "obs_dim": spec.obs_dim, "act_dim": spec.act_dim, "fill": fill,
+            "configs": {"iql": policy_io.config_dict(CFG)}})
+    return run
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    actor = iql.init(jax.random.PRNGKey(0), CFG, 11, 3).actor.params
-    for method, fill in (("oracle", "none"), ("iql_fz", "zero")):
-        policy_io.save_policy(run, method, "raw", actor, {
-            "env": "hopper", "obs_dim": 11, "act_dim": 3, "fill": fill,
-            "configs": {"iql": policy_io.config_dict(CFG)}})
-    return run
+    return random_policy_run(tmp_path_factory.mktemp("run"), ENV.name)
 
 
 def _eval(*args, devices=None, timeout=300):
@@ -61,8 +74,8 @@ def _main(monkeypatch, *args):
     (["--methods", "iql_fz,bogus"], "--methods"),
     (["--scenarios", "fixed"], "--fixed-mask"),
     (["--fixed-mask", "1,0,1"], "--fixed-mask"),
-    (["--scenarios", "fixed", "--fixed-mask", "1,0,1"], "--fixed-mask"),
-    (["--scenarios", "fixed", "--fixed-mask", "1,0,1,1,0,1,1,0,1,1,2"], "--fixed-mask"),
+    (["--scenarios", "fixed", "--fixed-mask", "1,0,1"], "--fixed-mask"),        # 3 of 4 factors
+    (["--scenarios", "fixed", "--fixed-mask", "1,0,1,2"], "--fixed-mask"),
     # Repeated seeds or ratios repeat episodes (a smaller standard error for the same evidence).
     (["--seeds", "0,0"], "--seeds"),
     (["--ratios", "0,0.5,0"], "--ratios"),
@@ -81,7 +94,7 @@ def test_missing_run_dir_and_env_mismatch(tmp_path, run_dir, monkeypatch, capsys
     assert _main(monkeypatch, tmp_path / "nope") == 2
     assert "RUN_DIR" in capsys.readouterr().err
     assert _main(monkeypatch, run_dir, "--env", "walker2d", "--methods", "iql_fz") == 2
-    assert "field 'env' is 'hopper'" in capsys.readouterr().err
+    assert f"field 'env' is '{ENV.name}'" in capsys.readouterr().err
 
 
 def _check_args(*args):
@@ -118,15 +131,15 @@ def test_out_naming_a_directory_or_a_path_under_a_file_is_refused(run_dir, tmp_p
 def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
     common = ["--methods", "iql_fz", "--max-steps", "25", "--episodes", "2", "--seeds", "0,1",
               "--ratios", "0,0.5", "--block-rows", "4"]
-    r2 = _eval(run_dir, *common, "--out", tmp_path / "two" / "hopper.json", devices=2)
+    r2 = _eval(run_dir, *common, "--out", tmp_path / "two" / "maze.json", devices=2)
     assert r2.returncode == 0, r2.stderr[-3000:]
-    r1 = _eval(run_dir, *common, "--out", tmp_path / "one" / "hopper.json", devices=1)
+    r1 = _eval(run_dir, *common, "--out", tmp_path / "one" / "maze.json", devices=1)
     assert r1.returncode == 0, r1.stderr[-3000:]
 
     assert "compiling sweep program" in r2.stdout and "env-steps/s" in r2.stdout   # progress
-    assert "hopper — dynamic" in r2.stdout and "hopper — reduction" in r2.stdout  # the table
-    two = json.loads((tmp_path / "two" / "hopper.json").read_text())
-    one = json.loads((tmp_path / "one" / "hopper.json").read_text())
+    assert f"{ENV.name} — dynamic" in r2.stdout and f"{ENV.name} — reduction" in r2.stdout  # the table
+    two = json.loads((tmp_path / "two" / "maze.json").read_text())
+    one = json.loads((tmp_path / "one" / "maze.json").read_text())
     assert two["devices"] == 2 and one["devices"] == 1
     m2, m1 = two["methods"]["iql_fz"], one["methods"]["iql_fz"]
     ret2, ret1 = np.array(m2["returns"]), np.array(m1["returns"])
@@ -134,13 +147,13 @@ def test_end_to_end_and_sharded_equals_unsharded(run_dir, tmp_path):
     np.testing.assert_array_equal(ret2, ret1)            # bitwise: sharding changes nothing
     np.testing.assert_array_equal(np.array(m2["lengths"]), np.array(m1["lengths"]))
     assert len(np.unique(ret2)) > 2                       # the episodes really differ
-    assert m2["physics"] == {"iterations": 1, "ls_iterations": 4}
+    assert m2["physics"] == {"iterations": 4, "ls_iterations": 50}   # maze2d: MJX's defaults
 
-    rows = list(csv.DictReader((tmp_path / "two" / "hopper.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "two" / "maze.csv").open()))
     assert len(rows) == 4 and {r["scenario"] for r in rows} == {"dynamic", "reduction"}
     row = next(r for r in rows if r["scenario"] == "reduction" and float(r["eta"]) == 0.5)
     np.testing.assert_allclose(float(row["score_mean"]), m2["score_mean"][1][1], atol=1e-3)
-    png = (tmp_path / "two" / "hopper.png").read_bytes()
+    png = (tmp_path / "two" / "maze.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
@@ -149,7 +162,7 @@ def test_a_compile_cache_that_cannot_be_made_is_refused_by_both_scripts(run_dir,
     directory or result written (train.py refuses before training, eval.py before evaluating)."""
     (tmp_path / "file").write_text("x")
     bad = tmp_path / "file" / "cache"
-    out = tmp_path / "out" / "hopper.json"
+    out = tmp_path / "out" / "maze.json"
     assert _main(monkeypatch, run_dir, "--methods", "iql_fz", "--compile-cache", bad, "--out", out) == 2
     err = capsys.readouterr().err
     assert f"eval.py: error: --compile-cache: {bad}: cannot hold the compilation cache" in err
