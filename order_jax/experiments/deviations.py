@@ -25,7 +25,9 @@ candidates for closing the gap between the head on z and the head on Σ(z) (`HEA
   head_long       the head's 60k updates, three times the quick preset's 20k (its actor's
                   cosine schedule stretched to match);
   head_state_scale  z of factor i times the data std of s_i (VQConfig.head_input
-                  "state_scaled": the per-factor scale the raw state and Σ(z) have).
+                  "state_scaled": the per-factor scale the raw state and Σ(z) have);
+  decoded_long    the head on Σ(z) with head_long's 60k updates (the budget's effect on the
+                  other input, so the two inputs are compared at both budgets).
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
 trains them identically (checked: the phase configs must be equal), so only the rest trains.
 The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
@@ -67,6 +69,7 @@ HEAD_VARIANTS = {
     "head_lr_low": {"head": {"actor_lr": 1e-4, "critic_lr": 1e-4, "value_lr": 1e-4}},
     "head_long": {"head": {"steps": 60_000}},
     "head_state_scale": {"vq": {"head_input": "state_scaled"}},
+    "decoded_long": {"vq": {"head_input": "decoded"}, "head": {"steps": 60_000}},
 }
 VARIANTS.update(HEAD_VARIANTS)
 EVAL_METHODS = ("oracle", "order", "order_argmax")

@@ -297,7 +297,7 @@ HEAD_RERUN_VARIANTS = (
      "actor, critic and value learning rates 1e-3"),
     ("head_lr_low", "deviations-hopper-quick-rerun-head_lr_low-oracle.json",
      "actor, critic and value learning rates 1e-4"),
-    ("head_long", "deviations-hopper-quick-rerun-head_long-oracle.json",
+    ("head_long", "deviations-hopper-quick-rerun-head_long.json",
      "60k updates, three times the preset's 20k"),
 )
 
@@ -315,6 +315,31 @@ def deviations_head_rerun(read) -> str:
         rows.append([f"`{run}`", option, f"{_cell(curves, 'oracle', 'dynamic', 0.0)} "
                      f"(seeds {per_seed})", paired])
     return markdown(["head (rerun)", "option", "oracle (full state)", "− faithful, seed-paired"], rows)
+
+
+#: the head's input at two budgets (the rerun's VQ and proxy for all four): (run, file, label)
+HEAD_BUDGET_RUNS = (
+    ("faithful", RERUN_FILE, "z (standardised), 20k updates: `faithful`"),
+    ("decoded", RERUN_FILE, "Σ(z), 20k updates: `decoded`"),
+    ("head_long", "deviations-hopper-quick-rerun-head_long.json", "z (standardised), 60k updates: `head_long`"),
+    ("decoded_long", "deviations-hopper-quick-rerun-decoded_long.json", "Σ(z), 60k updates: `decoded_long`"),
+)
+# (a, b): seed-paired a − b rows of the budget table (the two runs share each seed's VQ and proxy)
+HEAD_BUDGET_PAIRS = (("head_long", "faithful"), ("decoded_long", "decoded"), ("decoded", "faithful"),
+                     ("decoded_long", "head_long"))
+
+
+def deviations_head_budget(read) -> str:
+    """ORDER (sampled) with the head on z or on Σ(z), each at 20k and 60k updates."""
+    files = {run: name for run, name, _ in HEAD_BUDGET_RUNS}
+    rows = _score_rows(read, [(run, name, {"order": label}) for run, name, label in HEAD_BUDGET_RUNS])
+    for a, b in HEAD_BUDGET_PAIRS:
+        ca, cb = _run_curves(read, a, files[a]), _run_curves(read, b, files[b])
+        rows.append([f"`{a}` − `{b}`, seed-paired", _paired_cell(ca["oracle"], cb["oracle"], "dynamic", 0.0),
+                     _paired_cell(ca["order"], cb["order"], "dynamic", 0.0),
+                     _paired_cell(ca["order"], cb["order"], "dynamic", 0.5),
+                     _paired_cell(ca["order"], cb["order"], "reduction", 0.5)])
+    return markdown(["head input, budget (masked codes sampled)"] + SCORE_HEADERS[1:], rows)
 
 
 def deviations_head(read) -> str:
@@ -721,6 +746,8 @@ TABLES: dict[str, Table] = {
                                    (str(RESULTS / RERUN_FILE), *(str(RESULTS / f) for _, f, _ in HEAD_RERUN_VARIANTS)),
                                    deviations_head_rerun),
     "deviations-rerun": Table("docs/RESULTS.md", (str(RESULTS / RERUN_FILE),), deviations_rerun),
+    "deviations-head-budget": Table("docs/RESULTS.md", tuple(sorted({str(RESULTS / n) for _, n, _ in HEAD_BUDGET_RUNS})),
+                                    deviations_head_budget),
     "readme-headline": Table("README.md", tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                              deviations_scores),
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
