@@ -10,6 +10,15 @@ needs other XLA flags passes its own environment; one that clears XLA_FLAGS for 
 (which then sets its own device count) puts ORDER_JAX_TEST_XLA_FLAGS there instead.
 ORDER_JAX_TEST_FULL_OPT=1 keeps XLA's defaults.
 
+Level 0's price is paid when MJX runs: 8 hopper envs x 50 steps compiled in 11.2 s at level 0
+and 12.6 s at the sweep's level 1 (evaluate.SWEEP_COMPILER_OPTIONS), but ran in 7.0 s against
+0.06 s. Letting every rollout program keep level 1 (JAX_DISABLE_MOST_OPTIMIZATIONS in place of
+XLA_FLAGS, so per-program options win) made the eval.py / train.py-with-evaluation modules
+slower, 284 s against 267 s: their rollouts are a few dozen steps. So the tests that need no
+particular env step maze2d-umaze-dense (a point mass: half hopper's compile, ~400x its run at
+level 0), and the one test with thousands of in-process hopper steps compiles its sweep at
+the sweep's options (tests/test_native_eval.py).
+
 The compilation cache: the same programs (an MJX rollout, a tiny preset's phases) are compiled
 by the test process and by the train.py / eval.py / collect processes it launches; a cache
 directory made fresh for each session (never the user's, so every session starts cold and no
@@ -26,7 +35,8 @@ ORDER_JAX_TEST_COMPILE_CACHE=off runs without it (train.py and eval.py then get 
 never the user's directory). The full suite (fresh clone, `.ci/run`, 2 cores, nothing else
 running) took 2,215 s with only the children on the cache and 1,774 s with this process on
 it too, an hour apart; the PPO toy test, which shares no program with another test, was 19 %
-faster in the second run as well, so part of that gap is the machine, not the cache.
+faster in the second run as well, so part of that gap is the machine, not the cache. (With
+the maze2d and sweep-option changes below, a later revision's suite took 1,077 s alone.)
 
 Compiled code: every XLA:CPU executable holds about three memory mappings of its own, and the
 suite compiles thousands of programs in this one process; unreleased, they head for Linux's

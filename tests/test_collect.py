@@ -400,8 +400,9 @@ def test_ppo_run_at_a_toy_size_trains_checkpoints_and_records_its_levels(tmp_pat
     equal share each; the metadata's returns equal a numpy loop over the recorded arrays, and a
     second call reuses the finished run instead of training again. The env is the point mass of
     maze2d-umaze-dense (the driver is the same for every env; its reward is dense, so returns
-    differ): at the tests' XLA level 0 this run took 75 s against hopper's 148 s, most of it
-    brax's compiles (the collect CLI sends maze2d to its waypoint planner instead)."""
+    differ): at the tests' XLA level 0 its training and recording took 75 s against hopper's
+    148 s (one process, 2 cores), most of it brax's compiles. (The collect CLI sends maze2d to
+    its waypoint planner; the PPO path is reached here through the Python API.)"""
     settings = collect.PPOSettings(num_timesteps=480, num_evals=3, num_envs=8, unroll_length=5,
                                    batch_size=8, num_minibatches=2, num_updates_per_batch=1,
                                    hidden=(16, 16), num_eval_envs=4, episode_length=50)

@@ -56,7 +56,8 @@ def test_one_native_step_is_brax_env_step(hopper):
 @pytest.mark.slow
 def test_native_sweep_agrees_with_the_mjx_sweep(hopper, monkeypatch):
     # The MJX sweep compiled as eval.py compiles it (evaluate.SWEEP_COMPILER_OPTIONS), not at the
-    # tests' XLA level 0, where its 2,880 hopper steps ran ~400x slower than they compile.
+    # tests' XLA level 0 (conftest), where running its 2,880 hopper steps took longer than any
+    # compile: the test took 129 s so and 36 s this way, alone on 2 cores.
     monkeypatch.setattr(evaluate, "compiler_options", lambda: dict(evaluate.SWEEP_COMPILER_OPTIONS))
     cfg = iql.IQLConfig(hidden=(16, 16))
     actor = iql.init(jax.random.PRNGKey(3), cfg, M, A).actor.params
