@@ -12,7 +12,11 @@ not depend on the values), three programs of `--updates` scanned steps, vmapped 
 
   step      sample a batch, then update on it (train.py's chunk);
   sample    the sampler alone (each batch reduced to one number, so it is computed, not dropped);
-  update    the update alone, on one batch drawn before the scan.
+  update    the update alone, on one batch drawn before the scan;
+  adam      the optimiser alone: Adam (every phase's optimiser) stepping every parameter set
+            in the phase's state that has an optimiser state (the VQ-VAE; IQL's actor, critics
+            and value, not its target network; the proxy), on a gradient-shaped input, with the
+            parameter update applied; what the optimisers cost of an update, measured apart.
 
 They are timed with their repeats interleaved (`_common.measure_group`), so a shared machine's
 slow moments hit all three alike. XLA's cost analysis of one unscanned step gives its FLOPs
@@ -32,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import optax  # noqa: E402
 
 from order_jax import atomic, config, pipeline, training  # noqa: E402
 from order_jax.revision import git_revision  # noqa: E402
@@ -64,7 +69,34 @@ def programs(update, sample, n: int, data_axes):
         return jax.lax.scan(lambda st, kk: update(st, b, kk), s, jax.random.split(k, n))
 
     return (step, jax.jit(jax.vmap(sample_only, in_axes=(data_axes, 0))),
-            jax.jit(jax.vmap(update_only, in_axes=(0, 0, 0))))
+            jax.jit(jax.vmap(update_only, in_axes=(0, 0, 0))),
+            jax.jit(jax.vmap(lambda st: adam_only(st, n))))
+
+
+def train_states(state) -> list:
+    """Every parameter set with an optimiser state inside a phase's state, in tree order: each
+    training.TrainState, and the proxy's ProxyState (TrainState's fields plus its stream)."""
+    is_ts = lambda x: hasattr(x, "params") and hasattr(x, "opt_state")  # noqa: E731
+    return [x for x in jax.tree.leaves(state, is_leaf=is_ts) if is_ts(x)]
+
+
+def adam_only(state, n: int):
+    """n Adam steps on every parameter set of `state` (a fresh Adam state each: the phases'
+    schedules change a scalar, not the work). The gradient is the parameters scaled, so
+    it is computed from the carry and nothing folds to a constant; the sum returned keeps
+    every update alive."""
+    tx = optax.adam(1e-4)
+    params = [t.params for t in train_states(state)]
+
+    def body(carry, _):
+        out = []
+        for p, o in carry:
+            u, o = tx.update(jax.tree.map(lambda x: 1e-3 * x, p), o, p)
+            out.append((optax.apply_updates(p, u), o))
+        return out, None
+
+    final, _ = jax.lax.scan(body, [(p, tx.init(p)) for p in params], None, length=n)
+    return sum(jnp.sum(x) for p, _ in final for x in jax.tree.leaves(p))
 
 
 def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak: float, log=print) -> list[dict]:
@@ -80,7 +112,7 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
         update, sample = steps[name]
         axes = pipeline.DATA_AXES[name]
         n = updates[name]
-        step, sample_only, update_only = programs(update, sample, n, axes)
+        step, sample_only, update_only, adam = programs(update, sample, n, axes)
         batch = block(jax.jit(jax.vmap(lambda d, k: sample(k, d), in_axes=(axes, 0)))(phase_data, keys))
         one = jax.jit(jax.vmap(lambda s, d, k: update(s, sample(k, d), k), in_axes=(0, axes, 0)))
         cost = _cost(one.lower(state, phase_data, keys).compile())
@@ -88,6 +120,7 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
             "step": lambda: block(step(state, phase_data, keys)),
             "sample": lambda: block(sample_only(phase_data, keys)),
             "update": lambda: block(update_only(state, batch, keys)),
+            "adam": lambda: block(adam(state)),
         }, repeats=repeats, min_time=0.5)
         per = {k: t.per_call_s / (n * n_seeds) for k, t in timings.items()}   # s per update per seed
         best = timings["step"].best_s / (n * n_seeds)
@@ -97,7 +130,8 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
                "ms_per_update_best": 1e3 * best,
                "spread": {k: t.spread for k, t in timings.items()},
                "updates_per_s": 1.0 / per["step"], "sample_share": per["sample"] / per["step"],
-               "update_share": per["update"] / per["step"],
+               "update_share": per["update"] / per["step"], "adam_share": per["adam"] / per["step"],
+               "parameters": sum(x.size for t in train_states(state) for x in jax.tree.leaves(t.params)) // n_seeds,
                "mflop_per_update": flops / 1e6,
                "mbytes_per_update": cost.get("bytes", float("nan")) / n_seeds / 1e6,
                "transcendentals_per_update": cost.get("transcendentals", float("nan")) / n_seeds,
@@ -105,7 +139,8 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
                "phase_steps": cfg.phase_steps()[name]}
         rows.append(row)
         log(f"[profile] {cfg.preset} {name}: {row['updates_per_s']:.1f} updates/s, "
-            f"sample {row['sample_share']:.0%} / update {row['update_share']:.0%} of a step, "
+            f"sample {row['sample_share']:.0%} / update {row['update_share']:.0%} / Adam "
+            f"{row['adam_share']:.0%} of a step, "
             f"{row['mflop_per_update']:.1f} MFLOP/update = {row['gflops']:.1f} GFLOP/s "
             f"({row['share_of_peak']:.0%} of the matmul peak)")
         deps[name] = state   # an untrained encoder for the next phases (see the docstring)
@@ -131,11 +166,12 @@ def main(argv=None) -> int:
     print(f"\n# {cfg.preset} preset on {info['cpu']} ({info['cores']} cores), jax {info['jax']}, "
           f"load at start {info['loadavg_start'][0]:.1f}; float32 matmul peak {peak['gflops']:.1f} GFLOP/s\n")
     print(markdown_table(
-        ["phase", "updates/s", "ms/update: step", "sample alone", "update alone", "MFLOP/update",
-         "MB accessed/update", "GFLOP/s", "of peak"],
+        ["phase", "updates/s", "ms/update: step", "sample alone", "update alone", "Adam alone",
+         "MFLOP/update", "MB accessed/update", "GFLOP/s", "of peak"],
         [[r["phase"], f"{r['updates_per_s']:.1f}", f"{r['ms_per_update']['step']:.2f}",
           f"{r['ms_per_update']['sample']:.2f} ({r['sample_share']:.0%})",
-          f"{r['ms_per_update']['update']:.2f} ({r['update_share']:.0%})", f"{r['mflop_per_update']:.1f}",
+          f"{r['ms_per_update']['update']:.2f} ({r['update_share']:.0%})",
+          f"{r['ms_per_update']['adam']:.2f} ({r['adam_share']:.0%})", f"{r['mflop_per_update']:.1f}",
           f"{r['mbytes_per_update']:.1f}", f"{r['gflops']:.1f}", f"{r['share_of_peak']:.0%}"] for r in rows]))
     if a.out:
         atomic.write_json(a.out, {"command": "python benchmarks/profile_phases.py " + " ".join(argv or sys.argv[1:]),

@@ -258,3 +258,41 @@ def test_training_levers_quick_times_every_form_on_the_same_gradients(tmp_path):
         assert _finite_positive(r["ms_median"]) and _finite_positive(r["speedup_median"])
         if r["form"] == "today":
             assert r["bitwise_equal"] and r["speedup_median"] == 1.0
+
+
+def test_profile_phases_adam_alone_is_adam_on_every_train_state():
+    """profile_phases' optimiser program: n Adam steps (gradient 1e-3 x params) on each
+    TrainState found in a nested phase state, against a numpy loop of Adam's equations
+    (optax defaults: b1 0.9, b2 0.999, eps 1e-8, bias-corrected); a parameter dict that is
+    without an optimiser state (an IQL target network, the proxy's stream) is left out."""
+    from typing import NamedTuple
+
+    import jax
+    import jax.numpy as jnp
+
+    import profile_phases
+    from order_jax import proxy, training
+
+    class Phase(NamedTuple):
+        a: training.TrainState
+        b: proxy.ProxyState          # TrainState's fields and a stream
+        target: dict
+
+    rng = np.random.default_rng(0)
+    pa = {"w": rng.normal(size=(3, 2)).astype(np.float32)}
+    pb = {"k": rng.normal(size=4).astype(np.float32), "c": np.float32(0.5)}
+    ts = lambda p: training.TrainState(jax.tree.map(jnp.asarray, p), None, jnp.zeros((), jnp.int32))  # noqa: E731
+    state = Phase(ts(pa), proxy.ProxyState(*ts(pb), stream={"x": jnp.ones((7,))}), {"w": jnp.ones((100,))})
+    assert len(profile_phases.train_states(state)) == 2
+    n, lr = 5, 1e-4
+
+    def numpy_adam(x):
+        x, m, v = np.asarray(x, np.float64), 0.0, 0.0
+        for t in range(1, n + 1):
+            g = 1e-3 * x
+            m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
+            x = x - lr * (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+        return x.sum()
+
+    want = sum(numpy_adam(x) for p in (pa, pb) for x in jax.tree.leaves(p))
+    np.testing.assert_allclose(float(profile_phases.adam_only(state, n)), want, rtol=1e-6)
