@@ -701,6 +701,22 @@ def profile_phases(read) -> str:
                      "XLA MFLOP per update", "GFLOP/s of peak", "share", "steps = hours at this rate"], rows)
 
 
+PROFILE_ADAM_FILES = ("profile_phases_quick_adam.json", "profile_phases_paper_adam.json")
+
+
+def profile_adam(read) -> str:
+    """benchmarks/profile_phases.py's Adam-alone program beside the step it is part of."""
+    rows = []
+    for name in PROFILE_ADAM_FILES:
+        src = str(RESULTS / name)
+        for r in _field(read(src), "rows", where=src):
+            ms = r["ms_per_update"]
+            rows.append([r["preset"], r["phase"], f"{r['parameters']:,}", f"{ms['step']:.2f}",
+                         f"{ms['update']:.2f}", f"{ms['adam']:.3f}", f"{r['adam_share']:.1%}"])
+    return markdown(["preset", "phase", "parameters with an optimiser", "ms per step", "update alone",
+                     "Adam alone", "Adam's share of the step"], rows)
+
+
 LEVERS_FILE = "training_levers.json"
 
 
@@ -724,6 +740,7 @@ TABLES: dict[str, Table] = {
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "profile-phases": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_FILES), profile_phases),
     "training-levers": Table("docs/BENCHMARKS.md", (str(RESULTS / LEVERS_FILE),), training_levers),
+    "profile-adam": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_ADAM_FILES), profile_adam),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
     "datasets-halfcheetah-medium": Table("docs/DATASETS.md", (str(RESULTS / "datasets-halfcheetah-medium.json"),),
