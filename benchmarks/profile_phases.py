@@ -8,7 +8,7 @@ XLA's operation counts, and how far the step is from this CPU's float32 matmul p
 For every phase it builds, from the pipeline's own update and batch sampler
 (`pipeline.update_and_sampler`, what train.py's chunks scan) and initial state
 (`pipeline.phase_inits`; the head and proxy read an untrained encoder: the cost of an update does
-not depend on the values), three programs of `--updates` scanned steps, vmapped over the seeds:
+not depend on the values), four programs of `--updates` scanned steps, vmapped over the seeds:
 
   step      sample a batch, then update on it (train.py's chunk);
   sample    the sampler alone (each batch reduced to one number, so it is computed, not dropped);
@@ -19,7 +19,7 @@ not depend on the values), three programs of `--updates` scanned steps, vmapped 
             parameter update applied; what the optimisers cost of an update, measured apart.
 
 They are timed with their repeats interleaved (`_common.measure_group`), so a shared machine's
-slow moments hit all three alike. XLA's cost analysis of one unscanned step gives its FLOPs
+slow moments hit all four alike. XLA's cost analysis of one unscanned step gives its FLOPs
 (XLA counts every elementwise op, integer ones too), bytes accessed and transcendentals; the
 step's FLOP rate is set against the float32 matmul peak measured in the same run
 (`_common.measure_peak`). `sample + update` above `step` means the two overlap or share work
