@@ -445,6 +445,10 @@ def maze_umaze_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "maze-umaze-quick.json"), MAZE_ETAS)
 
 
+def maze_umaze_quick_defaults(read) -> str:
+    return _reproduce_table(read, str(RESULTS / "maze-umaze-quick-defaults.json"), MAZE_ETAS)
+
+
 def repro_halfcheetah_medium_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), (0.0, 0.3, 0.5, 0.7))
 
@@ -772,6 +776,8 @@ TABLES: dict[str, Table] = {
     "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
     "maze-datasets": Table("docs/DATASETS.md", (str(RESULTS / "maze-datasets.json"),), maze_datasets),
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
+    "maze-umaze-quick-defaults": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick-defaults.json"),),
+                                       maze_umaze_quick_defaults),
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
     **{name: Table("docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER),), fn) for name, fn in (
