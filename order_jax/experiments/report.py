@@ -212,6 +212,8 @@ def _cell(curves: dict, method: str, scenario: str, eta: float) -> str:
 
 SCORE_HEADERS = ["", "oracle (full state)", "ORDER, dynamic η = 0", "dynamic η = 0.5",
                  "reduction η = 0.5"]
+#: the (scenario, η) of SCORE_HEADERS' method columns
+SCORE_CELLS = (("dynamic", 0.0), ("dynamic", 0.5), ("reduction", 0.5))
 
 
 def _score_rows(read, runs) -> list:
@@ -221,8 +223,8 @@ def _score_rows(read, runs) -> list:
     for run, name, labels in runs:
         curves = _run_curves(read, run, name)
         oracle = _cell(curves, "oracle", "dynamic", 0.0)
-        rows += [[label, oracle, _cell(curves, m, "dynamic", 0.0), _cell(curves, m, "dynamic", 0.5),
-                  _cell(curves, m, "reduction", 0.5)] for m, label in labels.items()]
+        rows += [[label, oracle, *(_cell(curves, m, scen, eta) for scen, eta in SCORE_CELLS)]
+                 for m, label in labels.items()]
     return rows
 
 
@@ -259,13 +261,16 @@ def _paired_cell(a: dict, b: dict, scenario: str, eta: float) -> str:
     return _pm(statistics.fmean(diffs), se)
 
 
+def _paired_cells(a: dict, b: dict) -> list:
+    """_paired_cell at each of SCORE_CELLS."""
+    return [_paired_cell(a, b, scen, eta) for scen, eta in SCORE_CELLS]
+
+
 def deviations_rerun(read) -> str:
     rows = _score_rows(read, RERUN_RUNS)
     for a, b in RERUN_PAIRS:
         ca, cb = _run_curves(read, a, RERUN_FILE)["order"], _run_curves(read, b, RERUN_FILE)["order"]
-        rows.append([f"`{a}` − `{b}`, seed-paired (sampled)", "",
-                     _paired_cell(ca, cb, "dynamic", 0.0), _paired_cell(ca, cb, "dynamic", 0.5),
-                     _paired_cell(ca, cb, "reduction", 0.5)])
+        rows.append([f"`{a}` − `{b}`, seed-paired (sampled)", "", *_paired_cells(ca, cb)])
     return markdown(SCORE_HEADERS, rows)
 
 
@@ -336,9 +341,7 @@ def deviations_head_budget(read) -> str:
     for a, b in HEAD_BUDGET_PAIRS:
         ca, cb = _run_curves(read, a, files[a]), _run_curves(read, b, files[b])
         rows.append([f"`{a}` − `{b}`, seed-paired", _paired_cell(ca["oracle"], cb["oracle"], "dynamic", 0.0),
-                     _paired_cell(ca["order"], cb["order"], "dynamic", 0.0),
-                     _paired_cell(ca["order"], cb["order"], "dynamic", 0.5),
-                     _paired_cell(ca["order"], cb["order"], "reduction", 0.5)])
+                     *_paired_cells(ca["order"], cb["order"])])
     return markdown(["head input, budget (masked codes sampled)"] + SCORE_HEADERS[1:], rows)
 
 
