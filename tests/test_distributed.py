@@ -171,17 +171,9 @@ def test_cli_refusals_name_the_option(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    import jax
+    from test_eval_cli import random_policy_run
 
-    from order_jax import iql, policy_io
-
-    cfg = iql.IQLConfig(hidden=(16, 16))
-    run = tmp_path_factory.mktemp("run")
-    actor = iql.init(jax.random.PRNGKey(0), cfg, MAZE.obs_dim, MAZE.act_dim).actor.params
-    policy_io.save_policy(run, "iql_fz", "raw", actor, {
-        "env": MAZE.name, "obs_dim": MAZE.obs_dim, "act_dim": MAZE.act_dim, "fill": "zero",
-        "configs": {"iql": policy_io.config_dict(cfg)}})
-    return run
+    return random_policy_run(tmp_path_factory.mktemp("run"), MAZE.name)
 
 
 @pytest.mark.slow
