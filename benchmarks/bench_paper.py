@@ -3,6 +3,7 @@ update rate of the paper preset's jitted chunk, and the projected wall time of i
 beside the quick preset's measured in the same run.
 
     python benchmarks/bench_paper.py                 # hopper-medium (embedded), 1 seed
+    python benchmarks/bench_paper.py --seeds 3       # 3 seeds trained together (one vmapped program)
     python benchmarks/bench_paper.py --quick         # smoke test: the tiny preset on synthetic data
 
 For each phase and preset it builds the pipeline's own chunk program (`pipeline.chunk_fns`,
@@ -16,6 +17,7 @@ logging and compile are left out (compile is printed separately).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from order_jax import atomic, config, pipeline  # noqa: E402
+from order_jax.revision import git_revision  # noqa: E402
 
 from _common import (add_phase_options, machine_info, markdown_table, parse_phase_options,  # noqa: E402
                      tiny_synthetic_preset)
@@ -66,12 +69,18 @@ def main(argv=None) -> int:
     add_phase_options(p, quick_help="tiny preset on a synthetic dataset (smoke test)", updates=200,
                       updates_help="updates per timed call (proxy: a quarter)", repeats=2,
                       repeats_help="timed calls per phase after the first")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="seeds trained together, vmapped as train.py --seeds does (default: the preset's, 1)")
     a, updates = parse_phase_options(p, argv)
+    if a.seeds is not None and a.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {a.seeds}")
     info = machine_info()
     if a.quick:
         presets = {"tiny": tiny_synthetic_preset()}
     else:
         presets = {name: config.preset(name) for name in ("quick", "paper")}
+    if a.seeds is not None:
+        presets = {k: dataclasses.replace(c, seeds=tuple(range(a.seeds))) for k, c in presets.items()}
     rows = []
     for cfg in presets.values():
         rows += phase_rates(cfg, updates, a.repeats)
@@ -85,9 +94,11 @@ def main(argv=None) -> int:
         total = sum(r["projected_s"] for r in rows if r["preset"] == preset)
         n = len(presets[preset].seeds)
         print(f"\n{preset}: {total:,.0f} s = {total / 3600:.2f} h of updates for {n} seed(s) "
-              "(compile, checkpoints and logging not included)")
+              "(compile, checkpoints and logging not included)"
+              + (f"; {total / 3600 / n:.2f} h per seed" if n > 1 else ""))
     if a.out:
-        atomic.write_json(a.out, {"machine": info, "rows": rows}, default=float)
+        atomic.write_json(a.out, {"command": "python benchmarks/bench_paper.py " + " ".join(argv or sys.argv[1:]),
+                                  "revision": git_revision(), "machine": info, "rows": rows}, default=float)
     return 0
 
 

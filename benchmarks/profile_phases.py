@@ -24,6 +24,12 @@ slow moments hit all four alike. XLA's cost analysis of one unscanned step gives
 step's FLOP rate is set against the float32 matmul peak measured in the same run
 (`_common.measure_peak`). `sample + update` above `step` means the two overlap or share work
 inside one program; the rest of `step` is what neither accounts for alone.
+
+XLA counts a loop's body once, so the proxy's update (its GRU is a `lax.scan` over the window,
+and the gradient a second loop) is also compiled with the scan unrolled whole
+(`ProxyConfig.unroll = window`, the same function) for its full count. From that count the
+**floor** of each phase: its steps × FLOPs per update / the measured float32 peak, the hours it
+would take at 100 % of the peak.
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
+
+import dataclasses  # noqa: E402
 
 from order_jax import atomic, config, pipeline, training  # noqa: E402
 from order_jax.revision import git_revision  # noqa: E402
@@ -99,6 +107,22 @@ def adam_only(state, n: int):
     return sum(jnp.sum(x) for p, _ in final for x in jax.tree.leaves(p))
 
 
+def one_update(update, sample, axes):
+    """One update on a freshly sampled batch, vmapped over seeds: the program whose cost XLA counts."""
+    return jax.jit(jax.vmap(lambda s, d, k: update(s, sample(k, d), k), in_axes=(0, axes, 0)))
+
+
+def counted_flops(cfg: config.TrainConfig, name: str, state, phase_data, keys) -> float:
+    """XLA's FLOPs of one update of phase `name` with every loop's body counted by its trip
+    count: the proxy compiled with its GRU scan unrolled over the whole window (the other
+    phases have no loop)."""
+    if name == "proxy":
+        cfg = dataclasses.replace(cfg, proxy=dataclasses.replace(cfg.proxy, unroll=cfg.proxy.window))
+    update, sample = pipeline.update_and_sampler(cfg.vq, cfg.head, cfg.raw, cfg.proxy)[name]
+    return _cost(one_update(update, sample, pipeline.DATA_AXES[name]).lower(state, phase_data, keys).compile()).get(
+        "flops", float("nan"))
+
+
 def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak: float, log=print) -> list[dict]:
     data, _meta, _scale, _path = pipeline.load_data(cfg)
     steps = pipeline.update_and_sampler(cfg.vq, cfg.head, cfg.raw, cfg.proxy)
@@ -114,8 +138,8 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
         n = updates[name]
         step, sample_only, update_only, adam = programs(update, sample, n, axes)
         batch = block(jax.jit(jax.vmap(lambda d, k: sample(k, d), in_axes=(axes, 0)))(phase_data, keys))
-        one = jax.jit(jax.vmap(lambda s, d, k: update(s, sample(k, d), k), in_axes=(0, axes, 0)))
-        cost = _cost(one.lower(state, phase_data, keys).compile())
+        cost = _cost(one_update(update, sample, axes).lower(state, phase_data, keys).compile())
+        full = counted_flops(cfg, name, state, phase_data, keys) / n_seeds
         timings = measure_group({
             "step": lambda: block(step(state, phase_data, keys)),
             "sample": lambda: block(sample_only(phase_data, keys)),
@@ -136,7 +160,11 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
                "mbytes_per_update": cost.get("bytes", float("nan")) / n_seeds / 1e6,
                "transcendentals_per_update": cost.get("transcendentals", float("nan")) / n_seeds,
                "gflops": flops / per["step"] / 1e9, "share_of_peak": flops / per["step"] / 1e9 / peak,
-               "phase_steps": cfg.phase_steps()[name]}
+               "mflop_per_update_loops_counted": full / 1e6,
+               "share_of_peak_loops_counted": full / per["step"] / 1e9 / peak,
+               "phase_steps": cfg.phase_steps()[name],
+               "floor_h": cfg.phase_steps()[name] * full / (peak * 1e9) / 3600,
+               "projected_h": cfg.phase_steps()[name] * per["step"] / 3600}
         rows.append(row)
         log(f"[profile] {cfg.preset} {name}: {row['updates_per_s']:.1f} updates/s, "
             f"sample {row['sample_share']:.0%} / update {row['update_share']:.0%} / Adam "
@@ -173,6 +201,13 @@ def main(argv=None) -> int:
           f"{r['ms_per_update']['update']:.2f} ({r['update_share']:.0%})",
           f"{r['ms_per_update']['adam']:.2f} ({r['adam_share']:.0%})", f"{r['mflop_per_update']:.1f}",
           f"{r['mbytes_per_update']:.1f}", f"{r['gflops']:.1f}", f"{r['share_of_peak']:.0%}"] for r in rows]))
+    print(f"\nloops counted by trip count (proxy unrolled), at the measured peak of {peak['gflops']:.1f} GFLOP/s:\n")
+    print(markdown_table(
+        ["phase", "steps", "MFLOP/update", "of peak", "projected (h)", "floor at the peak (h)"],
+        [[r["phase"], f"{r['phase_steps']:,}", f"{r['mflop_per_update_loops_counted']:.1f}",
+          f"{r['share_of_peak_loops_counted']:.0%}", f"{r['projected_h']:.2f}", f"{r['floor_h']:.2f}"] for r in rows]))
+    print(f"\n{cfg.preset}: projected {sum(r['projected_h'] for r in rows):.2f} h, floor "
+          f"{sum(r['floor_h'] for r in rows):.2f} h of updates per seed")
     if a.out:
         atomic.write_json(a.out, {"command": "python benchmarks/profile_phases.py " + " ".join(argv or sys.argv[1:]),
                                   "revision": git_revision(), "machine": info, "peak": peak, "rows": rows},

@@ -1,5 +1,5 @@
 """Speed-ups proposed for the training updates, measured on the gradients train.py computes:
-the proxy's loss gradient in three forms and the twin critics' in two, timed interleaved.
+the proxy's loss gradient in four forms and the twin critics' in two, timed interleaved.
 
     python benchmarks/training_levers.py --out docs/results/training_levers.json
     python benchmarks/training_levers.py --quick          # smoke test: tiny shapes, few repeats
@@ -18,6 +18,8 @@ gradients are from the project's, bitwise and relative):
                        layout), flax's parameters unchanged;
   proxy, `bf16`        `fused_gates` with every matmul (input MLP, GRU, head) on bfloat16
                        inputs and float32 accumulation (`preferred_element_type`);
+  proxy, `unroll_8`    `today` with the GRU's scan unrolled 8 steps per loop iteration
+                       (`ProxyConfig.unroll = 8`): fewer loop iterations, a larger body;
   critic, `today`      nets.TwinQ: two MLPs on the same (s, a);
   critic, `stacked`    the two critics' parameters stacked and one vmapped MLP (batched matmuls);
   critic, `bf16`       the two MLPs with bfloat16 matmul inputs, float32 accumulation.
@@ -31,6 +33,7 @@ batch and widths on ORDER's input (M*D) and the raw state (M).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -122,7 +125,13 @@ def proxy_forms(pc: proxy.ProxyConfig, vq_params):
         out = mlp_apply(params["head"], hs, matmul=bf16_matmul)
         return carry, out.reshape(*out.shape[:-1], M, K)
 
-    return {"today": today, "step_scan": step_scan, "fused_gates": fused_gates, "bf16": bf16}
+    unrolled = dataclasses.replace(pc, unroll=8)
+
+    def unroll_8(params, idx, mask, pa, resets, h0):
+        return proxy.run_from_indices(params, unrolled, vq_params, idx, mask, pa, resets, h0)
+
+    return {"today": today, "step_scan": step_scan, "fused_gates": fused_gates, "bf16": bf16,
+            "unroll_8": unroll_8}
 
 
 def stacked_twin_q(hidden):

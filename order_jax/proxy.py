@@ -82,6 +82,11 @@ class ProxyConfig:
     corruption: str = "none"
     corruption_share: float = 0.5        # share of training episodes with a corruption
     corruption_range: tuple = (0.0, 1.0)  # their strength s ~ U(range)
+    # GRU steps per loop iteration of the training scan (lax.scan's unroll): speed only, the
+    # same function. On the 2-core CPU unrolling made the paper preset's gradient slower
+    # (docs/BENCHMARKS.md); the FLOP count of benchmarks/profile_phases.py unrolls it whole,
+    # since XLA's cost analysis counts a loop's body once.
+    unroll: int = 1
 
     def __post_init__(self):
         check_choice("ProxyConfig", "sequences", self.sequences, SEQUENCES)
@@ -90,6 +95,8 @@ class ProxyConfig:
         if self.corruption == "train" and self.sequences != "episode":
             raise ValueError("ProxyConfig.corruption: 'train' needs sequences='episode' (the "
                              f"corruptions read the episode from its start), got {self.sequences!r}")
+        if not (isinstance(self.unroll, int) and self.unroll >= 1):
+            raise ValueError(f"ProxyConfig.unroll: expected an integer >= 1, got {self.unroll!r}")
         if not 0.0 <= float(self.corruption_share) <= 1.0:
             raise ValueError(f"ProxyConfig.corruption_share: expected a share in [0, 1], got "
                              f"{self.corruption_share!r}")
@@ -162,7 +169,7 @@ def run_from_indices(params, cfg: ProxyConfig, vq_params, idx, mask, prev_action
     nets = Nets(cfg, *_sizes(vq_params))
     x = nets.embed.apply(params["embed"], inputs_from_indices(params, cfg, vq_params, idx, mask, prev_actions))
     h0 = jnp.zeros((idx.shape[0], cfg.hidden)) if h0 is None else h0
-    carry, hs = gru_scan(nets.gru, params["gru"], h0, x, resets)
+    carry, hs = gru_scan(nets.gru, params["gru"], h0, x, resets, unroll=cfg.unroll)
     return carry, head_logits(nets, params, hs)
 
 

@@ -140,18 +140,22 @@ def test_markdown_table_and_bad_arguments():
 
 @pytest.mark.slow
 def test_bench_paper_quick_projects_every_phase(tmp_path):
-    """bench_paper.py --quick in a subprocess: one row per pipeline phase, positive finite
-    rates, and projected seconds = steps / rate (no timing asserted)."""
+    """bench_paper.py --quick --seeds 2 in a subprocess: one row per pipeline phase, positive
+    finite rates (updates per second summed over the seeds), and projected seconds = steps x
+    seeds / rate, divided back per seed in the last line (no timing asserted)."""
     out = tmp_path / "paper.json"
-    run = subprocess.run([sys.executable, os.path.join(BENCH, "bench_paper.py"), "--quick", "--out", str(out)],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    run = subprocess.run([sys.executable, os.path.join(BENCH, "bench_paper.py"), "--quick", "--seeds", "2",
+                          "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     rows = json.loads(out.read_text())["rows"]
     assert [r["phase"] for r in rows] == ["vq", "head", "raw", "proxy"]
     for r in rows:
         assert math.isfinite(r["updates_per_s"]) and r["updates_per_s"] > 0
-        assert r["projected_s"] == pytest.approx(r["steps"] / r["updates_per_s"])
+        assert r["projected_s"] == pytest.approx(2 * r["steps"] / r["updates_per_s"])
     assert "| tiny   | proxy" in run.stdout or "| tiny | proxy" in run.stdout
+    total_h = sum(r["projected_s"] for r in rows) / 3600
+    last = run.stdout.strip().splitlines()[-1]
+    assert "for 2 seed(s)" in last and f"{total_h / 2:.2f} h per seed" in last, last
 
 
 @pytest.mark.slow
@@ -249,7 +253,7 @@ def test_training_levers_quick_times_every_form_on_the_same_gradients(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     forms = {(r["group"], r["form"]) for r in rows}
     assert forms == {(g, f) for g in ("proxy gradient", "proxy logits (forward)")
-                     for f in ("today", "step_scan", "fused_gates", "bf16")} | \
+                     for f in ("today", "step_scan", "fused_gates", "bf16", "unroll_8")} | \
         {("twin-critic gradient", f) for f in ("today", "stacked", "bf16")}
     for r in rows:
         # bfloat16 keeps 8 bits of mantissa: through the GRU's steps its gradients drift by up to
@@ -296,3 +300,61 @@ def test_profile_phases_adam_alone_is_adam_on_every_train_state():
 
     want = sum(numpy_adam(x) for p in (pa, pb) for x in jax.tree.leaves(p))
     np.testing.assert_allclose(float(profile_phases.adam_only(state, n)), want, rtol=1e-6)
+
+
+def test_unrolled_proxy_gradient_counts_every_gru_step():
+    """profile_phases counts the proxy's FLOPs with its GRU scan unrolled whole: that count
+    agrees with a shape count of every matmul (embed, T GRU steps, head; forward and
+    backward), the rolled program's count misses the loop's T - 1 further steps, and the two
+    programs give the same gradient."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from order_jax import proxy, vq
+
+    B, T, M, K, D, A, H, E, F = 16, 16, 3, 8, 2, 1, 32, 32, 8
+    vc = vq.VQConfig(num_codes=K, code_dim=D)
+    vq_params = vq.init(jax.random.PRNGKey(0), vc, M)
+    ks = jax.random.split(jax.random.PRNGKey(1), 3)
+    idx = jax.random.randint(ks[0], (B, T, M), 0, K)
+    mask = (jax.random.uniform(ks[1], (B, T, M)) > 0.5).astype(jnp.float32)
+    pa = jax.random.normal(ks[2], (B, T, A))
+
+    def grad_fn(cfg):
+        def loss(p):
+            lg = proxy.logits_from_indices(p, cfg, vq_params, idx, mask, pa)
+            return proxy.masked_cross_entropy(lg, idx, mask)[0]
+        return jax.grad(loss)
+
+    rolled = proxy.ProxyConfig(hidden=H, embed=(E,), head=(F,))
+    unrolled = dataclasses.replace(rolled, unroll=T)
+    params = proxy.init(jax.random.PRNGKey(2), rolled, M, K, D, A)
+    n = B * T
+    embed = sum(_common.mlp_flops(n, (M * D + A, E)))
+    gru_fwd = 3 * _common.dense_flops(n, E, H) + 3 * _common.dense_flops(n, H, H)
+    gru = 3 * gru_fwd                       # forward, weight gradients, input gradients
+    head_fwd, head_bwd = _common.mlp_flops(n, (H, F, M * K))
+    head = head_fwd + head_bwd + _common.dense_flops(n, H, F)   # + the gradient into h
+    formula = embed + gru + head
+    _, _, xla_rolled = _common.compile_aot(grad_fn(rolled), params)
+    _, _, xla_unrolled = _common.compile_aot(grad_fn(unrolled), params)
+    assert 0.95 * formula <= xla_unrolled <= 1.6 * formula, (formula, xla_unrolled)
+    assert xla_rolled < formula - 0.5 * gru, (formula, xla_rolled)   # T - 1 GRU steps uncounted
+    for a, b in zip(jax.tree.leaves(grad_fn(rolled)(params)), jax.tree.leaves(grad_fn(unrolled)(params))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+def test_gpu_script_wheels_follow_the_pins_and_refuse_unknown_modes():
+    """benchmarks/gpu.sh carries brax and MuJoCo at pyproject.toml's pinned versions, and
+    answers an unknown mode with its usage line and exit 2."""
+    import re
+
+    text = open(os.path.join(BENCH, "gpu.sh")).read()
+    wheels = dict(w.split("==") for w in re.search(r'WHEELS="([^"]*)"', text).group(1).split())
+    pins = dict(re.findall(r'"([A-Za-z0-9_.-]+)==([^"]+)"', open(os.path.join(ROOT, "pyproject.toml")).read()))
+    for name in ("brax", "mujoco", "mujoco-mjx"):
+        assert wheels[name] == pins[name], (name, wheels[name], pins[name])
+    run = subprocess.run(["bash", os.path.join(BENCH, "gpu.sh"), "nonsense"], capture_output=True, text=True)
+    assert run.returncode == 2 and "usage: bash benchmarks/gpu.sh" in run.stderr

@@ -53,3 +53,14 @@ def test_settings_errors():
     for bad in ("0.7", "0.7:x", "1.0:3", "0.7:0"):
         with pytest.raises(ValueError, match="--settings"):
             S.parse_settings(bad)
+
+
+def test_study_config_options():
+    base = iql.IQLConfig(hidden=(16, 16), steps=7)
+    c = S.study_config(base, 40, actor_lr=1e-4, layer_norm=True)
+    assert (c.steps, c.actor_lr, c.layer_norm, c.hidden) == (40, 1e-4, True, (16, 16))
+    assert S.study_config(base, 40, hidden=(8,)) == dataclasses.replace(base, steps=40, hidden=(8,))
+    with pytest.raises(SystemExit) as e:
+        S.main(["--env", "maze2d-umaze", "--dataset", "x.hdf5", "--settings", "0.7:3", "--steps", "10",
+                "--chunk", "10", "--actor-lr", "0", "--out", "o", "--json", "j"])
+    assert e.value.code == 2

@@ -88,6 +88,14 @@ def value_at_rest(cfg: iql.IQLConfig, value_params, env_name: str) -> dict:
             "v": np.asarray(v, np.float64).round(3).tolist()}
 
 
+def study_config(base: iql.IQLConfig, steps: int, *, hidden=None, actor_lr=None,
+                 layer_norm=None) -> iql.IQLConfig:
+    """The members' IQL config: `base` with `steps` (the actor's cosine schedule runs over the
+    study's length) and each option given (None keeps the base's value)."""
+    over = {"hidden": hidden, "actor_lr": actor_lr, "layer_norm": layer_norm}
+    return dataclasses.replace(base, steps=steps, **{k: v for k, v in over.items() if v is not None})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m order_jax.experiments.iql_settings",
                                 description=__doc__.split("\n\n")[0])
@@ -106,6 +114,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "for a fraction of the compute")
     p.add_argument("--scale-rewards", choices=("on", "off"), default=None,
                    help="default: the env's (config.ENV_DEFAULTS)")
+    p.add_argument("--layer-norm", choices=("on", "off"), default=None,
+                   help="LayerNorm in IQL's hidden layers (IQLConfig.layer_norm; default: the preset's)")
+    p.add_argument("--actor-lr", type=float, default=None,
+                   help="the actor's peak learning rate (IQLConfig.actor_lr; default: the preset's)")
     p.add_argument("--out", required=True, help="folder for the resumable state")
     p.add_argument("--json", required=True, help="result file (written atomically at the end)")
     a = p.parse_args(argv)
@@ -122,11 +134,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--steps ({a.steps}) must be a positive multiple of --chunk ({a.chunk})")
     if a.episodes < 2:
         p.error(f"--episodes must be >= 2, got {a.episodes}")
+    if a.actor_lr is not None and not a.actor_lr > 0:
+        p.error(f"--actor-lr must be > 0, got {a.actor_lr}")
     rev = revision.git_revision()
     kw = {} if a.scale_rewards is None else {"scale_rewards": a.scale_rewards == "on"}
     cfg = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=(0,), **kw)
-    raw = dataclasses.replace(cfg.raw, steps=a.steps,      # the actor's cosine schedule
-                              **({} if hidden is None else {"hidden": hidden}))
+    raw = study_config(cfg.raw, a.steps, hidden=hidden, actor_lr=a.actor_lr,
+                       layer_norm=None if a.layer_norm is None else a.layer_norm == "on")
     cfg = dataclasses.replace(cfg, raw=raw)
     data, meta, scale, path = pipeline.load_data(cfg)
     members = [(e, b, s) for e, b in settings for s in seeds]

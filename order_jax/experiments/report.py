@@ -724,6 +724,50 @@ def profile_adam(read) -> str:
                      "Adam alone", "Adam's share of the step"], rows)
 
 
+FLOOR_FILE = "profile_phases_paper_floor.json"
+
+
+def phase_floor(read) -> str:
+    """benchmarks/profile_phases.py's full FLOP count (loops counted by trip count) and each
+    phase's floor: its steps at 100 % of the measured float32 peak."""
+    src = str(RESULTS / FLOOR_FILE)
+    data = read(src)
+    peak = _field(_field(data, "peak", where=src), "gflops", where=src)
+    rows = [[r["phase"], f"{r['phase_steps']:,}", f"{r['mflop_per_update']:,.0f}",
+             f"{r['mflop_per_update_loops_counted']:,.0f}", f"{r['updates_per_s']:.1f}",
+             f"{r['share_of_peak_loops_counted']:.0%}", f"{r['projected_h']:.2f}", f"{r['floor_h']:.2f}"]
+            for r in _field(data, "rows", where=src)]
+    total = [sum(r[k] for r in data["rows"]) for k in ("projected_h", "floor_h")]
+    rows.append(["**all four**", "", "", "", "", "", f"**{total[0]:.2f}**", f"**{total[1]:.2f}**"])
+    return markdown(["phase", "steps", "XLA MFLOP per update (loop bodies once)",
+                     "MFLOP per update, every loop step counted", "updates/s",
+                     f"of the {peak:.0f} GFLOP/s peak", "hours at this rate", "floor: hours at the peak"], rows)
+
+
+PAPER_SEEDS_FILES = ("bench_paper_seeds1.json", "bench_paper_seeds3.json")
+
+
+def paper_seeds(read) -> str:
+    """benchmarks/bench_paper.py alone and with --seeds 3: updates per second (summed over the
+    seeds trained together) and the projected hours per seed of the paper preset, by phase."""
+    runs = []
+    for name in PAPER_SEEDS_FILES:
+        src = str(RESULTS / name)
+        rows = [r for r in _field(read(src), "rows", where=src) if r["preset"] == "paper"]
+        n = round(rows[0]["projected_s"] * rows[0]["updates_per_s"] / rows[0]["steps"])   # seeds
+        runs.append((n, {r["phase"]: r for r in rows}))
+    (n1, one), (n3, many) = runs
+    out = []
+    for phase in one:
+        a, b = one[phase], many[phase]
+        out.append([phase, f"{a['updates_per_s']:.1f}", f"{b['updates_per_s']:.1f}",
+                    f"{a['projected_s'] / n1 / 3600:.2f}", f"{b['projected_s'] / n3 / 3600:.2f}"])
+    out.append(["**all four**", "", "",
+                *(f"**{sum(r['projected_s'] for r in run.values()) / n / 3600:.2f}**" for n, run in runs)])
+    return markdown(["phase", f"updates/s, {n1} seed", f"updates/s summed over {n3} seeds vmapped",
+                     f"hours per seed, {n1} seed", f"hours per seed, {n3} seeds"], out)
+
+
 LEVERS_FILE = "training_levers.json"
 
 
@@ -747,6 +791,8 @@ TABLES: dict[str, Table] = {
     "bench-eval": Table("docs/EVAL.md", (str(RESULTS / "bench_eval.json"),), bench_eval),
     "profile-phases": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_FILES), profile_phases),
     "training-levers": Table("docs/BENCHMARKS.md", (str(RESULTS / LEVERS_FILE),), training_levers),
+    "paper-seeds": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PAPER_SEEDS_FILES), paper_seeds),
+    "phase-floor": Table("docs/BENCHMARKS.md", (str(RESULTS / FLOOR_FILE),), phase_floor),
     "profile-adam": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_ADAM_FILES), profile_adam),
     "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
                                 datasets_d4rl_size),
