@@ -94,10 +94,12 @@ def _sub_from_dict(cls, d):
 #: paper's antmaze values), rewards unscaled. Measured on maze2d-umaze, raw-state IQL on the
 #: full state, 20k updates (docs/RESULTS.md, "maze2d-umaze"): 62.8 ± 3.9 against 35.0 ± 2.8
 #: at the locomotion 0.7 / 3 (64-wide nets, 2 seeds); the higher expectile carries the goal's
-#: value out of the goal cell sooner, the higher β makes the actor follow it. Not yet a working
-#: recipe at the presets' 256-wide nets: one seed led at 10k updates and fell behind by 20k.
+#: value out of the goal cell sooner, the higher β makes the actor follow it. At the presets'
+#: 256-wide nets that alone fell apart by 20k updates (8.1, one seed; 11.3 ± 2.1 in the quick
+#: comparison); with LayerNorm on the first hidden layer of every IQL network (actor, critics,
+#: value: `layer_norm`) it scored 47.4 ± 2.3 (2 seeds), so maze2d's IQL heads take it too.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "maze2d": {"scale_rewards": False, "expectile": 0.9, "beta": 10.0},
+    "maze2d": {"scale_rewards": False, "expectile": 0.9, "beta": 10.0, "layer_norm": True},
 }
 
 
@@ -107,9 +109,9 @@ def env_defaults(env: str) -> dict[str, Any]:
 
 
 def iql_env_defaults(env: str) -> dict[str, Any]:
-    """The IQL fields (expectile, beta) `env`'s ENV_DEFAULTS set: every IQL of a run takes
-    them (head, raw, and the baselines' IQL heads, experiments.phases.preset)."""
-    return {k: v for k, v in env_defaults(env).items() if k in ("expectile", "beta")}
+    """The IQL fields (expectile, beta, layer_norm) `env`'s ENV_DEFAULTS set: every IQL of a
+    run takes them (head, raw, and the baselines' IQL heads, experiments.phases.preset)."""
+    return {k: v for k, v in env_defaults(env).items() if k in ("expectile", "beta", "layer_norm")}
 
 
 def _with_env_defaults(cfg: "TrainConfig", env: str) -> "TrainConfig":

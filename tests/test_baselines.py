@@ -169,13 +169,20 @@ def test_recurrent_carry_resets_at_episode_starts():
 
 
 @pytest.mark.slow
-def test_step_with_raw_rewards_equals_scan_with_scaled_rewards():
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_step_with_raw_rewards_equals_scan_with_scaled_rewards(layer_norm):
     """prev_reward=True: act gets the environment's raw r_{t-1} and scales it by
     norm["reward_scale"]; actor_actions (the training form) gets rewards already scaled. With a
-    scale != 1 the two agree only if the scaling happens exactly once."""
-    cfg = R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True})
+    scale != 1 the two agree only if the scaling happens exactly once. With layer_norm (maze2d's
+    IQL heads) every head holds a LayerNorm and both forms apply it."""
+    cfg = R.RecurrentIQLConfig(**{**vars(RCFG), "prev_reward": True, "layer_norm": layer_norm})
     scale = 0.37
-    params = R.policy_params(R.init(jax.random.PRNGKey(0), cfg, M, A, reward_scale=scale))
+    state = R.init(jax.random.PRNGKey(0), cfg, M, A, reward_scale=scale)
+    for net in (state.actor, state.critic, state.value):
+        names = {str(getattr(k, "key", k)) for path, _ in jax.tree_util.tree_leaves_with_path(net.params)
+                 for k in path}
+        assert ("LayerNorm_0" in names) == layer_norm, names
+    params = R.policy_params(state)
     T = 6
     obs = jax.random.normal(jax.random.PRNGKey(1), (2, T, M))
     mask = (jax.random.uniform(jax.random.PRNGKey(4), (2, T, M)) > 0.3).astype(jnp.float32)

@@ -93,14 +93,16 @@ def test_env_iql_settings_reach_every_iql_of_a_run(monkeypatch):
     locomotion env keeps the preset's."""
     from order_jax.experiments import phases
 
-    monkeypatch.setitem(config.ENV_DEFAULTS, "maze2d", {"scale_rewards": False, "expectile": 0.85, "beta": 7.0})
+    monkeypatch.setitem(config.ENV_DEFAULTS, "maze2d", {"scale_rewards": False, "expectile": 0.85, "beta": 7.0,
+                                                        "layer_norm": True})
     for name in config.PRESETS:
         m, t = phases.preset(name, env="maze2d-umaze"), config.preset(name, env="maze2d-umaze")
         for c in (m.iql_r, m.cont_head, t.head, t.raw):
-            assert (c.expectile, c.beta) == (0.85, 7.0)
+            assert (c.expectile, c.beta, c.layer_norm) == (0.85, 7.0, True)
         h = phases.preset(name, env="hopper")
         assert (h.iql_r.expectile, h.iql_r.beta) == (phases.preset(name).iql_r.expectile,
                                                      phases.preset(name).iql_r.beta) != (0.85, 7.0)
+        assert not (h.iql_r.layer_norm or config.preset(name, env="hopper").head.layer_norm)
 
 
 def test_make_env_sizes():

@@ -66,6 +66,7 @@ class RecurrentIQLConfig:
     fixed_mask: tuple | None = None   # [M] of 0/1: train on this one observation function
     prev_reward: bool = True          # feed r_{t−1} (Ni et al.'s (o_t, a_{t−1}, r_{t−1}) inputs)
     unroll: int = 1                   # GRU steps per scan iteration (speed only, see nets.gru_scan)
+    layer_norm: bool = False          # LayerNorm on the heads' first hidden layer (IQLConfig's)
 
     def __post_init__(self):
         for name in ("embed", "hidden", "eta_range"):
@@ -95,9 +96,10 @@ class _Nets:
     def __init__(self, cfg: RecurrentIQLConfig, act_dim: int):
         self.embed = MLP(tuple(cfg.embed), activate_final=True)
         self.gru = nn.GRUCell(features=cfg.gru_hidden)
-        self.actor = GaussianActor(tuple(cfg.hidden), act_dim)
-        self.critic = TwinQ(tuple(cfg.hidden))
-        self.value = ValueNet(tuple(cfg.hidden))
+        ln = cfg.layer_norm
+        self.actor = GaussianActor(tuple(cfg.hidden), act_dim, layer_norm=ln)
+        self.critic = TwinQ(tuple(cfg.hidden), layer_norm=ln)
+        self.value = ValueNet(tuple(cfg.hidden), layer_norm=ln)
 
 
 def input_dim(cfg: RecurrentIQLConfig, obs_dim: int, act_dim: int) -> int:
@@ -311,7 +313,7 @@ def actor_actions(actor_params, norm, cfg: RecurrentIQLConfig, obs, mask, prev_a
     the policy's `act` takes the environment's raw reward and scales it itself."""
     act_dim = prev_actions.shape[-1]
     x = step_inputs(norm, cfg, obs, mask, prev_actions, prev_rewards)
-    mean, _ = GaussianActor(tuple(cfg.hidden), act_dim).apply(
+    mean, _ = GaussianActor(tuple(cfg.hidden), act_dim, layer_norm=cfg.layer_norm).apply(
         actor_params["head"], features(actor_params, cfg, x, resets))
     return mean
 

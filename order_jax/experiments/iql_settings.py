@@ -115,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scale-rewards", choices=("on", "off"), default=None,
                    help="default: the env's (config.ENV_DEFAULTS)")
     p.add_argument("--layer-norm", choices=("on", "off"), default=None,
-                   help="LayerNorm in IQL's hidden layers (IQLConfig.layer_norm; default: the preset's)")
+                   help="LayerNorm on the first hidden layer of IQL's networks (IQLConfig.layer_norm; default: the preset's)")
     p.add_argument("--actor-lr", type=float, default=None,
                    help="the actor's peak learning rate (IQLConfig.actor_lr; default: the preset's)")
     p.add_argument("--out", required=True, help="folder for the resumable state")
