@@ -145,17 +145,21 @@ def mlp_flops(batch: int, sizes: Sequence[int]) -> tuple[int, int]:
 
 
 def measure_peak(sizes: Sequence[int] = (1024, 2048, 4096), *, repeats: int = 5,
-                 min_time: float = 0.2) -> dict:
-    """Float32 matmul throughput of jax on this machine: best median GFLOP/s over `sizes`.
+                 min_time: float = 0.2, dtype=jnp.float32) -> dict:
+    """Matmul throughput of jax on this machine: best median GFLOP/s over `sizes`.
 
     This is the 'peak' the roofline shares are taken against: what a large, perfectly
-    shaped matmul achieves here, not the vendor's theoretical number.
+    shaped matmul achieves here, not the vendor's theoretical number. dtype float32 (the
+    default, what every block here runs in) or bfloat16: bfloat16 inputs accumulated in
+    float32 (`preferred_element_type`), the mixed precision a bf16 update would use.
     """
     per_size = {}
+    matmul = (jnp.matmul if dtype == jnp.float32 else
+              lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
     for n in sizes:
-        a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32)
-        b = jax.random.normal(jax.random.key(n + 1), (n, n), jnp.float32)
-        compiled, _, _ = compile_aot(jnp.matmul, a, b)
+        a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32).astype(dtype)
+        b = jax.random.normal(jax.random.key(n + 1), (n, n), jnp.float32).astype(dtype)
+        compiled, _, _ = compile_aot(matmul, a, b)
         t = measure(lambda: block(compiled(a, b)), repeats=repeats, min_time=min_time, warmup=1)
         per_size[n] = {"gflops": 2 * n**3 / t.per_call_s / 1e9, "spread": t.spread}
     best = max(per_size, key=lambda n: per_size[n]["gflops"])

@@ -2,7 +2,8 @@
 
 Blocks (each: calls/s and items/s after warm-up, median of repeats, compile time apart,
 every timed call ends in `block_until_ready`):
-  peak      float32 matmul in jax: this CPU's measured peak, the roofline's denominator
+  peak      float32 matmul in jax: this CPU's measured peak, the roofline's denominator (the
+            bfloat16 peak, float32 accumulation, is measured and printed beside it)
   quantize  vq.quantize_factors: batch x factors x K nearest-code search
   masks     masks.sample_masks / masks.training_masks: [batch, T, M] masks
   iql       iql.update (one update per jit call) and iql.make_train (n updates in one scan),
@@ -146,6 +147,11 @@ def print_tables(res: Results, info: dict):
         print(f"\nMeasured peak (float32 matmul in jax, best of start/end): {res.peak:.1f} GFLOP/s "
               f"(start {ends[0]['gflops']:.1f} at n={ends[0]['size']}"
               + (f", end {ends[1]['gflops']:.1f} at n={ends[1]['size']})" if len(ends) > 1 else ")"))
+    if "peak_bf16" in info:
+        bf = info["peak_bf16"]
+        print(f"Measured peak (bfloat16 matmul, float32 accumulation): {bf['gflops']:.1f} GFLOP/s at "
+              f"n={bf['size']} ({bf['gflops'] / res.peak:.2f}x the float32 peak); every block below "
+              "runs in float32, so '% peak' is of the float32 peak")
     print()
     headers = ["block", "variant", "shape", "compile s", "calls/s", "items/s", "item",
                "spread", "best items/s", "FLOPs/call", "XLA FLOPs/call", "GFLOP/s", "% peak"]
@@ -578,6 +584,11 @@ def main(argv=None) -> Results:
         info["peak_end"] = measure_peak(mode["peak_sizes"], repeats=mode["repeats"],
                                         min_time=mode["min_time"])
         res.set_peak(max(info["peak"]["gflops"], info["peak_end"]["gflops"]))
+        # The bfloat16 peak, for reference: a block in bf16 would be held against it; every
+        # block here runs in float32, so the shares above are of the float32 peak.
+        print("[peak] bfloat16 matmul (float32 accumulation) ...", flush=True)
+        info["peak_bf16"] = measure_peak(mode["peak_sizes"], repeats=mode["repeats"],
+                                         min_time=mode["min_time"], dtype=jnp.bfloat16)
     for name, formula in FORMULAS.items():
         if name in blocks:
             res.notes.append(f"FLOPs/call, {name}: {formula}")

@@ -35,6 +35,7 @@ would take at 100 % of the peak.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -43,8 +44,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
-
-import dataclasses  # noqa: E402
 
 from order_jax import atomic, config, pipeline, training  # noqa: E402
 from order_jax.revision import git_revision  # noqa: E402

@@ -58,6 +58,7 @@ def test_bench_core_quick_prints_tables(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     text = proc.stdout
     assert "Measured peak (float32 matmul in jax" in text
+    assert "Measured peak (bfloat16 matmul, float32 accumulation)" in text
     header = _table_cells(text, "block", "variant")
     assert header is not None and "calls/s" in header and "% peak" in header
 
@@ -76,7 +77,7 @@ def test_bench_core_quick_prints_tables(tmp_path):
         assert _finite_positive(r["calls_per_s"]) and _finite_positive(r["items_per_s"]), r
         assert _finite_positive(r["flops_per_call"]) and _finite_positive(r["gflops"]), r
         assert r["peak_share"] is not None and math.isfinite(r["peak_share"]), r
-    assert _finite_positive(data["info"]["peak"]["gflops"])
+    assert _finite_positive(data["info"]["peak"]["gflops"]) and _finite_positive(data["info"]["peak_bf16"]["gflops"])
 
     # Peer comparisons: finite ratios, except d3rlpy, which is either measured or skipped
     # with a message saying how to install it.

@@ -615,7 +615,8 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
 MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
                      "maze-umaze-iql-settings-64-long": "maze-umaze-iql-settings-64-long.json",
                      "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json",
-                     "maze-umaze-iql-settings-256-20k": "maze-umaze-iql-settings-256-20k.json"}
+                     "maze-umaze-iql-settings-256-20k": "maze-umaze-iql-settings-256-20k.json",
+                     "maze-umaze-iql-settings-256-ln": "maze-umaze-iql-settings-256-ln.json"}
 
 
 def multihost_overhead(read) -> str:
