@@ -452,6 +452,10 @@ def maze_umaze_quick_defaults(read) -> str:
     return _reproduce_table(read, str(RESULTS / "maze-umaze-quick-defaults.json"), MAZE_ETAS)
 
 
+MAZE_QUICK_LN = {"maze-umaze-quick-ln": "maze-umaze-quick-ln.json",
+                 "maze-medium-quick-ln": "maze-medium-quick-ln.json"}
+
+
 def repro_halfcheetah_medium_quick(read) -> str:
     return _reproduce_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), (0.0, 0.3, 0.5, 0.7))
 
@@ -828,6 +832,12 @@ TABLES: dict[str, Table] = {
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "maze-umaze-quick-defaults": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick-defaults.json"),),
                                        maze_umaze_quick_defaults),
+    **{name: Table("docs/RESULTS.md", (str(RESULTS / f),),
+                   lambda read, f=f: _reproduce_table(read, str(RESULTS / f), MAZE_ETAS))
+       for name, f in MAZE_QUICK_LN.items()},
+    **{f"{name}-stats": Table("docs/RESULTS.md", (str(RESULTS / f),),
+                              lambda read, f=f: _seed_stats_table(read, str(RESULTS / f), STATS_CELLS))
+       for name, f in MAZE_QUICK_LN.items()},
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
     **{name: Table("docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER),), fn) for name, fn in (
