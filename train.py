@@ -87,7 +87,8 @@ def parse_args(argv=None):
         epilog=(presets_text() + "\n\n" if wants_help else "") + OUTPUTS,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="hopper",
-                   help="environment the dataset comes from (hopper, walker2d, halfcheetah); "
+                   help="environment the dataset comes from (hopper, walker2d, halfcheetah, "
+                        "maze2d-{umaze,medium,large}[-dense]); "
                         "observation and action sizes are checked against it (default hopper)")
     p.add_argument("--dataset", default="default",
                    help="dataset file (D4RL HDF5, Minari folder, or order-jax HDF5), or 'default' for "

@@ -92,7 +92,7 @@ def _sub_from_dict(cls, d):
 #: overrides still win). maze2d (sparse reward near a fixed goal, planner data heading for
 #: random goals, 300-800-step episodes): IQL expectile 0.9 and inverse temperature 10 (the IQL
 #: paper's antmaze values), rewards unscaled. Measured on maze2d-umaze, raw-state IQL on the
-#: full state, 20k updates (docs/RESULTS.md, "maze2d-umaze"): 62.8 ± 3.9 against 35.0 ± 2.8
+#: full state, 20k updates (docs/RESULTS.md, "maze2d (umaze, medium)"): 62.8 ± 3.9 against 35.0 ± 2.8
 #: at the locomotion 0.7 / 3 (64-wide nets, 2 seeds); the higher expectile carries the goal's
 #: value out of the goal cell sooner, the higher β makes the actor follow it. At the presets'
 #: 256-wide nets that alone fell apart by 20k updates (8.1, one seed; 11.3 ± 2.1 in the quick

@@ -1,9 +1,12 @@
 """order_jax.experiments.report: the docs' tables match their result files; a table is
 rendered from hand-made files with hand-checked numbers; --check fails on a drifted table or
-missing markers; --write fixes them; a missing result file is a one-line error, exit 2."""
+missing markers; --write fixes them; a missing result file is a one-line error, exit 2; no
+doc or result file names a path on the machine that made it."""
 
 import json
+import re
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -14,6 +17,25 @@ def test_every_docs_table_matches_its_result_files(capsys):
     assert report.main(["--check"]) == 0, capsys.readouterr().out
     out = capsys.readouterr().out
     assert f"{len(report.TABLES)} of {len(report.TABLES)} tables match" in out
+
+
+#: absolute paths of a development machine's home or work folders, and the workplace's shared
+#: folder beside the checkout: a committed file that names one cites something outside the repo.
+LOCAL_PATH = re.compile(r"(?<![\w.~])/(?:work|home|root|Users)/|\.\./shared/")
+
+
+def test_no_doc_or_result_file_names_a_machine_local_path():
+    root = Path(__file__).resolve().parents[1]
+    files = [root / "README.md", *sorted((root / "docs").rglob("*.md")),
+             *sorted((root / "docs" / "results").glob("*.json")),
+             *sorted((root / "docs" / "results").glob("*.csv"))]
+    assert len(files) > 20
+    hits = [f"{f.relative_to(root)}: {m.group(0)}" for f in files
+            for m in LOCAL_PATH.finditer(f.read_text(encoding="utf-8"))]
+    assert not hits, hits
+    # the pattern itself: it flags these and not a repo-relative or a scratch path
+    assert LOCAL_PATH.search('"--out /work/dev/x.json"') and LOCAL_PATH.search("see ../shared/DESIGN.md")
+    assert not LOCAL_PATH.search("--out docs/results/x.json --tmp /tmp/extra runs/work/a")
 
 
 def _root(tmp_path, bench):

@@ -456,7 +456,8 @@ def score_main(argv: Sequence[str]) -> int:
         prog="python -m order_jax.data.collect score",
         description="Score a shipped behaviour policy (stochastic, as the datasets are "
                     "recorded) over full episodes in the MJX env.")
-    p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
+    p.add_argument("--env", required=True,
+                   help="hopper, walker2d or halfcheetah (maze2d-*: handed to the planner's scorer)")
     p.add_argument("--level", required=True, choices=behaviour.ROLES)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
@@ -558,7 +559,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "run (a SAC run, or a brax PPO run trained / resumed first) as a "
                     "D4RL-style dataset (observations, actions, rewards, next_observations, "
                     "terminals, timeouts + metadata) in batched, scanned MJX rollouts.")
-    p.add_argument("--env", required=True, help="hopper, walker2d or halfcheetah")
+    p.add_argument("--env", required=True,
+                   help="hopper, walker2d or halfcheetah (maze2d-*: handed to the waypoint planner)")
     p.add_argument("--level", required=True, choices=LEVELS)
     p.add_argument("--transitions", type=int, default=None,
                    help="number of transitions N (default D4RL's: 1M, medium-expert 2M; a "

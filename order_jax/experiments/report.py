@@ -381,11 +381,16 @@ def maze_planner_score(read) -> str:
                       _pm(d["normalized_d4rl"], d["normalized_d4rl_stderr"]), f"{d['mean_return']:.1f}"]])
 
 
+#: `collect stats` files behind the maze2d dataset table, rows in this order (the 200k
+#: medium file was made later than the others, by its own stats call).
+MAZE_DATASET_STATS = ("maze-datasets.json", "maze-datasets-medium-200k.json")
+
+
 def maze_datasets(read) -> str:
-    src = str(RESULTS / "maze-datasets.json")
     rows = [[d["file"], d["env"], f"{d['transitions']:,}", f"{d['episodes']:,}", f"{d['mean_length']:.1f}",
              d["episodes_at_limit"], _pm(d["mean_return"], d["stderr_return"], 2),
              _pct(d["reward_mean"]), f"{d['recording_wall_s']:.1f}"]
+            for src in (str(RESULTS / f) for f in MAZE_DATASET_STATS)
             for d in _field(read(src), "datasets", where=src)]
     return markdown(["file", "env", "transitions", "episodes", "mean length",
                      "episodes at the 301/601-row limit", "return per episode (sparse, mean ± s.e.)",
@@ -828,7 +833,8 @@ TABLES: dict[str, Table] = {
     "deviations-head": Table("docs/RESULTS.md", tuple(str(RESULTS / n) for _, n, _ in HEAD_VARIANT_RUNS),
                              deviations_head),
     "maze-references": Table("docs/ENVS.md", (str(RESULTS / "maze-references.json"),), maze_references),
-    "maze-datasets": Table("docs/DATASETS.md", (str(RESULTS / "maze-datasets.json"),), maze_datasets),
+    "maze-datasets": Table("docs/DATASETS.md", tuple(str(RESULTS / f) for f in MAZE_DATASET_STATS),
+                           maze_datasets),
     "maze-umaze-quick": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick.json"),), maze_umaze_quick),
     "maze-umaze-quick-defaults": Table("docs/RESULTS.md", (str(RESULTS / "maze-umaze-quick-defaults.json"),),
                                        maze_umaze_quick_defaults),

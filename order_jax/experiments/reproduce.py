@@ -42,6 +42,7 @@ import io
 import json
 import math
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -69,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="See docs/REPRODUCE.md.")
-    p.add_argument("--env", default="hopper", help="hopper, walker2d or halfcheetah (default hopper)")
+    p.add_argument("--env", default="hopper", help="hopper, walker2d, halfcheetah or maze2d-{umaze,medium,large}[-dense] (default hopper)")
     p.add_argument("--dataset", default="default",
                    help="dataset file (default: the embedded hopper-medium; required for other envs)")
     p.add_argument("--seeds", type=_list(int, "--seeds"), default=[0, 1, 2],
@@ -397,6 +398,12 @@ def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
     return float(sum(summary["wall_seconds"].values()))
 
 
+def command_line(argv) -> str:
+    """The shell command that repeats this call; shell-quoted, so an empty argument
+    (`--methods ''`) stays in it and the line can be pasted back."""
+    return "python -m order_jax.experiments.reproduce " + shlex.join(argv)
+
+
 def run(a, env=None, log=print) -> dict:
     """Trains (or reuses) and evaluates everything `a` (parsed args) asks for; writes outputs."""
     import jax
@@ -464,7 +471,7 @@ def run(a, env=None, log=print) -> dict:
     wall["total"] = time.time() - t0
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
-               "command": "python -m order_jax.experiments.reproduce " + " ".join(getattr(a, "argv", [])),
+               "command": command_line(getattr(a, "argv", [])),
                "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods,
                "fixed": fixed}
     written = write_outputs(results, out, a.env)
