@@ -357,12 +357,12 @@ def test_iql_r_gets_the_decision_heads_update_budget(name):
     assert exp.phase_steps()["iql_r_norew"] == exp.iql_r.steps
 
 
-@pytest.mark.slow
 def test_the_recorded_command_keeps_empty_and_spaced_arguments():
     assert reproduce.command_line(["--methods", "", "--codebook-sizes", "", "--out", "a b"]) == (
         "python -m order_jax.experiments.reproduce --methods '' --codebook-sizes '' --out 'a b'")
 
 
+@pytest.mark.slow
 def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     """reproduce.run trains the pipeline, one extra method and one more codebook size at the
     tiny preset (40 updates a phase), evaluates them on the toy env and writes its outputs; each

@@ -382,8 +382,8 @@ def maze_planner_score(read) -> str:
 
 
 #: `collect stats` files behind the maze2d dataset table, rows in this order (the 200k
-#: medium file was made later than the others, by its own stats call).
-MAZE_DATASET_STATS = ("maze-datasets.json", "maze-datasets-medium-200k.json")
+#: medium file and the large one were made later than the others, each by its own stats call).
+MAZE_DATASET_STATS = ("maze-datasets.json", "maze-datasets-medium-200k.json", "maze-datasets-large.json")
 
 
 def maze_datasets(read) -> str:
@@ -393,7 +393,7 @@ def maze_datasets(read) -> str:
             for src in (str(RESULTS / f) for f in MAZE_DATASET_STATS)
             for d in _field(read(src), "datasets", where=src)]
     return markdown(["file", "env", "transitions", "episodes", "mean length",
-                     "episodes at the 301/601-row limit", "return per episode (sparse, mean ± s.e.)",
+                     "episodes at the 301/601/801-row limit", "return per episode (sparse, mean ± s.e.)",
                      "rows at the goal", "recording wall (s)"], rows)
 
 

@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="See docs/REPRODUCE.md.")
-    p.add_argument("--env", default="hopper", help="hopper, walker2d, halfcheetah or maze2d-{umaze,medium,large}[-dense] (default hopper)")
+    p.add_argument("--env", default="hopper",
+                   help="hopper, walker2d, halfcheetah or maze2d-{umaze,medium,large}[-dense] (default hopper)")
     p.add_argument("--dataset", default="default",
                    help="dataset file (default: the embedded hopper-medium; required for other envs)")
     p.add_argument("--seeds", type=_list(int, "--seeds"), default=[0, 1, 2],
