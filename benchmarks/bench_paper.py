@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from order_jax import atomic, config, pipeline  # noqa: E402
-from order_jax.revision import git_revision  # noqa: E402
+from order_jax.revision import command_line, git_revision  # noqa: E402
 
 from _common import (add_phase_options, machine_info, markdown_table, parse_phase_options,  # noqa: E402
                      tiny_synthetic_preset)
@@ -97,7 +97,7 @@ def main(argv=None) -> int:
               "(compile, checkpoints and logging not included)"
               + (f"; {total / 3600 / n:.2f} h per seed" if n > 1 else ""))
     if a.out:
-        atomic.write_json(a.out, {"command": "python benchmarks/bench_paper.py " + " ".join(argv or sys.argv[1:]),
+        atomic.write_json(a.out, {"command": command_line("python benchmarks/bench_paper.py", argv or sys.argv[1:]),
                                   "revision": git_revision(), "machine": info, "rows": rows}, default=float)
     return 0
 

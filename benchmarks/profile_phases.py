@@ -46,7 +46,7 @@ import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
 from order_jax import atomic, config, pipeline, training  # noqa: E402
-from order_jax.revision import git_revision  # noqa: E402
+from order_jax.revision import command_line, git_revision  # noqa: E402
 
 from _common import (add_phase_options, block, machine_info, markdown_table, measure_group, measure_peak,  # noqa: E402
                      parse_phase_options, tiny_synthetic_preset)
@@ -208,7 +208,7 @@ def main(argv=None) -> int:
     print(f"\n{cfg.preset}: projected {sum(r['projected_h'] for r in rows):.2f} h, floor "
           f"{sum(r['floor_h'] for r in rows):.2f} h of updates per seed")
     if a.out:
-        atomic.write_json(a.out, {"command": "python benchmarks/profile_phases.py " + " ".join(argv or sys.argv[1:]),
+        atomic.write_json(a.out, {"command": command_line("python benchmarks/profile_phases.py", argv or sys.argv[1:]),
                                   "revision": git_revision(), "machine": info, "peak": peak, "rows": rows},
                           default=float)
     return 0

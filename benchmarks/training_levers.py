@@ -44,7 +44,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from order_jax import atomic, config, proxy  # noqa: E402
 from order_jax.nets import MLP, TwinQ  # noqa: E402
-from order_jax.revision import git_revision  # noqa: E402
+from order_jax.revision import command_line, git_revision  # noqa: E402
 
 from _common import block, machine_info, markdown_table, measure_group  # noqa: E402
 
@@ -252,7 +252,7 @@ def main(argv=None) -> int:
                            f"{r['max_rel_diff']:.1e}"] for r in rows]))
     if a.out:
         import os
-        atomic.write_json(a.out, {"command": "python benchmarks/training_levers.py " + " ".join(argv or sys.argv[1:]),
+        atomic.write_json(a.out, {"command": command_line("python benchmarks/training_levers.py", argv or sys.argv[1:]),
                                   "revision": git_revision(), "machine": info, "loadavg_end": os.getloadavg(),
                                   "repeats": repeats, "rows": rows}, default=float)
     return 0

@@ -1,6 +1,7 @@
 """The git revision of the code that runs, for the provenance every result file records.
 
   git_revision() -> "<commit>[+dirty]" or None outside a git checkout
+  command_line(prog, argv) -> the shell line that repeats a call, for a file's "command"
 
 One helper for the collect command, the maze2d generator and the experiments, so every
 result file names its revision the same way ('+dirty' when tracked files differ from it).
@@ -9,7 +10,16 @@ result file names its revision the same way ('+dirty' when tracked files differ 
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
+from typing import Sequence
+
+
+def command_line(prog: str, argv: Sequence[str]) -> str:
+    """`prog` (e.g. "python -m order_jax.experiments.reproduce") and its arguments,
+    shell-quoted, so an empty argument (`--methods ''`) or one with spaces stays one argument
+    and the line can be pasted back."""
+    return " ".join([prog, *map(shlex.quote, argv)])
 
 
 def git_revision() -> str | None:

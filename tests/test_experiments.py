@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import atomic, config, evaluate, iql, masks, pipeline, policy_io
+from order_jax import atomic, config, evaluate, iql, masks, pipeline, policy_io, revision
 from order_jax.experiments import phases, reproduce
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -358,7 +358,8 @@ def test_iql_r_gets_the_decision_heads_update_budget(name):
 
 
 def test_the_recorded_command_keeps_empty_and_spaced_arguments():
-    assert reproduce.command_line(["--methods", "", "--codebook-sizes", "", "--out", "a b"]) == (
+    assert revision.command_line("python -m order_jax.experiments.reproduce",
+                                 ["--methods", "", "--codebook-sizes", "", "--out", "a b"]) == (
         "python -m order_jax.experiments.reproduce --methods '' --codebook-sizes '' --out 'a b'")
 
 

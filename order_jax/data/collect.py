@@ -46,7 +46,7 @@ from order_jax import atomic, xla_flags
 from order_jax.data.ppo import (COLLECT_VERSION, PPOSettings, default_ppo_settings, list_checkpoints,
                                 load_params, make_policy, save_policy, train_behaviour)
 from order_jax.data.recording import episode_returns, random_policy, record
-from order_jax.revision import git_revision
+from order_jax.revision import command_line, git_revision
 from order_jax.data.recording import make_evaluator  # noqa: F401  (re-exported)
 
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -404,8 +404,8 @@ def train_main(argv: Sequence[str]) -> int:
         spec = get_spec(a.env)
         for rec in sac.time_updates(spec.obs_dim, spec.act_dim, sac.default_sac_settings(a.env),
                                     a.time_updates):
-            print(json.dumps({"env": a.env, "command": " ".join(
-                ["python -m order_jax.data.collect train"] + list(argv)),
+            print(json.dumps({"env": a.env, "command": command_line(
+                "python -m order_jax.data.collect train", argv),
                 "git_revision": git_revision(), **rec}), flush=True)
         return 0
     if a.run_dir is None:
@@ -532,7 +532,7 @@ def stats_main(argv: Sequence[str]) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = {"command": " ".join(["python -m order_jax.data.collect stats"] + list(argv)),
+    out = {"command": command_line("python -m order_jax.data.collect stats", argv),
            "git_revision": git_revision(), "datasets": rows}
     if a.json:
         atomic.write_json(a.json, out, indent=1)

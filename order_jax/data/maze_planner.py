@@ -432,6 +432,7 @@ def _score_main(argv: Sequence[str]) -> int:
 
 def _references_main(argv: Sequence[str]) -> int:
     from order_jax import revision
+    from order_jax.revision import command_line
 
     p = argparse.ArgumentParser(prog="python -m order_jax.data.maze_planner references",
                                 description="Random-policy and planner returns of every maze2d "
@@ -466,7 +467,7 @@ def _references_main(argv: Sequence[str]) -> int:
         row["d4rl_published"] = {"sparse": envs.get_spec(name).d4rl_published,
                                  "dense": envs.get_spec(name + "-dense").d4rl_published}
         rows.append(row)
-    out = {"command": " ".join(["python -m order_jax.data.maze_planner references"] + list(argv)),
+    out = {"command": command_line("python -m order_jax.data.maze_planner references", argv),
            "git_revision": revision, "episodes": a.episodes, "seed": a.seed,
            "physics": {r["layout"]: envs.get_spec(f"maze2d-{r['layout']}").physics.as_dict()
                        for r in rows}, "rows": rows}

@@ -185,7 +185,7 @@ def cmd_eval(a) -> int:
     env = envs.make_env("hopper")
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, scenarios=("dynamic", "reduction"),
                     episode_length=a.max_steps)
-    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+    out = {"command": revision.command_line("python -m order_jax.experiments.deviations", sys.argv[1:]),
            "git_revision": git_revision(), "sweep": {**sweep_kw, "train_seeds": list(a.seeds)}, "runs": {}}
     for d in a.run_dirs:
         d = Path(d)
@@ -269,7 +269,7 @@ def _pos_fn(cfg):
 
 
 def cmd_positions(a) -> int:
-    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+    out = {"command": revision.command_line("python -m order_jax.experiments.deviations", sys.argv[1:]),
            "git_revision": git_revision(), "eta": 0.5, "runs": {}}
     for d in a.run_dirs:
         out["runs"][Path(d).name] = position_accuracy(Path(d), a.seeds)
@@ -281,7 +281,7 @@ def cmd_final_metrics(a) -> int:
     """The last logged chunk of `--phase` in each run's metrics.jsonl (per seed and mean)."""
     import numpy as np
 
-    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+    out = {"command": revision.command_line("python -m order_jax.experiments.deviations", sys.argv[1:]),
            "git_revision": git_revision(), "phase": a.phase, "runs": {}}
     for d in a.run_dirs:
         rows = [json.loads(line) for line in (Path(d) / "metrics.jsonl").read_text().splitlines() if line.strip()]
@@ -386,7 +386,7 @@ def input_stats(run_dir: Path, seeds, every: int = 10) -> dict:
 
 
 def cmd_inputs(a) -> int:
-    out = {"command": "python -m order_jax.experiments.deviations " + " ".join(sys.argv[1:]),
+    out = {"command": revision.command_line("python -m order_jax.experiments.deviations", sys.argv[1:]),
            "git_revision": git_revision(), "runs": {}}
     for d in a.run_dirs:
         r = out["runs"][Path(d).name] = input_stats(Path(d), a.seeds)

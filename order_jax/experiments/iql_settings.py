@@ -168,7 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def write_result():
         result = {
-            "command": " ".join(["python -m order_jax.experiments.iql_settings"] + list(argv or sys.argv[1:])),
+            "command": revision.command_line("python -m order_jax.experiments.iql_settings", argv or sys.argv[1:]),
             "git_revision": rev, "env": a.env, "dataset": path, "preset": a.preset,
             "reward_scale": scale, "raw_iql": dataclasses.asdict(raw),
             "members": [{"expectile": e, "beta": b, "seed": s} for e, b, s in members],

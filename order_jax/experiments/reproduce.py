@@ -42,12 +42,11 @@ import io
 import json
 import math
 import os
-import shlex
 import sys
 import time
 from pathlib import Path
 
-from order_jax import atomic, xla_flags
+from order_jax import atomic, revision, xla_flags
 
 FIG45_METHODS = ("order", "iql_fa", "iql_fz", "iql_r", "iql_r_norew", "iql_r_fixed")
 FIG6BC_METHODS = ("order", "continuous", "raw_proxy")
@@ -399,12 +398,6 @@ def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
     return float(sum(summary["wall_seconds"].values()))
 
 
-def command_line(argv) -> str:
-    """The shell command that repeats this call; shell-quoted, so an empty argument
-    (`--methods ''`) stays in it and the line can be pasted back."""
-    return "python -m order_jax.experiments.reproduce " + shlex.join(argv)
-
-
 def run(a, env=None, log=print) -> dict:
     """Trains (or reuses) and evaluates everything `a` (parsed args) asks for; writes outputs."""
     import jax
@@ -472,7 +465,8 @@ def run(a, env=None, log=print) -> dict:
     wall["total"] = time.time() - t0
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
-               "command": command_line(getattr(a, "argv", [])),
+               "command": revision.command_line("python -m order_jax.experiments.reproduce",
+                                                getattr(a, "argv", [])),
                "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods,
                "fixed": fixed}
     written = write_outputs(results, out, a.env)
