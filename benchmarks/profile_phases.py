@@ -111,12 +111,13 @@ def one_update(update, sample, axes):
     return jax.jit(jax.vmap(lambda s, d, k: update(s, sample(k, d), k), in_axes=(0, axes, 0)))
 
 
-def counted_flops(cfg: config.TrainConfig, name: str, state, phase_data, keys) -> float:
+def counted_flops(cfg: config.TrainConfig, name: str, state, phase_data, keys, rolled: float) -> float:
     """XLA's FLOPs of one update of phase `name` with every loop's body counted by its trip
-    count: the proxy compiled with its GRU scan unrolled over the whole window (the other
-    phases have no loop)."""
-    if name == "proxy":
-        cfg = dataclasses.replace(cfg, proxy=dataclasses.replace(cfg.proxy, unroll=cfg.proxy.window))
+    count: the proxy compiled again with its GRU scan unrolled over the whole window; the other
+    phases have no loop, so their count is `rolled`, the one already compiled."""
+    if name != "proxy":
+        return rolled
+    cfg = dataclasses.replace(cfg, proxy=dataclasses.replace(cfg.proxy, unroll=cfg.proxy.window))
     update, sample = pipeline.update_and_sampler(cfg.vq, cfg.head, cfg.raw, cfg.proxy)[name]
     return _cost(one_update(update, sample, pipeline.DATA_AXES[name]).lower(state, phase_data, keys).compile()).get(
         "flops", float("nan"))
@@ -138,7 +139,7 @@ def profile(cfg: config.TrainConfig, updates: dict[str, int], repeats: int, peak
         step, sample_only, update_only, adam = programs(update, sample, n, axes)
         batch = block(jax.jit(jax.vmap(lambda d, k: sample(k, d), in_axes=(axes, 0)))(phase_data, keys))
         cost = _cost(one_update(update, sample, axes).lower(state, phase_data, keys).compile())
-        full = counted_flops(cfg, name, state, phase_data, keys) / n_seeds
+        full = counted_flops(cfg, name, state, phase_data, keys, cost.get("flops", float("nan"))) / n_seeds
         timings = measure_group({
             "step": lambda: block(step(state, phase_data, keys)),
             "sample": lambda: block(sample_only(phase_data, keys)),
