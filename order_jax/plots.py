@@ -32,6 +32,11 @@ METHOD_LABELS = {
     "iql_fa": "IQL_FA (last value)",
     "iql_oracle": "IQL oracle (full state)",
     "iql_r": "IQL_R (recurrent)",
+    "iql_r_norew": "IQL_R without r_{t-1}",
+    "iql_r_fixed": "IQL_R-fixed (trained on the fixed function)",
+    "continuous": "continuous proxy (ablation)",
+    "raw_proxy": "raw-state proxy (ablation)",
+    "order_noise_aware": "ORDER, noise-aware proxy",
 }
 _MARKERS = "osD^vP*X"
 

@@ -364,6 +364,29 @@ def test_export_of_a_sac_run_loads_back(tmp_path):
     assert med.info["step"] == 2000
 
 
+def test_sac_run_under_other_physics_is_not_recorded(tmp_path):
+    """A run trained under solver options other than the spec's (collect train --physics
+    default) is refused for recording and export, nothing written; a PPO run refuses the
+    option outright."""
+    import json
+
+    run = str(tmp_path / "run")
+    _fake_sac_run(run)
+    cpath = os.path.join(run, "config.json")
+    cfg = json.load(open(cpath))
+    assert cfg["physics"] == {"iterations": 1, "ls_iterations": 4}  # hopper's spec, by hand
+    cfg["physics"] = {"iterations": 4, "ls_iterations": 50}
+    json.dump(cfg, open(cpath, "w"))
+    with pytest.raises(ValueError, match=r"config.json: physics .*'iterations': 4.* spec"):
+        collect.collect("hopper", "medium-replay", None, str(tmp_path / "mr.hdf5"),
+                        run_dir=run, log=lambda s: None)
+    assert not (tmp_path / "mr.hdf5").exists()
+    with pytest.raises(SystemExit) as e:
+        collect.main(["train", "--env", "hopper", "--trainer", "ppo", "--physics", "default",
+                      "--run-dir", str(tmp_path / "ppo")])
+    assert e.value.code == 2 and not (tmp_path / "ppo").exists()
+
+
 @pytest.mark.slow  # one recorder compile
 def test_expert_level_from_shipped_policies(tmp_path):
     out = tmp_path / "he.hdf5"

@@ -168,3 +168,30 @@ def test_kill_9_then_resume_gives_same_bytes(tmp_path):
     pb = [json.loads(x) for x in open(prog)]
     assert [p["step"] for p in pb] == list(range(250, 4001, 250))
     assert [p["eval_return"] for p in pa] == [p["eval_return"] for p in pb]
+
+
+@pytest.mark.slow  # builds the MJX hopper and a SAC state (tens of seconds on 2 busy cores)
+def test_physics_option_reaches_the_mjx_env_and_config(tmp_path, monkeypatch):
+    """physics='default' builds the MJX env with MuJoCo's solver defaults (iterations 4 /
+    line search 50; hopper's spec uses 1 / 4) and records them, so resuming the run under the
+    spec's physics is refused. stop_after=0: the run is set up (env, config, state) but no
+    chunk is compiled."""
+    st = _settings(total_steps=40, learning_starts=20, eval_every=40, eval_episodes=1,
+                   episode_length=5, batch_size=8, hidden=(8,))
+    seen = []
+    from order_jax import envs
+    make = envs.make_env
+
+    def spy(name, physics=None, **kw):
+        env = make(name, physics, **kw)
+        seen.append(env.sys.opt)
+        return env
+
+    monkeypatch.setattr(envs, "make_env", spy)
+    sac.train_sac("hopper", str(tmp_path), st, seed=0, physics="default", stop_after=0,
+                  log=lambda s: None)
+    assert (int(seen[0].iterations), int(seen[0].ls_iterations)) == (4, 50)
+    cfg = json.load(open(tmp_path / "config.json"))
+    assert cfg["physics"] == {"iterations": 4, "ls_iterations": 50}
+    with pytest.raises(ValueError, match="different run"):
+        sac.train_sac("hopper", str(tmp_path), st, seed=0, stop_after=0, log=lambda s: None)

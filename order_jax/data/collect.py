@@ -172,6 +172,13 @@ def _policy_source(env: str, level: str, *, run_dir, policies, seed, settings, n
         with open(os.path.join(run_dir, "config.json")) as f:
             cfg = json.load(f)
         s = sac.SACSettings.from_dict(cfg["sac"])
+        # datasets are recorded (and policies scored) under the spec's physics: a run trained
+        # under other solver options would hand its policy a simulator it never trained in
+        if cfg.get("physics", spec.physics.as_dict()) != spec.physics.as_dict():
+            raise ValueError(f"{os.path.join(run_dir, 'config.json')}: physics "
+                             f"{cfg['physics']}, but {env}'s spec records under "
+                             f"{spec.physics.as_dict()}; use a run trained under the spec's "
+                             "physics")
         ckpts = list_checkpoints(run_dir)
         if not ckpts:
             raise ValueError(f"{run_dir}: no checkpoints to use (train with `collect train`)")
@@ -395,6 +402,10 @@ def train_main(argv: Sequence[str]) -> int:
                    help="sac (default) or brax PPO (the project's PPO settings)")
     p.add_argument("--ppo-evals", type=int, default=None,
                    help="PPO: evaluations + checkpoints over the run (default 41)")
+    p.add_argument("--physics", choices=("spec", "default"), default="spec",
+                   help="SAC: the env's solver options — the spec's (default; what the datasets "
+                        "are recorded and evaluated under) or MJX's defaults (iterations 4 / ls "
+                        "50), recorded in the run's config.json")
     p.add_argument("--time-updates", type=int, default=None, metavar="N",
                    help="only time N SAC gradient steps (no run) and print JSON lines")
     a = p.parse_args(argv)
@@ -410,6 +421,8 @@ def train_main(argv: Sequence[str]) -> int:
         return 0
     if a.run_dir is None:
         p.error("--run-dir is required")
+    if a.physics != "spec" and a.trainer != "sac":
+        p.error("--physics: only SAC runs take it; the PPO runs use the spec's physics")
     try:
         get_spec(a.env)
         if a.trainer == "sac":
@@ -428,7 +441,8 @@ def train_main(argv: Sequence[str]) -> int:
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
         if a.trainer == "sac":
-            sac.train_sac(a.env, a.run_dir, settings, a.seed, stop_after=a.stop_after, log=log)
+            sac.train_sac(a.env, a.run_dir, settings, a.seed, stop_after=a.stop_after, log=log,
+                          physics=None if a.physics == "spec" else a.physics)
         else:
             train_behaviour(a.env, a.run_dir, settings, a.seed, log)
     except ValueError as e:

@@ -491,19 +491,22 @@ def train_sac(env: str, run_dir: str, settings: SACSettings | None = None, seed:
     """Trains or resumes a SAC run in run_dir up to settings.total_steps env steps (or until
     `stop_after` steps have been reached in this call). Returns the progress records.
 
-    env_obj/obs_dim/act_dim/score/physics default to the project's MJX env `env`; tests pass
-    a small pure-jnp env instead.
+    env_obj/obs_dim/act_dim/score default to the project's MJX env `env` (tests pass a small
+    pure-jnp env instead); with the project's env, `physics` (PhysicsOptions, dict or
+    'default'; None = the spec's) sets its solver options, recorded in config.json so a resume
+    under other physics is refused.
     """
     import jax
     import jax.numpy as jnp
 
     if env_obj is None:
-        from order_jax.envs import get_spec, make_env, normalized_score
+        from order_jax.envs import PhysicsOptions, get_spec, make_env, normalized_score
 
         spec = get_spec(env)
-        env_obj = make_env(env)
+        opts = spec.physics if physics is None else PhysicsOptions.from_any(physics)
+        env_obj = make_env(env, opts)
         obs_dim, act_dim = spec.obs_dim, spec.act_dim
-        physics = spec.physics.as_dict()
+        physics = opts.as_dict()
         score = score or (lambda r: float(normalized_score(env, r)))
     settings = settings or default_sac_settings(env)
     score = score or (lambda r: float("nan"))

@@ -112,7 +112,10 @@ def _datasets(read, src: str) -> str:
     for ds in _field(read(src), "datasets", where=src):
         parts = ds["parts"]
         role = [p.get("role", ds["level"]) for p in parts]
-        if len(parts) == 1:
+        if len(parts) == 1 and "replay_steps" in parts[0]:     # a SAC run's own replay data
+            a, b = parts[0]["replay_steps"]
+            pol = f"the run's replay, env steps {a:,}–{b:,}"
+        elif len(parts) == 1:
             pol = f"{role[0]} {parts[0]['checkpoint_step']:,}"
         else:
             pol = "; ".join(f"{r} {p['checkpoint_step']:,}: {p['mean_return']:.1f}" for r, p in zip(role, parts))
@@ -123,8 +126,13 @@ def _datasets(read, src: str) -> str:
                      "normalised", "recording wall (s)", "policies (step: part's return)"], rows)
 
 
+D4RL_SIZE_FILES = ("datasets-hopper-d4rl-size.json", "datasets-halfcheetah-d4rl-size.json")
+
+
 def datasets_d4rl_size(read) -> str:
-    return _datasets(read, str(RESULTS / "datasets-hopper-d4rl-size.json"))
+    """The D4RL-sized datasets of every env recorded so far, one `collect stats` file each."""
+    tables = [_datasets(read, str(RESULTS / n)).splitlines() for n in D4RL_SIZE_FILES]
+    return "\n".join(tables[0] + [line for t in tables[1:] for line in t[2:]])
 
 
 def datasets_halfcheetah_medium(read) -> str:
@@ -621,6 +629,65 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
     return render
 
 
+def _iql_curve(src: str) -> Callable[[Callable[[str], dict]], str]:
+    """An experiments.iql_settings file of one (expectile, β) as a learning curve: per evaluated
+    step the full-state score (mean ± s.e. over training seeds; one seed: its score) and the
+    learned V averaged over the chunk's training batches (mean over seeds)."""
+
+    def render(read) -> str:
+        d = read(src)
+        members = _field(d, "members", where=src)
+        if len({(m["expectile"], m["beta"]) for m in members}) != 1:
+            raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
+        rows = []
+        for c in _field(d, "curve", where=src):
+            xs = c["score"]
+            score = (f"{xs[0]:.1f}" if len(xs) == 1
+                     else _pm(statistics.fmean(xs), statistics.stdev(xs) / len(xs) ** 0.5))
+            rows.append([f"{c['step']:,}", score, f"{statistics.fmean(c['v_mean']):.1f}"])
+        n = len(members)
+        return markdown(["IQL updates", f"full-state score ({n} training seed{'s' * (n > 1)})",
+                         "mean V"], rows)
+
+    return render
+
+
+HALFCHEETAH_IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json"}
+
+
+CLAIMS_FILE = "claims-quick.json"
+
+
+def _claims_counts(c: dict) -> str:
+    j = [r["judged"] for r in c["comparisons"]]
+    if not j:
+        return c["verdict"]
+    return (f"{c['verdict']} ({j.count('for')} for, {j.count('against')} against, "
+            f"{j.count('unresolved')} unresolved)")
+
+
+def claims_matrix(read) -> str:
+    """The paper's §5 claims × environments (experiments.claims): the verdict and how many of
+    its comparisons were for / against / unresolved."""
+    src = str(RESULTS / CLAIMS_FILE)
+    envs = _field(read(src), "envs", where=src)
+    rows = [[c["sentence"]] + [_claims_counts(e["claims"][i]) for e in envs]
+            for i, c in enumerate(envs[0]["claims"])]
+    return markdown(["claim"] + [f"{e['env']} ({len(e['train_seeds'])} seeds, {e['preset']})"
+                                 for e in envs], rows)
+
+
+def claims_comparisons(read) -> str:
+    """Every comparison behind the claims matrix: P(X > Y) over training seeds [95 % CI] and
+    the two means."""
+    src = str(RESULTS / CLAIMS_FILE)
+    envs = _field(read(src), "envs", where=src)
+    rows = [[e["env"], c["claim"], r["comparison"], f"{r['x_mean']:.1f} vs {r['y_mean']:.1f}",
+             f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]", r["judged"]]
+            for e in envs for c in e["claims"] for r in c["comparisons"]]
+    return markdown(["env", "claim", "X > Y", "means", "P(X > Y) [95 % CI]", "judged"], rows)
+
+
 MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
                      "maze-umaze-iql-settings-64-long": "maze-umaze-iql-settings-64-long.json",
                      "maze-umaze-iql-settings-256": "maze-umaze-iql-settings-256.json",
@@ -804,7 +871,7 @@ TABLES: dict[str, Table] = {
     "paper-seeds": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PAPER_SEEDS_FILES), paper_seeds),
     "phase-floor": Table("docs/BENCHMARKS.md", (str(RESULTS / FLOOR_FILE),), phase_floor),
     "profile-adam": Table("docs/BENCHMARKS.md", tuple(str(RESULTS / n) for n in PROFILE_ADAM_FILES), profile_adam),
-    "datasets-d4rl-size": Table("docs/DATASETS.md", (str(RESULTS / "datasets-hopper-d4rl-size.json"),),
+    "datasets-d4rl-size": Table("docs/DATASETS.md", tuple(str(RESULTS / n) for n in D4RL_SIZE_FILES),
                                 datasets_d4rl_size),
     "datasets-halfcheetah-medium": Table("docs/DATASETS.md", (str(RESULTS / "datasets-halfcheetah-medium.json"),),
                                          datasets_halfcheetah_medium),
@@ -855,6 +922,10 @@ TABLES: dict[str, Table] = {
                                                   repro_halfcheetah_medium_quick_stats),
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _maze_iql_settings(str(RESULTS / f)))
        for name, f in MAZE_IQL_SETTINGS.items()},
+    **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _iql_curve(str(RESULTS / f)))
+       for name, f in HALFCHEETAH_IQL_CURVES.items()},
+    "claims-quick": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_matrix),
+    "claims-quick-comparisons": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_comparisons),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
     "multihost-overhead": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),

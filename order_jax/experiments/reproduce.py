@@ -348,23 +348,54 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
-    from order_jax import plots
+def read_results(path: str, curve_fields: tuple[str, ...] = ("ratios", "scenarios", "score_mean",
+                                                              "score_se")) -> dict:
+    """A results.json (this module's, or a copy under docs/results/) with `env`, `methods` and
+    each method's `curve_fields` checked; a ValueError naming the file and the field otherwise."""
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+    for k in ("env", "methods"):
+        if not isinstance(d, dict) or k not in d:
+            raise ValueError(f"{path}: field {k!r} missing; expected a reproduce results.json")
+    for name, curve in d["methods"].items():
+        missing = [k for k in curve_fields if not isinstance(curve, dict) or k not in curve]
+        if missing:
+            raise ValueError(f"{path}: methods.{name} lacks {', '.join(missing)}; expected "
+                             "a reproduce results.json")
+    return d
 
+
+def write_outputs(results: dict, out: Path, env: str) -> list[Path]:
     written = []
     json_path = out / "results.json"
     atomic.write_text(json_path, json.dumps(results, indent=1))
     atomic.write_text(out / "results.csv", csv_text(results))
     atomic.write_text(out / "results.md", markdown(results))
     written += [json_path, out / "results.csv", out / "results.md"]
+    return written + write_figures(results, out, env)
+
+
+def write_figures(results: dict, out: Path, env: str, prefix: str = "") -> list[Path]:
+    """Figures 4/5, 6b/c and (with a codebook sweep) 6d of a results dict, as
+    out/<prefix>fig4_5.png etc.; the methods under the names a reader knows."""
+    from order_jax import plots
+
+    written = []
     m = results["methods"]
-    for name, keys, title in (("fig4_5.png", FIG45_METHODS, "Figures 4 (dynamic) and 5 (reduction)"),
-                              ("fig6bc.png", FIG6BC_METHODS, "Figure 6b/c: discrete vs continuous vs raw")):
-        curves = {k: m[k] for k in keys if k in m}
-        if curves:
-            written.append(plots.sweep_figure(curves, out / name, env, title=title))
-    if len(results["codebook_size_of"]) > 1:
-        written.append(k_figure(results, out / "fig6d.png", env))
+    # (file, methods, title, fewest curves worth a figure: 6b/c needs ORDER beside an ablation)
+    for name, keys, title, least in (
+            ("fig4_5.png", FIG45_METHODS, "Figures 4 (dynamic) and 5 (reduction)", 1),
+            ("fig6bc.png", FIG6BC_METHODS, "Figure 6b/c: discrete vs continuous vs raw", 2)):
+        curves = {plots.method_label(k): m[k] for k in keys if k in m}
+        if len(curves) >= least:
+            written.append(plots.sweep_figure(curves, Path(out) / f"{prefix}{name}", env, title=title))
+    if len(results.get("codebook_size_of") or {}) > 1:
+        written.append(k_figure(results, Path(out) / f"{prefix}fig6d.png", env))
     return written
 
 

@@ -1,0 +1,98 @@
+"""experiments.claims: the verdict rule on hand-made judgements, comparisons on hand-made
+per-seed scores whose probability of improvement is known by counting pairs, and the CLI's
+refusals."""
+
+import json
+
+import pytest
+
+from order_jax.experiments import claims
+
+
+def _curve(dynamic, reduction, ratios=(0.0, 0.3, 0.5, 0.7)):
+    """A reproduce-style method entry: per seed, [dynamic row, reduction row] over ratios."""
+    seeds = range(len(dynamic[0]))
+    return {"ratios": list(ratios), "scenarios": ["dynamic", "reduction"],
+            "per_seed_mean": {str(s): [[row[s] for row in dynamic], [row[s] for row in reduction]]
+                              for s in seeds}}
+
+
+def _results():
+    # 3 seeds, 4 ratios; rows are per-ratio lists of per-seed scores
+    hi, mid, lo = [50.0, 52.0, 54.0], [30.0, 31.0, 32.0], [5.0, 6.0, 7.0]
+    order = _curve([hi, hi, hi, hi], [hi, mid, mid, lo])
+    # IQL_FA ahead of ORDER at η 0.3 only (every seed), behind elsewhere
+    fa = _curve([hi, [60.0, 61.0, 62.0], mid, mid], [hi, lo, lo, lo])
+    fz = _curve([hi, lo, lo, lo], [hi, lo, lo, lo])
+    r = _curve([mid, mid, [29.0, 40.0, 55.0], mid], [mid, lo, lo, lo])
+    fixed = {"methods": {m: {"per_seed_mean": {str(s): [[v[s]]] for s in range(3)}}
+                         for m, v in (("order", mid), ("iql_fz", lo), ("iql_fa", lo), ("iql_r", hi))}}
+    return {"env": "hopper", "methods": {"order": order, "iql_fa": fa, "iql_fz": fz, "iql_r": r},
+            "fixed": fixed, "train_seeds": [0, 1, 2], "preset": "quick"}
+
+
+def test_verdict_rule():
+    assert claims.verdict(["for", "for"]) == "holds"
+    assert claims.verdict(["for", "against", "unresolved"]) == "mixed"
+    assert claims.verdict(["against", "unresolved"]) == "does not hold"
+    assert claims.verdict(["for", "unresolved"]) == "unresolved"
+    assert claims.verdict([]) == "not measured"
+
+
+def test_compare_counts_pairs():
+    # every x above every y: P = 1, and no resample can change that
+    c = claims.compare([3.0, 4.0, 5.0], [1.0, 2.0], reps=2000)
+    assert (c["p"], c["p_low"], c["p_high"], c["judged"]) == (1.0, 1.0, 1.0, "for")
+    assert c["x_mean"] == 4.0 and c["y_mean"] == 1.5
+    # x = [1, 3], y = [2, 2]: pairs (1,2) (1,2) lose, (3,2) (3,2) win -> 2/4
+    c = claims.compare([1.0, 3.0], [2.0, 2.0], reps=2000)
+    assert c["p"] == 0.5 and c["judged"] == "unresolved"
+    c = claims.compare([1.0, 2.0], [5.0, 6.0], reps=2000)
+    assert (c["p"], c["judged"]) == (0.0, "against")
+
+
+def test_judge_on_hand_made_results():
+    d = _results()
+    best = claims.judge(d, "order_best_dynamic", reps=2000)
+    by = {r["comparison"]: r["judged"] for r in best["comparisons"]}
+    # ORDER (50-54) against FA (60-62) at 0.3: against; FA 30-32 at 0.5, 0.7: for; FZ always for
+    assert by["order > iql_fa, dynamic η 0.3"] == "against"
+    assert by["order > iql_fa, dynamic η 0.5"] == "for"
+    assert by["order > iql_fz, dynamic η 0.7"] == "for"
+    # IQL_R at 0.5 has seeds 29, 40, 55: ORDER's 50, 52, 54 beat 29 and 40, lose to 55 -> 6/9
+    r05 = next(r for r in best["comparisons"] if r["comparison"] == "order > iql_r, dynamic η 0.5")
+    assert r05["p"] == pytest.approx(6 / 9) and r05["judged"] == "unresolved"
+    assert len(best["comparisons"]) == 9 and best["verdict"] == "mixed"  # no iql_r_norew here
+    assert claims.judge(d, "fa_ge_fz_dynamic", reps=2000)["verdict"] == "holds"
+    assert claims.judge(d, "r_good_fixed", reps=2000)["verdict"] == "holds"
+    deg = claims.judge(d, "order_degrades_more_under_reduction", reps=2000)
+    assert [r["judged"] for r in deg["comparisons"]] == ["for", "for", "for"]
+    # a file without IQL_R cannot judge the IQL_R claims
+    del d["methods"]["iql_r"], d["fixed"]["methods"]["iql_r"]
+    assert claims.judge(d, "r_worst_dynamic")["verdict"] == "not measured"
+    assert claims.judge(d, "r_good_fixed")["verdict"] == "not measured"
+    assert claims.judge(d, "saturates_above_40_codes")["verdict"] == "not measured"
+    with pytest.raises(ValueError, match="unknown 'best'"):
+        claims.judge(d, "best")
+
+
+def test_cli_writes_and_refuses(tmp_path, capsys):
+    good = tmp_path / "hopper.json"
+    good.write_text(json.dumps(_results()))
+    out = tmp_path / "claims.json"
+    assert claims.main([f"hopper={good}", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (env,) = doc["envs"]
+    assert [c["claim"] for c in env["claims"]] == list(claims.CLAIMS)
+    assert (env["env"], env["file"]) == ("hopper", "hopper.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"env": "hopper", "methods": {"order": {"ratios": [0.0], "scenarios": []}}}))
+    out2 = tmp_path / "claims2.json"
+    assert claims.main([f"hopper={bad}", "--json", str(out2)]) == 2
+    assert "bad.json: methods.order lacks per_seed_mean" in capsys.readouterr().err
+    assert claims.main([str(good), "--json", str(out2)]) == 2
+    assert "expected ENV=FILE" in capsys.readouterr().err
+    assert not out2.exists()
+    with pytest.raises(SystemExit) as e:
+        claims.main([f"hopper={good}", "--etas", "0.3,x", "--json", str(out2)])
+    assert e.value.code == 2 and not out2.exists()
