@@ -64,9 +64,18 @@ def test_judge_on_hand_made_results():
     assert r05["p"] == pytest.approx(6 / 9) and r05["judged"] == "unresolved"
     assert len(best["comparisons"]) == 9 and best["verdict"] == "mixed"  # no iql_r_norew here
     assert claims.judge(d, "fa_ge_fz_dynamic", reps=2000)["verdict"] == "holds"
-    assert claims.judge(d, "r_good_fixed", reps=2000)["verdict"] == "holds"
+    # IQL_R is the Y side: ORDER (50-54) and FA (60-62) beat its 30-32 at η 0.3, FZ (5-7) not
+    worst = claims.judge(d, "r_worst_dynamic", reps=2000)["comparisons"]
+    assert [(r["comparison"], r["judged"]) for r in worst[:3]] == [
+        ("order > iql_r, dynamic η 0.3", "for"), ("iql_fz > iql_r, dynamic η 0.3", "against"),
+        ("iql_fa > iql_r, dynamic η 0.3", "for")]
+    # the fills score alike on the fixed function: one comparison, not two
+    fixed = claims.judge(d, "r_good_fixed", reps=2000)
+    assert [r["comparison"] for r in fixed["comparisons"]] == ["iql_r > iql_fz = iql_fa, fixed"]
+    assert fixed["verdict"] == "holds"
     deg = claims.judge(d, "order_degrades_more_under_reduction", reps=2000)
     assert [r["judged"] for r in deg["comparisons"]] == ["for", "for", "for"]
+    assert all(r["paired"] for r in deg["comparisons"])
     # a file without IQL_R cannot judge the IQL_R claims
     del d["methods"]["iql_r"], d["fixed"]["methods"]["iql_r"]
     assert claims.judge(d, "r_worst_dynamic")["verdict"] == "not measured"
@@ -74,6 +83,52 @@ def test_judge_on_hand_made_results():
     assert claims.judge(d, "saturates_above_40_codes")["verdict"] == "not measured"
     with pytest.raises(ValueError, match="unknown 'best'"):
         claims.judge(d, "best")
+
+
+def test_more_methods_and_missing_cells():
+    d = _results()
+    d["methods"]["iql_r_norew"] = d["methods"]["iql_fz"]
+    d["fixed"]["methods"]["iql_fa"] = {"per_seed_mean": {str(s): [[v]] for s, v in enumerate([40.0, 41.0, 42.0])}}
+    d["fixed"]["methods"]["iql_r_fixed"] = d["fixed"]["methods"]["iql_r"]
+    best = claims.judge(d, "order_best_dynamic", etas=(0.5, 0.9), reps=2000)
+    labels = [r["comparison"] for r in best["comparisons"]]
+    assert "order > iql_r_norew, dynamic η 0.5" in labels and len(labels) == 8
+    # η 0.9 is in no curve: its comparisons are listed as not measured and do not count
+    assert [r["judged"] for r in best["comparisons"][4:]] == ["not measured"] * 4
+    assert best["verdict"] == "unresolved"       # at 0.5: 3 for, IQL_R 6/9 unresolved
+    fixed = claims.judge(d, "r_good_fixed", reps=2000)
+    assert [(r["comparison"], r["judged"]) for r in fixed["comparisons"]] == [
+        ("iql_r > iql_fz, fixed", "for"), ("iql_r > iql_fa, fixed", "for"),
+        ("iql_r_fixed > iql_fz, fixed", "for"), ("iql_r_fixed > iql_fa, fixed", "for")]
+
+
+def test_compare_paired_counts_seeds():
+    c = claims.compare_paired([3.0, 1.0, 2.0], [2.0, 0.0, 5.0], reps=2000)   # seeds 0, 1 win
+    assert c["p"] == pytest.approx(2 / 3) and c["judged"] == "unresolved" and c["paired"]
+    c = claims.compare_paired([2.0, 2.0, 9.0], [1.0, 1.0, 8.0], reps=2000)
+    assert (c["p"], c["p_low"], c["p_high"], c["judged"]) == (1.0, 1.0, 1.0, "for")
+    assert claims.compare_paired([1.0], [1.0], reps=10)["p"] == 0.5              # a tie: ½
+    with pytest.raises(ValueError, match="same seeds"):
+        claims.compare_paired([1.0, 2.0], [1.0], reps=10)
+
+
+def test_report_tables_of_a_claims_file(tmp_path):
+    from order_jax.experiments import report
+
+    f = tmp_path / "hopper.json"
+    f.write_text(json.dumps(_results()))
+    out = tmp_path / "claims.json"
+    assert claims.main([f"hopper={f}", "--etas", "0.3,0.5", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    read = lambda path: doc  # noqa: E731  the tables' reader, given the file by hand
+    matrix = report.claims_matrix(read).splitlines()
+    assert matrix[0] == "| claim | hopper (3 seeds, quick) |"
+    assert "| IQL_FA ≥ IQL_FZ under dynamic missing | holds (2 for, 0 against, 0 unresolved) |" in matrix
+    assert "| performance saturates above ~40 codes | not measured |" in matrix
+    rows = report.claims_comparisons(read).splitlines()
+    assert ("| hopper | fa_ge_fz_dynamic | iql_fa > iql_fz, dynamic η 0.5 | 31.0 vs 6.0 | "
+            "1.00 [1.00, 1.00] | for |") in rows
+    assert len(rows) == 2 + sum(len(c["comparisons"]) for c in doc["envs"][0]["claims"])
 
 
 def test_cli_writes_and_refuses(tmp_path, capsys):
@@ -92,6 +147,10 @@ def test_cli_writes_and_refuses(tmp_path, capsys):
     assert "bad.json: methods.order lacks per_seed_mean" in capsys.readouterr().err
     assert claims.main([str(good), "--json", str(out2)]) == 2
     assert "expected ENV=FILE" in capsys.readouterr().err
+    assert claims.main([f"hopper={good}", f"hopper={good}", "--json", str(out2)]) == 2
+    assert "name each environment once" in capsys.readouterr().err
+    assert claims.main([f"hopper={good}", "--etas", "0.5,0.9", "--json", str(out2)]) == 2
+    assert "--etas: 0.9 in no file's ratios" in capsys.readouterr().err
     assert not out2.exists()
     with pytest.raises(SystemExit) as e:
         claims.main([f"hopper={good}", "--etas", "0.3,x", "--json", str(out2)])

@@ -126,3 +126,32 @@ def test_the_seed_statistics_table_from_a_hand_made_file(tmp_path):
     assert rows["dynamic η = 0.5", "iql_fz"][5].startswith("0.67 [")
     # reduction: 9, 9, 9 against 1, 2, 10 -> 6 of 9 again; order's own row has no P
     assert rows["reduction η = 0.5", "iql_fz"][5].startswith("0.67 [") and rows["reduction η = 0.5", "order"][5] == ""
+
+
+def test_the_iql_curve_table_from_a_hand_made_file():
+    doc = {"members": [{"expectile": 0.7, "beta": 3.0, "seed": s} for s in (0, 1)],
+           "curve": [{"step": 10000, "score": [30.0, 32.0], "v_mean": [10.0, 20.0]},
+                     {"step": 20000, "score": [41.0, 41.0], "v_mean": [30.0, 30.0]}]}
+    lines = report._iql_curve("f.json")(lambda p: doc).splitlines()
+    # mean ± s.e. by hand: (30, 32) -> 31.0 ± 1.0; V: mean of 10 and 20
+    assert lines == ["| IQL updates | full-state score (2 training seeds) | mean V |", "|---|---|---|",
+                     "| 10,000 | 31.0 ± 1.0 | 15.0 |", "| 20,000 | 41.0 ± 0.0 | 30.0 |"]
+    doc["members"][1]["beta"] = 10.0
+    with pytest.raises(ValueError, match="one \\(expectile, beta\\) setting"):
+        report._iql_curve("f.json")(lambda p: doc)
+
+
+def test_the_datasets_table_joins_its_files_under_one_header():
+    def ds(env, level, ret):
+        return {"env": env, "level": level, "transitions": 1000, "episodes_complete": 2,
+                "mean_return": ret, "stderr_return": 1.0, "normalized": 10.0, "recording_wall_s": 5.0,
+                "parts": [{"role": level, "checkpoint_step": 7}]}
+
+    files = {report.D4RL_SIZE_FILES[0]: {"datasets": [ds("hopper", "medium", 100.0)]},
+             report.D4RL_SIZE_FILES[1]: {"datasets": [ds("halfcheetah", "expert", 200.0),
+                                                      {**ds("halfcheetah", "medium-replay", 50.0),
+                                                       "parts": [{"n": 1000, "replay_steps": [0, 1000]}]}]}}
+    lines = report.datasets_d4rl_size(lambda p: files[Path(p).name]).splitlines()
+    assert len(lines) == 5 and lines[0].startswith("| env | level |") and lines[1].startswith("|---|")
+    assert [line.split(" | ")[1] for line in lines[2:]] == ["medium", "expert", "medium-replay"]
+    assert lines[4].endswith("| the run's replay, env steps 0–1,000 |")

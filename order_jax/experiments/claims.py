@@ -8,13 +8,18 @@ A claim is a set of comparisons "X beats Y" between two cells (a method under a 
 missing ratio η, or on the fixed observation function), each judged by the probability of
 improvement P(X > Y) over training seeds and its 95 % bootstrap interval (rliable's
 definitions, `order_jax.experiments.stats`): **for** when the interval lies above ½, **against**
-when it lies below ½, **unresolved** otherwise. A claim then
+when it lies below ½, **unresolved** otherwise; a comparison whose cell the file lacks is
+**not measured** and does not count. A claim then
 
 - **holds** where every comparison is for;
 - **does not hold** where some are against and none for;
 - is **mixed** where some are for and some against;
 - is **unresolved** where none is against and not all are for;
 - is **not measured** where the file lacks the methods or cells it compares.
+
+One claim compares a method with itself under two scenarios (`order_degrades_more_under_
+reduction`): there the cells share their training seeds, so it is paired: the share of seeds
+whose dynamic-missing score is above their reduction score, with its bootstrap interval.
 
 The claims (the η of each comparison: `--etas`, those the file has):
 
@@ -25,9 +30,11 @@ The claims (the η of each comparison: `--etas`, those the file has):
 - `r_worst_dynamic`: under dynamic missing IQL_R (the paper's, reading r_{t−1}) is beaten by
   ORDER, IQL_FZ and IQL_FA at every η.
 - `r_good_fixed`: on the fixed observation function IQL_R beats both fills (and so does
-  IQL_R-fixed, trained on that function, where the file has it).
+  IQL_R-fixed, trained on that function, where the file has it); where the two fills score the
+  same seed by seed (a factor hidden from the start has no last value), they are one
+  comparison.
 - `order_degrades_more_under_reduction`: ORDER under dynamic missing beats ORDER under factor
-  reduction at the same η (the same training seeds, different masks).
+  reduction at the same η (paired by training seed).
 - `discrete_aligns_better`, `saturates_above_40_codes`: the alignment figure and the codebook
   sweep; judged from their own files, not from a `reproduce` file (not measured here).
 """
@@ -77,8 +84,23 @@ def _cell(results: dict, method: str, scenario: str, eta: float | None) -> list[
 
 
 def compare(x: Sequence[float], y: Sequence[float], **kw) -> dict:
-    """P(X > Y) over seeds with its interval, the two means, and the judgement."""
+    """P(X > Y) over seeds (every seed of X against every seed of Y) with its interval, the two
+    means, and the judgement."""
     p = stats.probability_of_improvement_ci(x, y, **kw)
+    return _judged(p, x, y)
+
+
+def compare_paired(x: Sequence[float], y: Sequence[float], **kw) -> dict:
+    """For two cells of the same training seeds (X[i] and Y[i] from seed i): the share of
+    seeds with X above Y (ties count ½) and its bootstrap interval over seeds."""
+    if len(x) != len(y):
+        raise ValueError(f"compare_paired: {len(x)} seeds against {len(y)}; expected the same seeds")
+    wins = [1.0 if a > b else 0.5 if a == b else 0.0 for a, b in zip(x, y)]
+    p = stats.stratified_bootstrap_ci(wins, stats.aggregate_mean, **kw)
+    return {**_judged(p, x, y), "paired": True}
+
+
+def _judged(p, x, y) -> dict:
     judged = "for" if p.low > 0.5 else "against" if p.high < 0.5 else "unresolved"
     return {"p": p.estimate, "p_low": p.low, "p_high": p.high,
             "x_mean": sum(x) / len(x), "y_mean": sum(y) / len(y), "n_x": len(x), "n_y": len(y),
@@ -86,7 +108,9 @@ def compare(x: Sequence[float], y: Sequence[float], **kw) -> dict:
 
 
 def verdict(judgements: Sequence[str]) -> str:
-    """The claim's verdict from its comparisons' judgements (module docstring)."""
+    """The claim's verdict from its comparisons' judgements (module docstring); comparisons
+    whose cells a file lacks ("not measured") do not count."""
+    judgements = [j for j in judgements if j != "not measured"]
     if not judgements:
         return "not measured"
     n_for, n_against = judgements.count("for"), judgements.count("against")
@@ -97,29 +121,44 @@ def verdict(judgements: Sequence[str]) -> str:
     return "holds" if n_for == len(judgements) else "unresolved"
 
 
+def _same_fills(results: dict) -> bool:
+    """Whether IQL_FZ and IQL_FA score the same seed by seed on the fixed function (a factor
+    hidden from the start has no last value to carry, so the two fills act alike)."""
+    a, b = _cell(results, "iql_fz", "fixed", None), _cell(results, "iql_fa", "fixed", None)
+    return a is not None and a == b
+
+
 def _pairs(results: dict, claim: str, etas: Sequence[float]):
-    """(label, X cell, Y cell) of each comparison of `claim` the file can make."""
+    """(label, X cell, Y cell, paired) of each comparison of `claim` among the methods the
+    file has; a cell the file lacks (an η, a scenario) is judged "not measured" later."""
     methods = results.get("methods", {})
-    file_etas = [e for e in etas if "order" in methods and e in methods["order"]["ratios"]]
     if claim == "order_best_dynamic":
-        return [(f"order > {m}, dynamic η {e:g}", ("order", "dynamic", e), (m, "dynamic", e))
-                for e in file_etas for m in BASELINES if m in methods]
+        if "order" not in methods:
+            return []
+        return [(f"order > {m}, dynamic η {e:g}", ("order", "dynamic", e), (m, "dynamic", e), False)
+                for e in etas for m in BASELINES if m in methods]
     if claim == "fa_ge_fz_dynamic":
-        return [(f"iql_fa > iql_fz, dynamic η {e:g}", ("iql_fa", "dynamic", e), ("iql_fz", "dynamic", e))
-                for e in file_etas if "iql_fa" in methods and "iql_fz" in methods]
+        if "iql_fa" not in methods or "iql_fz" not in methods:
+            return []
+        return [(f"iql_fa > iql_fz, dynamic η {e:g}", ("iql_fa", "dynamic", e),
+                 ("iql_fz", "dynamic", e), False) for e in etas]
     if claim == "r_worst_dynamic":
         if "iql_r" not in methods:
             return []
-        return [(f"{m} > iql_r, dynamic η {e:g}", (m, "dynamic", e), ("iql_r", "dynamic", e))
-                for e in file_etas for m in ("order", "iql_fz", "iql_fa") if m in methods]
+        return [(f"{m} > iql_r, dynamic η {e:g}", (m, "dynamic", e), ("iql_r", "dynamic", e), False)
+                for e in etas for m in ("order", "iql_fz", "iql_fa") if m in methods]
     if claim == "r_good_fixed":
         fixed = (results.get("fixed") or {}).get("methods", {})
-        return [(f"{r} > {m}, fixed", (r, "fixed", None), (m, "fixed", None))
-                for r in ("iql_r", "iql_r_fixed") if r in fixed
-                for m in ("iql_fz", "iql_fa") if m in fixed]
+        # identical fills are one piece of evidence, not two
+        fills = (("iql_fz = iql_fa", "iql_fz"),) if _same_fills(results) else \
+            tuple((m, m) for m in ("iql_fz", "iql_fa") if m in fixed)
+        return [(f"{r} > {label}, fixed", (r, "fixed", None), (m, "fixed", None), False)
+                for r in ("iql_r", "iql_r_fixed") if r in fixed for label, m in fills]
     if claim == "order_degrades_more_under_reduction":
-        return [(f"order dynamic > order reduction, η {e:g}", ("order", "dynamic", e),
-                 ("order", "reduction", e)) for e in file_etas]
+        if "order" not in methods:
+            return []
+        return [(f"order dynamic > order reduction, η {e:g} (paired by seed)",
+                 ("order", "dynamic", e), ("order", "reduction", e), True) for e in etas]
     return []
 
 
@@ -128,11 +167,12 @@ def judge(results: dict, claim: str, etas: Sequence[float] = DEFAULT_ETAS, **kw)
     if claim not in CLAIMS:
         raise ValueError(f"claim: unknown {claim!r}; expected one of {', '.join(CLAIMS)}")
     rows = []
-    for label, xc, yc in _pairs(results, claim, etas):
+    for label, xc, yc, paired in _pairs(results, claim, etas):
         x, y = _cell(results, *xc), _cell(results, *yc)
         if x is None or y is None:
+            rows.append({"comparison": label, "judged": "not measured"})
             continue
-        rows.append({"comparison": label, **compare(x, y, **kw)})
+        rows.append({"comparison": label, **(compare_paired if paired else compare)(x, y, **kw)})
     return {"claim": claim, "sentence": CLAIMS[claim],
             "verdict": verdict([r["judged"] for r in rows]), "comparisons": rows}
 
@@ -162,10 +202,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--etas: expected comma-separated numbers, got {a.etas!r}")
     try:
         files = _parse_files(a.files)
-        read = {env: reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"))
+        read = {env: reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"),
+                                              ("per_seed_mean",))
                 for env, path in files}
         if len(read) != len(files):
             raise ValueError("files: name each environment once")
+        have = {e for d in read.values() for c in d["methods"].values() for e in c["ratios"]}
+        absent = [e for e in etas if e not in have]
+        if absent:
+            raise ValueError(f"--etas: {', '.join(f'{e:g}' for e in absent)} in no file's ratios "
+                             f"(they have {', '.join(f'{e:g}' for e in sorted(have))})")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -7,8 +7,9 @@ For each FILE (a `reproduce` results.json, e.g. one copied under docs/results/) 
 `OUT/<file stem>-fig4_5.png` (Figures 4 and 5: score against η under dynamic missing and
 factor reduction, one line per method), `-fig6bc.png` where the file has the continuous or
 raw-state ablation, and `-fig6d.png` where it has a codebook-size sweep, with the methods under
-the names a reader knows (`plots.METHOD_LABELS`). Every file is read and checked before
-anything is drawn, so a bad file leaves OUT as it was; each PNG is written atomically.
+the names a reader knows (`plots.METHOD_LABELS`). Every file is read and its fields checked
+before anything is drawn, so a file that fails the checks (unreadable, not JSON, a field
+missing) leaves OUT as it was; each PNG is written atomically.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 from typing import Sequence
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     from order_jax.experiments import reproduce

@@ -662,8 +662,10 @@ def _claims_counts(c: dict) -> str:
     j = [r["judged"] for r in c["comparisons"]]
     if not j:
         return c["verdict"]
-    return (f"{c['verdict']} ({j.count('for')} for, {j.count('against')} against, "
-            f"{j.count('unresolved')} unresolved)")
+    counts = [f"{j.count(k)} {k}" for k in ("for", "against", "unresolved")]
+    if j.count("not measured"):
+        counts.append(f"{j.count('not measured')} not measured")
+    return f"{c['verdict']} ({', '.join(counts)})"
 
 
 def claims_matrix(read) -> str:
@@ -673,17 +675,18 @@ def claims_matrix(read) -> str:
     envs = _field(read(src), "envs", where=src)
     rows = [[c["sentence"]] + [_claims_counts(e["claims"][i]) for e in envs]
             for i, c in enumerate(envs[0]["claims"])]
-    return markdown(["claim"] + [f"{e['env']} ({len(e['train_seeds'])} seeds, {e['preset']})"
-                                 for e in envs], rows)
+    return markdown(["claim"] + [f"{e['env']} ({len(e.get('train_seeds') or [])} seeds, "
+                                 f"{e.get('preset') or 'preset not recorded'})" for e in envs], rows)
 
 
 def claims_comparisons(read) -> str:
-    """Every comparison behind the claims matrix: P(X > Y) over training seeds [95 % CI] and
-    the two means."""
+    """Every comparison behind the claims matrix: P(X > Y) over training seeds [95 % CI] (a
+    paired one: the share of seeds with X > Y) and the two means."""
     src = str(RESULTS / CLAIMS_FILE)
     envs = _field(read(src), "envs", where=src)
     rows = [[e["env"], c["claim"], r["comparison"], f"{r['x_mean']:.1f} vs {r['y_mean']:.1f}",
              f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]", r["judged"]]
+            if "p" in r else [e["env"], c["claim"], r["comparison"], "", "", r["judged"]]
             for e in envs for c in e["claims"] for r in c["comparisons"]]
     return markdown(["env", "claim", "X > Y", "means", "P(X > Y) [95 % CI]", "judged"], rows)
 

@@ -349,9 +349,11 @@ def markdown(results: dict) -> str:
 
 
 def read_results(path: str, curve_fields: tuple[str, ...] = ("ratios", "scenarios", "score_mean",
-                                                              "score_se")) -> dict:
-    """A results.json (this module's, or a copy under docs/results/) with `env`, `methods` and
-    each method's `curve_fields` checked; a ValueError naming the file and the field otherwise."""
+                                                              "score_se"),
+                 fixed_fields: tuple[str, ...] = ()) -> dict:
+    """A results.json (this module's, or a copy under docs/results/) with `env`, `methods`,
+    each method's `curve_fields` and (where the file has a fixed function) each of its
+    methods' `fixed_fields` checked; a ValueError naming the file and the field otherwise."""
     try:
         with open(path) as f:
             d = json.load(f)
@@ -367,6 +369,12 @@ def read_results(path: str, curve_fields: tuple[str, ...] = ("ratios", "scenario
         if missing:
             raise ValueError(f"{path}: methods.{name} lacks {', '.join(missing)}; expected "
                              "a reproduce results.json")
+    fixed = d.get("fixed") or {}
+    for name, curve in (fixed.get("methods") or {}).items() if fixed_fields else ():
+        missing = [k for k in fixed_fields if not isinstance(curve, dict) or k not in curve]
+        if missing:
+            raise ValueError(f"{path}: fixed.methods.{name} lacks {', '.join(missing)}; "
+                             "expected a reproduce results.json")
     return d
 
 
