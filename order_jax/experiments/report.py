@@ -652,7 +652,8 @@ def _iql_curve(src: str) -> Callable[[Callable[[str], dict]], str]:
     return render
 
 
-HALFCHEETAH_IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json"}
+HALFCHEETAH_IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json",
+                          "halfcheetah-medium-iql-300k": "halfcheetah-medium-iql-300k.json"}
 
 
 CLAIMS_FILE = "claims-quick.json"
