@@ -170,12 +170,11 @@ def test_kill_9_then_resume_gives_same_bytes(tmp_path):
     assert [p["eval_return"] for p in pa] == [p["eval_return"] for p in pb]
 
 
-@pytest.mark.slow  # builds the MJX hopper and a SAC state (tens of seconds on 2 busy cores)
 def test_physics_option_reaches_the_mjx_env_and_config(tmp_path, monkeypatch):
     """physics='default' builds the MJX env with MuJoCo's solver defaults (iterations 4 /
     line search 50; hopper's spec uses 1 / 4) and records them, so resuming the run under the
-    spec's physics is refused. stop_after=0: the run is set up (env, config, state) but no
-    chunk is compiled."""
+    spec's physics is refused. stop_after=0 and no train state (init_state's eager MJX reset
+    costs ~40 s here and is not what is tested): the run is set up, nothing compiled."""
     st = _settings(total_steps=40, learning_starts=20, eval_every=40, eval_episodes=1,
                    episode_length=5, batch_size=8, hidden=(8,))
     seen = []
@@ -188,6 +187,7 @@ def test_physics_option_reaches_the_mjx_env_and_config(tmp_path, monkeypatch):
         return env
 
     monkeypatch.setattr(envs, "make_env", spy)
+    monkeypatch.setattr(sac, "init_state", lambda *a, **k: {})
     sac.train_sac("hopper", str(tmp_path), st, seed=0, physics="default", stop_after=0,
                   log=lambda s: None)
     assert (int(seen[0].iterations), int(seen[0].ls_iterations)) == (4, 50)
