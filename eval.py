@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("mjx", "native"), default="mjx",
                    help="mjx (default): the jitted MJX sweep; native: MuJoCo's C batch "
                         "(mujoco.batch, float64) with the same policies, start states and masks")
+    p.add_argument("--proxy-gate", type=float, default=None, metavar="G",
+                   help="noise-aware ORDER policies only (ProxyConfig.corruption 'train'): an "
+                        "observed factor keeps its reading's code unless its proxy head puts "
+                        "probability >= G on one code (0: every code from the heads, as trained)")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
     distributed.add_arguments(p)
     return p
@@ -164,6 +168,8 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
         p.error(f"--methods: expected distinct method names, at least one, got {a.methods}")
     if a.max_steps is not None and a.max_steps < 1:
         p.error(f"--max-steps: must be >= 1, got {a.max_steps}")
+    if a.proxy_gate is not None and not a.proxy_gate >= 0.0:
+        p.error(f"--proxy-gate: expected a probability threshold >= 0, got {a.proxy_gate}")
     if a.host_devices is not None and a.host_devices < 1:
         p.error(f"--host-devices: must be >= 1, got {a.host_devices}")
     if a.block_rows is not None and a.block_rows < 1:
@@ -314,6 +320,12 @@ def main(argv=None) -> int:
     except policy_io.PolicyFileError as e:
         print(f"eval.py: error: {e}", file=sys.stderr)
         return 2
+    if a.proxy_gate is not None:
+        try:
+            loaded = policy_io.with_proxy_gate(loaded, a.proxy_gate)
+        except ValueError as e:
+            print(f"eval.py: error: --proxy-gate: {e}", file=sys.stderr)
+            return 2
     env_name = a.env or next(iter(loaded.values()))[2]["env"]
     spec = envs.get_spec(env_name)
     if a.fixed_mask is not None and len(a.fixed_mask) != spec.obs_dim:
@@ -392,6 +404,7 @@ def main(argv=None) -> int:
         "fixed_mask": None if cfg.fixed_mask is None else list(cfg.fixed_mask),
         "corruption_scale": None if scale is None else [float(v) for v in scale],
         "corruption_scale_source": scale_source,
+        "proxy_gate": a.proxy_gate,
         "episodes": cfg.episodes, "episode_length": int(a.max_steps or spec.episode_length),
         "total_wall_s": total, "backend": a.backend, "compile_ahead": compile_ahead,
         "methods": {m: dict(r.to_dict(), spec={k: v for k, v in loaded[m][2].items() if k != "configs"})

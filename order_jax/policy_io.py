@@ -29,6 +29,8 @@ Method names used by the pipeline: "oracle", "order", "iql_fz", "iql_fa" (later 
   seed_run_dirs(run_dir, seeds) ; policy_targets(run_dir, seeds) ; take_seed(tree, j)
   load_policies(run_dir, methods=None, env=None) -> {method: (Policy, params, spec)}
   full_state(spec) -> bool   whether the evaluator must hand this policy the full state
+  with_proxy_gate(loaded, gate) -> loaded   the noise-aware ORDER policies rebuilt with
+                                       ProxyConfig.corruption_gate = gate (execution only)
 """
 
 from __future__ import annotations
@@ -264,4 +266,24 @@ def load_policies(run_dir, methods=None, env: str | None = None) -> dict:
     envs_seen = {spec["env"] for _, _, spec in out.values()}
     if len(envs_seen) > 1:
         raise PolicyFileError(f"{run_dir}: policies for different envs {sorted(envs_seen)}; pass --env")
+    return out
+
+
+def with_proxy_gate(loaded: dict, gate: float) -> dict:
+    """`loaded` ({method: (Policy, params, spec)}) with every noise-aware ORDER policy (kind
+    "order", configs.proxy.corruption "train") rebuilt to act with `corruption_gate` = gate; its
+    spec records the gate. The gate changes execution only, so the saved params serve as they
+    are. ValueError when no loaded method is such a policy (the gate would change nothing)."""
+    out, gated = dict(loaded), []
+    for m, (_, params, spec) in loaded.items():
+        proxy_c = (spec.get("configs") or {}).get("proxy")
+        if spec.get("kind") != "order" or not isinstance(proxy_c, dict) or proxy_c.get("corruption") != "train":
+            continue
+        new = json.loads(json.dumps(spec))
+        new["configs"]["proxy"]["corruption_gate"] = float(gate)
+        out[m] = (_build(new, f"{m} (spec.json with corruption_gate {gate:g})"), params, new)
+        gated.append(m)
+    if not gated:
+        raise ValueError(f"no noise-aware ORDER policy among methods {', '.join(loaded)} (kind "
+                         "'order' with configs.proxy.corruption 'train'); the gate applies to those only")
     return out

@@ -32,7 +32,10 @@ of order_jax.corruptions (kind uniform over the five, strength ~ U(corruption_ra
 per episode, on the scale of the VQ's per-factor std), applied on top of the masks; the
 observed factors enter as the codes of the corrupted readings, the cross-entropy covers every
 factor (the target is still each factor's clean code), and at execution every factor's code
-comes from its head, since any reading might be wrong. Episode sequences only.
+comes from its head, since any reading might be wrong. Episode sequences only. With
+`corruption_gate` g > 0 (execution only, no retraining) an observed factor keeps its reading's
+code unless its head puts probability >= g on one code, so the head overrides a reading only
+when it is confident; g = 0 is "every code from the head", g above 1 never overrides.
 """
 
 from __future__ import annotations
@@ -82,6 +85,9 @@ class ProxyConfig:
     corruption: str = "none"
     corruption_share: float = 0.5        # share of training episodes with a corruption
     corruption_range: tuple = (0.0, 1.0)  # their strength s ~ U(range)
+    # Execution of the noise-aware proxy: an observed factor's code comes from its head only
+    # where the head's top probability is >= this (0: always, the variant as trained).
+    corruption_gate: float = 0.0
     # GRU steps per loop iteration of the training scan (lax.scan's unroll): speed only, the
     # same function. On the 2-core CPU unrolling made the paper preset's gradient slower
     # (docs/BENCHMARKS.md); the FLOP count of benchmarks/profile_phases.py unrolls it whole,
@@ -100,6 +106,12 @@ class ProxyConfig:
         if not 0.0 <= float(self.corruption_share) <= 1.0:
             raise ValueError(f"ProxyConfig.corruption_share: expected a share in [0, 1], got "
                              f"{self.corruption_share!r}")
+        gate = self.corruption_gate
+        if isinstance(gate, bool) or not isinstance(gate, (int, float)) or not gate >= 0.0:
+            raise ValueError(f"ProxyConfig.corruption_gate: expected a number >= 0, got {gate!r}")
+        if gate > 0.0 and self.corruption != "train":
+            raise ValueError("ProxyConfig.corruption_gate: gates the noise-aware proxy's "
+                             f"execution, needs corruption='train', got {self.corruption!r}")
         lo, hi = (float(v) for v in self.corruption_range)
         if not 0.0 <= lo <= hi <= 1.0:
             raise ValueError("ProxyConfig.corruption_range: expected 0 <= lo <= hi <= 1, got "
@@ -193,6 +205,18 @@ def masked_cross_entropy(logits_, target_idx, mask, valid=None):
     n = jnp.maximum(w.sum(), 1.0)
     correct = (jnp.argmax(logits_, -1) == target_idx).astype(jnp.float32)
     return (ce * w).sum() / n, (correct * w).sum() / n
+
+
+def keep_reading(cfg: ProxyConfig, logits_, mask):
+    """[B, M]: 1 where a factor's code is its reading's own, 0 where it comes from the head.
+    The paper's proxy keeps every observed factor's reading; the noise-aware one takes every
+    code from its head, or, gated, an observed factor's only where the head is confident."""
+    if cfg.corruption != "train":
+        return mask
+    if cfg.corruption_gate <= 0.0:
+        return jnp.zeros_like(mask)
+    confident = jnp.max(jax.nn.softmax(logits_, axis=-1), axis=-1) >= cfg.corruption_gate
+    return jnp.where(jnp.logical_and(mask > 0, jnp.logical_not(confident)), 1.0, 0.0).astype(mask.dtype)
 
 
 def predict_indices(logits_, true_idx, mask):
@@ -469,10 +493,12 @@ def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_act
 
     With `key` (one PRNG key per row, [B, 2]) masked codes follow cfg.execution (sampled from
     ω^i, or the argmax); without it they are the argmax (the mode of ω^i). With
-    cfg.corruption="train" every factor's code is the head's, observed or not."""
+    cfg.corruption="train" every factor's code is the head's, observed or not (with
+    cfg.corruption_gate g > 0: an observed factor's only where its head's top probability is
+    >= g)."""
     lg, carry = step_logits(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action)
     true = true_indices(vq_params, vq_cfg, obs, mask)
-    predicted = jnp.zeros_like(mask) if cfg.corruption == "train" else mask   # 0 = from the head
+    predicted = keep_reading(cfg, lg, mask)   # 1 = the reading's own code, 0 = from the head
     if key is not None and cfg.execution == "sample":
         return sample_indices(key, lg, true, predicted), carry
     return predict_indices(lg, true, predicted), carry

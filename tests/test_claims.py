@@ -129,6 +129,14 @@ def test_report_tables_of_a_claims_file(tmp_path):
     assert ("| hopper | fa_ge_fz_dynamic | iql_fa > iql_fz, dynamic η 0.5 | 31.0 vs 6.0 | "
             "1.00 [1.00, 1.00] | for |") in rows
     assert len(rows) == 2 + sum(len(c["comparisons"]) for c in doc["envs"][0]["claims"])
+    readme = report.readme_claims(read).splitlines()
+    assert readme[0].startswith("| the paper's claim (§5) | hopper: verdict (3 training seeds, quick preset) |")
+    assert ("| IQL_FA ≥ IQL_FZ under dynamic missing | holds (2 for, 0 against, 0 unresolved) | "
+            "IQL_FA > IQL_FZ: 31.0 vs 6.0, 1.00 [1.00, 1.00] |") in readme
+    # the fixed function: IQL_R 50 / 52 / 54 against identical fills 5 / 6 / 7, one comparison
+    assert any("| IQL_R > IQL_FZ = IQL_FA: 52.0 vs 6.0, 1.00 [1.00, 1.00] |" in r for r in readme)
+    with pytest.raises(ValueError, match="walker2d"):
+        report.readme_claims(read, env="walker2d")
 
 
 def test_cli_writes_and_refuses(tmp_path, capsys):

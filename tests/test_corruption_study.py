@@ -80,6 +80,20 @@ def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
     assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]
 
 
+def test_every_tagged_order_is_paired_with_the_plain_one(tmp_path):
+    files = {}
+    for tag, scores in ((None, [40.0, 30.0]), ("noise_aware", [41.0, 36.0]), ("gate0.9", [38.0, 33.0])):
+        f = tmp_path / f"{tag}.json"
+        f.write_text(json.dumps(_eval_doc(1, scores, [45.0, 20.0])))
+        files[tag] = f
+    out = tmp_path / "o.json"
+    assert corruption_study.main([str(files[None]), f"noise_aware={files['noise_aware']}",
+                                  f"gate0.9={files['gate0.9']}", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert list(d["paired"]) == ["order-iql_fz", "order_noise_aware-order", "order_gate0.9-order"]
+    assert d["paired"]["order_gate0.9-order"]["mean"] == [[-2.0, 3.0]]
+
+
 def test_recorded_commands_name_no_machine_paths():
     cmd = "eval.py /srv/x/runs/quick --scenarios noise --out /srv/x/eval/s0.json --seeds 0,1"
     assert corruption_study.portable_command(cmd) == \

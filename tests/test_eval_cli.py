@@ -83,6 +83,8 @@ def _main(monkeypatch, *args):
     (["--seeds", "4294967296"], "--seeds"),
     (["--methods", ""], "--methods"),
     (["--methods", "iql_fz,iql_fz"], "--methods"),
+    (["--proxy-gate", "-0.5"], "--proxy-gate"),
+    (["--proxy-gate", "0.5"], "--proxy-gate"),        # no noise-aware ORDER policy in the run
 ])
 def test_bad_arguments_fail_naming_the_flag(run_dir, args, flag, monkeypatch, capsys):
     assert _main(monkeypatch, run_dir, *args) == 2

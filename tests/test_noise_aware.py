@@ -142,3 +142,38 @@ def test_the_noise_aware_deviation_variant_can_reuse_the_faithful_vq_and_head(tm
     deviations.reuse_phases(cfg, tmp_path / "new", src, ("vq", "head"))     # no ValueError
     with pytest.raises(ValueError, match="--reuse proxy"):
         deviations.reuse_phases(cfg, tmp_path / "new2", src, ("proxy",))
+
+
+def test_the_gate_keeps_a_reading_unless_its_head_is_confident():
+    # softmax maxima by hand: [0, 0] -> 0.5; [log 9, 0] -> 0.9; [log 99, 0] -> 0.99
+    lg = jnp.asarray([[[0.0, 0.0], [np.log(9.0), 0.0], [np.log(99.0), 0.0]]])      # [B=1, M=3, K=2]
+    mask = jnp.asarray([[1.0, 1.0, 0.0]])                                           # factor 2 masked
+    keep = lambda **kw: np.asarray(proxy.keep_reading(proxy.ProxyConfig(**kw), lg, mask))  # noqa: E731
+    np.testing.assert_array_equal(keep(), [[1, 1, 0]])                               # the paper's
+    np.testing.assert_array_equal(keep(corruption="train"), [[0, 0, 0]])            # all from heads
+    np.testing.assert_array_equal(keep(corruption="train", corruption_gate=0.8), [[1, 0, 0]])
+    np.testing.assert_array_equal(keep(corruption="train", corruption_gate=0.95), [[1, 1, 0]])
+    np.testing.assert_array_equal(keep(corruption="train", corruption_gate=1.5), [[1, 1, 0]])
+    with pytest.raises(ValueError, match="corruption_gate.*corruption='train'"):
+        proxy.ProxyConfig(corruption_gate=0.5)
+    with pytest.raises(ValueError, match="corruption_gate"):
+        proxy.ProxyConfig(corruption="train", corruption_gate=-0.1)
+
+
+def test_gated_acting_takes_the_head_only_where_it_is_confident():
+    vq_cfg, vq_params, _ = _setup()
+    data = _episodes_data()
+    cfg_t = proxy.ProxyConfig(**SMALL, window=6, corruption="train")
+    params = proxy.init(jax.random.PRNGKey(0), cfg_t, 3, 8, 2, 1)
+    obs, ones, prev = data.observations[:6], jnp.ones((6, 3)), jnp.zeros((6, 1))
+    carry = proxy.init_carry(cfg_t, 6)
+    lg, _ = proxy.step_logits(params, cfg_t, vq_params, vq_cfg, carry, obs, ones, prev)
+    p_max = np.asarray(jax.nn.softmax(lg, -1)).max(-1)                               # [6, 3]
+    gate = float(np.median(p_max))            # some factors above it, some below
+    cfg_g = proxy.ProxyConfig(**SMALL, window=6, corruption="train", corruption_gate=gate)
+    idx, _ = proxy.step(params, cfg_g, vq_params, vq_cfg, carry, obs, ones, prev)
+    own, head = np.asarray(vq.encode_indices(vq_params, vq_cfg, obs)), np.asarray(lg).argmax(-1)
+    want = np.where(p_max >= gate, head, own)
+    np.testing.assert_array_equal(idx, want)
+    assert (p_max >= gate).any() and (p_max < gate).any()
+    assert not np.array_equal(want, own) and not np.array_equal(want, head)   # the test can tell

@@ -3,6 +3,7 @@
 No environment is built here: everything runs on random observations, so the file is fast.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -272,3 +273,31 @@ def test_order_policy_samples_masked_codes_with_each_rows_key(order_params):
     np.testing.assert_allclose(act(sample, k1, slice(1, 3)), act(sample, k1)[1:3], rtol=1e-6, atol=1e-6)
     assert not np.allclose(act(sample, k1), act(sample, k2))
     np.testing.assert_array_equal(act(hard, k1), act(hard, k2))
+
+
+def test_with_proxy_gate_rebuilds_only_noise_aware_order_policies(tmp_path, actor, order_params):
+    noisy = dataclasses.replace(PROXY_CFG, corruption="train")
+    policy_io.save_policy(tmp_path, "iql_fz", "raw", actor, _raw_spec("zero"))
+    policy_io.save_policy(tmp_path, "order", "order", order_params, {
+        "env": "hopper", "obs_dim": M, "act_dim": A,
+        "configs": {"vq": policy_io.config_dict(VQ_CFG), "proxy": policy_io.config_dict(noisy),
+                    "iql": policy_io.config_dict(IQL_CFG)}})
+    loaded = policy_io.load_policies(tmp_path)
+    obs, mask, prev = _inputs()
+    ones = jnp.ones_like(mask)
+    as_trained = _run(loaded["order"][0], order_params, obs, ones, prev)
+    # a gate above 1 never overrides a reading: with everything observed, h(Φ(s)) exactly
+    gated = policy_io.with_proxy_gate(loaded, 2.0)
+    assert gated["iql_fz"] is loaded["iql_fz"]
+    assert gated["order"][2]["configs"]["proxy"]["corruption_gate"] == 2.0
+    assert loaded["order"][2]["configs"]["proxy"]["corruption_gate"] == 0.0     # not mutated
+    want = iql.act(IQL_CFG, order_params["actor"], vq.represent(order_params["vq"], VQ_CFG, obs))
+    np.testing.assert_allclose(np.asarray(_run(gated["order"][0], order_params, obs, ones, prev)),
+                               np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(as_trained - want).max()) > 1e-3       # the ungated variant differs
+    # gate 0 is the variant as trained
+    np.testing.assert_array_equal(
+        np.asarray(_run(policy_io.with_proxy_gate(loaded, 0.0)["order"][0], order_params, obs, ones, prev)),
+        np.asarray(as_trained))
+    with pytest.raises(ValueError, match="no noise-aware ORDER policy"):
+        policy_io.with_proxy_gate({"iql_fz": loaded["iql_fz"]}, 0.5)

@@ -29,8 +29,9 @@ from order_jax import atomic
 from order_jax.revision import git_revision
 
 # (a, b): the difference a − b per training seed; IQL_FZ stands for every raw-state fill, which
-# act alike when every factor is observed.
-PAIRS = (("order", "iql_fz"), ("order_noise_aware", "order"))
+# act alike when every factor is observed. Every tagged ORDER (`order_<TAG>`, e.g. the
+# noise-aware proxy, or it with a gate) is also paired with the plain `order` (`pairs`).
+PAIRS = (("order", "iql_fz"),)
 SWEEP_FIELDS = ("env", "scenarios", "ratios", "seeds", "episodes", "episode_length", "corruption_scale")
 
 
@@ -68,6 +69,11 @@ def _grid(per_seed: dict, se_one=None) -> tuple[list, list]:
     return [[c[0] for c in row] for row in out], [[c[1] for c in row] for row in out]
 
 
+def pairs(tags) -> list[tuple[str, str]]:
+    """PAIRS, then (order_<tag>, order) for each tag in the order given."""
+    return list(PAIRS) + [(f"order_{t}", "order") for t in tags]
+
+
 def summarise(docs: list[tuple[str, dict]], tags=None) -> dict:
     """[(file, eval.py JSON)] of one training seed each -> the study's summary dict; tags[k]
     (or None) suffixes the k-th file's method names. ValueError naming the file when sweeps
@@ -103,7 +109,7 @@ def summarise(docs: list[tuple[str, dict]], tags=None) -> dict:
                       "se_over": "training seeds" if len(e["per_seed_mean"]) > 1 else "episodes",
                       "full_state": e["full_state"]}
     paired = {}
-    for a, b in PAIRS:
+    for a, b in pairs([t for t in dict.fromkeys(tags) if t is not None]):
         if a in methods and b in methods:
             common = sorted(set(methods[a]["per_seed_mean"]) & set(methods[b]["per_seed_mean"]))
             diff = {s: [[x - y for x, y in zip(ra, rb)] for ra, rb in

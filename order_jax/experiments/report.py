@@ -489,18 +489,17 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 
 
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
+REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
 
 
-def repro_hopper_medium_quick(read) -> str:
-    return _reproduce_table(read, str(RESULTS / REPRO_HOPPER), (0.0, 0.3, 0.5, 0.7))
-
-
-def repro_hopper_medium_quick_fixed(read) -> str:
-    return _fixed_table(read, str(RESULTS / REPRO_HOPPER))
-
-
-def repro_hopper_medium_quick_stats(read) -> str:
-    return _seed_stats_table(read, str(RESULTS / REPRO_HOPPER), STATS_CELLS)
+def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
+    """A reproduce file's three RESULTS tables: `name` (methods x scenarios x η), `name-fixed`
+    (the fixed observation function) and `name-stats` (IQM, intervals, P(ORDER > method))."""
+    src = str(RESULTS / file)
+    return {name: Table("docs/RESULTS.md", (src,), lambda read: _reproduce_table(read, src, etas)),
+            f"{name}-fixed": Table("docs/RESULTS.md", (src,), lambda read: _fixed_table(read, src)),
+            f"{name}-stats": Table("docs/RESULTS.md", (src,),
+                                   lambda read: _seed_stats_table(read, src, STATS_CELLS))}
 
 
 def repro_halfcheetah_medium_quick_stats(read) -> str:
@@ -690,6 +689,41 @@ def claims_comparisons(read) -> str:
             if "p" in r else [e["env"], c["claim"], r["comparison"], "", "", r["judged"]]
             for e in envs for c in e["claims"] for r in c["comparisons"]]
     return markdown(["env", "claim", "X > Y", "means", "P(X > Y) [95 % CI]", "judged"], rows)
+
+
+#: short method names for the README's claims table (the comparisons name methods by key)
+_SHORT = (("iql_r_norew", "IQL_R w/o r"), ("iql_r_fixed", "IQL_R-fixed"), ("iql_fz", "IQL_FZ"),
+          ("iql_fa", "IQL_FA"), ("iql_r", "IQL_R"), ("order", "ORDER"))
+
+
+def _short(text: str) -> str:
+    for key, name in _SHORT:       # longest keys first: iql_r_norew before iql_r
+        text = re.sub(rf"\b{key}\b", name, text)
+    return text
+
+
+def readme_claims(read, env: str = "hopper", eta: str = "η 0.5") -> str:
+    """One environment's column of the claims matrix, as rows: each §5 claim, its verdict with
+    the count of comparisons for / against / unresolved, and the comparisons at one η (or on
+    the fixed function): the two means and P(X > Y) [95 % CI]."""
+    src = str(RESULTS / CLAIMS_FILE)
+    envs = [e for e in _field(read(src), "envs", where=src) if e.get("env") == env]
+    if not envs:
+        raise ValueError(f"{src}: no claims for env {env!r}")
+    e = envs[0]
+    rows = []
+    for c in e["claims"]:
+        shown = [r for r in c["comparisons"]
+                 if "p" in r and (eta in r["comparison"] or r["comparison"].endswith("fixed"))]
+        detail = "; ".join(
+            f"{_short(r['comparison'].split(',')[0])}: {r['x_mean']:.1f} vs {r['y_mean']:.1f}, "
+            f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]" for r in shown)
+        rows.append([c["sentence"], _claims_counts(c), detail])
+    n = len(e.get("train_seeds") or [])
+    return markdown(["the paper's claim (§5)", f"{env}: verdict ({n} training seeds, "
+                     f"{e.get('preset') or 'preset not recorded'} preset)",
+                     f"at {eta.replace('η ', 'η = ')} (fixed: its own function): means, "
+                     "P(X > Y) [95 % CI]"], rows)
 
 
 MAZE_IQL_SETTINGS = {"maze-umaze-iql-settings-64": "maze-umaze-iql-settings-64.json",
@@ -917,10 +951,7 @@ TABLES: dict[str, Table] = {
        for name, f in MAZE_QUICK_LN.items()},
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
-    **{name: Table("docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER),), fn) for name, fn in (
-        ("repro-hopper-medium-quick", repro_hopper_medium_quick),
-        ("repro-hopper-medium-quick-fixed", repro_hopper_medium_quick_fixed),
-        ("repro-hopper-medium-quick-stats", repro_hopper_medium_quick_stats))},
+    **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),

@@ -1,0 +1,153 @@
+"""Joins `reproduce` result files of the same comparison trained on disjoint training seeds.
+
+    python -m order_jax.experiments.merge_seeds A.json B.json [...] --out MERGED.json
+
+Why: a comparison grows seed by seed (three training seeds in one call, two more in a later one,
+on another machine), and the paper's protocol is five. Every statistic of a reproduce file is a
+function of its per-seed means (`per_seed_mean`: each training seed's mean over its episodes),
+so the merged file recomputes them from the union of those: the mean and standard error over
+training seeds (`reproduce.aggregate`'s definitions) and `seed_stats` (`reproduce.seed_statistics`).
+
+The files must describe the same experiment, or the union is not a sample of one thing: the same
+env, preset, dataset, codebook sizes, and per method the same missing ratios, scenarios, episodes
+per seed and episode length; the same fixed observation function (mask, episodes per seed).
+Their training seeds must not overlap. A method missing from some file is left out of the merged
+one and listed in `dropped_methods` (a curve over fewer seeds than the file's `train_seeds`
+would be read as the five-seed number). Each source's revision, command and note are kept under
+`sources`. Any mismatch is a one-line error naming the file and the field, exit 2, nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Sequence
+
+from order_jax import atomic
+from order_jax.experiments import reproduce
+from order_jax.revision import command_line, git_revision
+
+#: top-level fields that must agree between the files
+SAME_TOP = ("env", "preset", "dataset", "default_codebook_size", "codebook_size_of")
+#: per-curve fields that must agree (the sweep each seed was evaluated with)
+SAME_CURVE = ("ratios", "scenarios", "episodes_per_seed", "episode_length")
+#: fixed-function fields that must agree
+SAME_FIXED = ("mask", "hidden_share", "hidden_factors", "episodes_per_seed")
+
+
+def merge_curves(curves: Sequence[dict]) -> dict:
+    """One curve from curves over disjoint training seeds: per_seed_mean joined, then mean and
+    s.e. over all training seeds and seed_stats recomputed from it (one seed: s.e. over its
+    episodes is not recoverable from the means, so a merged curve needs two seeds or more)."""
+    import numpy as np
+
+    per_seed = {}
+    for c in curves:
+        per_seed.update(c["per_seed_mean"])
+    if len(per_seed) < 2:
+        raise ValueError("merge_curves: need two training seeds or more")
+    keys = sorted(per_seed, key=int)
+    means = np.stack([np.asarray(per_seed[k], dtype=np.float64) for k in keys])   # [n, S, E]
+    first = curves[0]
+    out = {"ratios": list(first["ratios"]), "scenarios": list(first["scenarios"]),
+           "score_mean": means.mean(0).tolist(),
+           "score_se": (means.std(0, ddof=1) / math.sqrt(len(keys))).tolist(),
+           "per_seed_mean": {k: per_seed[k] for k in keys}, "se_over": "training seeds",
+           "episodes_per_seed": first["episodes_per_seed"], "episode_length": first["episode_length"],
+           "eval_wall_s": float(sum(c.get("eval_wall_s", 0.0) for c in curves))}
+    out["seed_stats"] = reproduce.seed_statistics(out)
+    return out
+
+
+def _check_same(paths, values, where: str) -> None:
+    for path, v in zip(paths[1:], values[1:]):
+        if v != values[0]:
+            raise ValueError(f"{path}: {where} is {v!r}, {paths[0]} has {values[0]!r}; "
+                             "expected the same experiment")
+
+
+def _merge_methods(paths, groups: Sequence[dict], where: str) -> tuple[dict, dict]:
+    """{method: merged curve} over the methods every group has, and {method: [paths having it]}
+    for the others."""
+    common = [m for m in groups[0] if all(m in g for g in groups)]
+    dropped = {m: [p for p, g in zip(paths, groups) if m in g]
+               for m in sorted({m for g in groups for m in g} - set(common))}
+    merged = {}
+    for m in common:
+        for field in SAME_CURVE:
+            _check_same(paths, [g[m].get(field) for g in groups], f"{where}.{m}.{field}")
+        merged[m] = merge_curves([g[m] for g in groups])
+    return merged, dropped
+
+
+def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
+    """The merged results dict of the reproduce files at `paths` (ValueError on a mismatch)."""
+    if len(paths) < 2:
+        raise ValueError("files: give two result files or more")
+    files = [reproduce.read_results(p, ("ratios", "scenarios", "per_seed_mean", "episodes_per_seed",
+                                        "episode_length"), ("per_seed_mean",)) for p in paths]
+    for field in SAME_TOP:
+        _check_same(paths, [f.get(field) for f in files], field)
+    seen: dict[int, str] = {}
+    for p, f in zip(paths, files):
+        seeds = f.get("train_seeds")
+        if not isinstance(seeds, list) or not seeds:
+            raise ValueError(f"{p}: field 'train_seeds' missing or empty; expected a list of seeds")
+        for s in seeds:
+            if s in seen:
+                raise ValueError(f"{p}: training seed {s} is also in {seen[s]}; expected disjoint seeds")
+            seen[s] = p
+        for name, curve in f["methods"].items():
+            if sorted(map(int, curve["per_seed_mean"])) != sorted(seeds):
+                raise ValueError(f"{p}: methods.{name}.per_seed_mean has seeds "
+                                 f"{sorted(map(int, curve['per_seed_mean']))}, train_seeds {sorted(seeds)}")
+    methods, dropped = _merge_methods(paths, [f["methods"] for f in files], "methods")
+    out = {k: files[0][k] for k in SAME_TOP}
+    out.update(train_seeds=sorted(seen), methods=methods,
+               command=command_line("python -m order_jax.experiments.merge_seeds", argv),
+               git_revision=git_revision(),
+               sources=[{"file": p.rsplit("/", 1)[-1], "train_seeds": f["train_seeds"],
+                         **{k: f[k] for k in ("git_revision", "command", "note", "wall_seconds")
+                            if k in f}} for p, f in zip(paths, files)])
+    fixed = [f.get("fixed") for f in files]
+    if any(x is not None for x in fixed):
+        if any(x is None for x in fixed):
+            raise ValueError(f"{paths[fixed.index(None)]}: no fixed observation function, "
+                             "another file has one; expected the same experiment")
+        for field in SAME_FIXED:
+            _check_same(paths, [x.get(field) for x in fixed], f"fixed.{field}")
+        fixed_methods, fixed_dropped = _merge_methods(paths, [x.get("methods") or {} for x in fixed],
+                                                      "fixed.methods")
+        out["fixed"] = {k: fixed[0][k] for k in SAME_FIXED if k in fixed[0]}
+        out["fixed"]["methods"] = fixed_methods
+        dropped.update({f"fixed.{m}": v for m, v in fixed_dropped.items()})
+    if dropped:
+        out["dropped_methods"] = dropped
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="python -m order_jax.experiments.merge_seeds",
+                                description="Joins reproduce result files trained on disjoint "
+                                            "training seeds into one.")
+    p.add_argument("files", nargs="+", metavar="FILE", help="reproduce results.json files")
+    p.add_argument("--out", required=True, help="the merged file (written atomically)")
+    a = p.parse_args(argv)
+    try:
+        merged = merge(a.files, argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    atomic.write_json(a.out, merged, indent=1)
+    n = len(merged["train_seeds"])
+    print(f"wrote {a.out}: {len(merged['methods'])} methods over {n} training seeds "
+          f"{merged['train_seeds']}" + (f"; dropped (not in every file): "
+                                        f"{', '.join(merged['dropped_methods'])}"
+                                        if "dropped_methods" in merged else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""experiments.merge_seeds: a committed reproduce file split by training seed and joined again
+gives back the numbers reproduce computed from the evaluations themselves; hand-made curves
+against a numpy loop; the refusals (overlapping seeds, a different sweep, a different fixed
+function) name the file and the field, exit 2 and write nothing."""
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from order_jax.experiments import merge_seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+HOPPER = ROOT / "docs" / "results" / "repro-hopper-medium-quick.json"
+
+
+def _subset(results: dict, seeds) -> dict:
+    """The file as if only `seeds` had been trained (per-seed means kept, the rest stale on
+    purpose: the merge must not read them)."""
+    out = copy.deepcopy(results)
+    out["train_seeds"] = list(seeds)
+    groups = [out["methods"]] + ([out["fixed"]["methods"]] if "fixed" in out else [])
+    for g in groups:
+        for c in g.values():
+            c["per_seed_mean"] = {k: v for k, v in c["per_seed_mean"].items() if int(k) in seeds}
+            c["score_mean"] = c["score_se"] = "stale"
+            c.pop("seed_stats", None)
+    return out
+
+
+def _write(tmp_path, name, obj) -> str:
+    p = tmp_path / name
+    p.write_text(json.dumps(obj))
+    return str(p)
+
+
+def test_split_and_joined_committed_file_gives_back_reproduces_numbers(tmp_path):
+    full = json.loads(HOPPER.read_text())
+    assert full["train_seeds"] == [0, 1, 2]
+    a = _write(tmp_path, "a.json", _subset(full, [0, 2]))
+    b = _write(tmp_path, "b.json", _subset(full, [1]))
+    merged = merge_seeds.merge([a, b])
+    assert merged["train_seeds"] == [0, 1, 2]
+    assert set(merged["methods"]) == set(full["methods"])
+    for group, ref in ((merged["methods"], full["methods"]),
+                       (merged["fixed"]["methods"], full["fixed"]["methods"])):
+        for m, c in group.items():
+            # reproduce.aggregate computed these from the SweepResults of the evaluation
+            np.testing.assert_allclose(c["score_mean"], ref[m]["score_mean"], rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(c["score_se"], ref[m]["score_se"], rtol=1e-6, atol=1e-9)
+            assert c["se_over"] == "training seeds"
+            for row, ref_row in zip(c["seed_stats"], ref[m]["seed_stats"]):
+                for cell, ref_cell in zip(row, ref_row):
+                    assert cell["n"] == ref_cell["n"] == 3
+                    assert cell["iqm"] == pytest.approx(ref_cell["iqm"], rel=1e-6)
+    assert [s["train_seeds"] for s in merged["sources"]] == [[0, 2], [1]]
+    assert merged["fixed"]["mask"] == full["fixed"]["mask"]
+
+
+def _curve(per_seed: dict, ratios=(0.0, 0.5)) -> dict:
+    return {"ratios": list(ratios), "scenarios": ["dynamic", "reduction"], "episodes_per_seed": 10,
+            "episode_length": 1000, "score_mean": None, "score_se": None,
+            "per_seed_mean": {str(s): v for s, v in per_seed.items()}}
+
+
+def _file(seeds, values, methods=("order", "iql_fz"), **top) -> dict:
+    d = {"env": "hopper", "preset": "quick", "dataset": "default", "default_codebook_size": 40,
+         "codebook_size_of": {}, "train_seeds": list(seeds),
+         "methods": {m: _curve({s: values[m][s] for s in seeds}) for m in methods}}
+    d.update(top)
+    return d
+
+
+def _values(n_seeds=5):
+    rng = np.random.default_rng(3)
+    return {m: {s: rng.uniform(0, 100, (2, 2)).tolist() for s in range(n_seeds)}
+            for m in ("order", "iql_fz", "continuous")}
+
+
+def test_hand_made_curves_against_a_numpy_loop(tmp_path):
+    v = _values()
+    a = _write(tmp_path, "a.json", _file([0, 1, 2], v, methods=("order", "iql_fz", "continuous")))
+    b = _write(tmp_path, "b.json", _file([3, 4], v))
+    merged = merge_seeds.merge([a, b])
+    assert merged["train_seeds"] == [0, 1, 2, 3, 4]
+    # continuous was trained on seeds 0-2 only: not merged, and said so
+    assert "continuous" not in merged["methods"]
+    assert merged["dropped_methods"] == {"continuous": [a]}
+    for m in ("order", "iql_fz"):
+        c = merged["methods"][m]
+        for i in range(2):
+            for j in range(2):
+                xs = [v[m][s][i][j] for s in range(5)]
+                mean = sum(xs) / 5
+                se = math.sqrt(sum((x - mean) ** 2 for x in xs) / 4) / math.sqrt(5)
+                assert c["score_mean"][i][j] == pytest.approx(mean, rel=1e-12)
+                assert c["score_se"][i][j] == pytest.approx(se, rel=1e-12)
+                assert c["seed_stats"][i][j]["n"] == 5
+                # 5 values: the IQM keeps the middle 3
+                assert c["seed_stats"][i][j]["iqm"] == pytest.approx(np.mean(sorted(xs)[1:4]), rel=1e-12)
+
+
+def _overlap(d):
+    zeros = [[0.0, 0.0], [0.0, 0.0]]
+    d["train_seeds"] = [2, 3]
+    d["methods"] = {m: _curve({2: zeros, 3: zeros}) for m in d["methods"]}
+
+
+def _with_fixed(d):
+    d["fixed"] = {"mask": [1, 0], "hidden_share": 0.5, "hidden_factors": ["b"],
+                  "episodes_per_seed": 40, "methods": {}}
+
+
+@pytest.mark.parametrize("change, field", [
+    (_overlap, "training seed 2"),
+    (lambda d: d["methods"]["order"].update(ratios=[0.0, 0.7]), "methods.order.ratios"),
+    (lambda d: d["methods"]["iql_fz"].update(episodes_per_seed=20), "methods.iql_fz.episodes_per_seed"),
+    (lambda d: d.update(preset="paper"), "preset"),
+    (_with_fixed, "no fixed observation function"),
+])
+def test_refusals_name_file_and_field_exit_2_and_write_nothing(tmp_path, capsys, change, field):
+    v = _values()
+    a = _write(tmp_path, "a.json", _file([0, 1, 2], v))
+    bad = _file([3, 4], v)
+    change(bad)
+    b = _write(tmp_path, "b.json", bad)
+    out = tmp_path / "merged.json"
+    # the fixed-function case: the first file has none, the second has one
+    files = [b, a] if "no fixed" in field else [a, b]
+    assert merge_seeds.main([*files, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and field in err
+    assert (a in err) or (b in err)
+    assert not out.exists()
+
+
+def test_fixed_functions_must_match(tmp_path, capsys):
+    v = _values()
+    fixed = lambda seeds, mask: {"mask": mask, "hidden_share": 0.5, "hidden_factors": ["x"],
+                                 "episodes_per_seed": 80,
+                                 "methods": {"order": {**_curve({s: v["order"][s] for s in seeds}),
+                                                       "ratios": [0.5], "scenarios": ["fixed"]}}}
+    a = _write(tmp_path, "a.json", _file([0, 1, 2], v, fixed=fixed([0, 1, 2], [1, 0])))
+    b = _write(tmp_path, "b.json", _file([3, 4], v, fixed=fixed([3, 4], [0, 1])))
+    assert merge_seeds.main([a, b, "--out", str(tmp_path / "m.json")]) == 2
+    assert "fixed.mask" in capsys.readouterr().err
+    b = _write(tmp_path, "b.json", _file([3, 4], v, fixed=fixed([3, 4], [1, 0])))
+    assert merge_seeds.main([a, b, "--out", str(tmp_path / "m.json")]) == 0
+    merged = json.loads((tmp_path / "m.json").read_text())
+    assert sorted(merged["fixed"]["methods"]["order"]["per_seed_mean"], key=int) == ["0", "1", "2", "3", "4"]
