@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proxy-gate", type=float, default=None, metavar="G",
                    help="noise-aware ORDER policies only (ProxyConfig.corruption 'train'): an "
                         "observed factor keeps its reading's code unless its proxy head puts "
-                        "probability >= G on one code (0: every code from the heads, as trained)")
+                        "probability >= G on one code, then takes that code (0: every code "
+                        "from the heads, as trained); default out RUN_DIR/eval/<env>-gateG.json")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
     distributed.add_arguments(p)
     return p
@@ -395,7 +396,8 @@ def main(argv=None) -> int:
 
     full_methods = {m for m in methods if policy_io.full_state(loaded[m][2])}
     print(format_table(env_name, results, cfg.scenarios, cfg.ratios, full_methods))
-    out = Path(a.out) if a.out else Path(a.run_dir) / "eval" / f"{env_name}.json"
+    gate = "" if a.proxy_gate is None else f"-gate{a.proxy_gate:g}"    # not over the ungated file
+    out = Path(a.out) if a.out else Path(a.run_dir) / "eval" / f"{env_name}{gate}.json"
     doc = {
         "env": env_name, "command": " ".join([Path(sys.argv[0]).name] + list(argv if argv is not None else sys.argv[1:])),
         "physics": spec.physics.as_dict(), "devices": len(jax.devices()),

@@ -281,6 +281,7 @@ def with_proxy_gate(loaded: dict, gate: float) -> dict:
             continue
         new = json.loads(json.dumps(spec))
         new["configs"]["proxy"]["corruption_gate"] = float(gate)
+        new["corruption_gate"] = float(gate)      # outside configs: eval.py's JSON keeps it
         out[m] = (_build(new, f"{m} (spec.json with corruption_gate {gate:g})"), params, new)
         gated.append(m)
     if not gated:

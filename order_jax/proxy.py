@@ -34,8 +34,9 @@ observed factors enter as the codes of the corrupted readings, the cross-entropy
 factor (the target is still each factor's clean code), and at execution every factor's code
 comes from its head, since any reading might be wrong. Episode sequences only. With
 `corruption_gate` g > 0 (execution only, no retraining) an observed factor keeps its reading's
-code unless its head puts probability >= g on one code, so the head overrides a reading only
-when it is confident; g = 0 is "every code from the head", g above 1 never overrides.
+code unless its head puts probability >= g on one code, and then takes that code (the argmax),
+so the head overrides a reading only when it is confident; masked factors follow `execution`
+as always; g = 0 is "every code from the head", g above 1 never overrides.
 """
 
 from __future__ import annotations
@@ -500,8 +501,15 @@ def step(params, cfg: ProxyConfig, vq_params, vq_cfg, carry, obs, mask, prev_act
     true = true_indices(vq_params, vq_cfg, obs, mask)
     predicted = keep_reading(cfg, lg, mask)   # 1 = the reading's own code, 0 = from the head
     if key is not None and cfg.execution == "sample":
-        return sample_indices(key, lg, true, predicted), carry
-    return predict_indices(lg, true, predicted), carry
+        idx = sample_indices(key, lg, true, predicted)
+    else:
+        idx = predict_indices(lg, true, predicted)
+    if cfg.corruption == "train" and cfg.corruption_gate > 0.0:
+        # a reading the gate overrides takes the code its head is confident in (the argmax);
+        # masked factors keep the execution rule
+        overridden = jnp.logical_and(mask > 0, predicted == 0)
+        idx = jnp.where(overridden, jnp.argmax(lg, axis=-1).astype(jnp.int32), idx)
+    return idx, carry
 
 
 def represent(params, cfg, vq_params, vq_cfg, carry, obs, mask, prev_action, key=None):

@@ -98,3 +98,13 @@ def test_recorded_commands_name_no_machine_paths():
     cmd = "eval.py /srv/x/runs/quick --scenarios noise --out /srv/x/eval/s0.json --seeds 0,1"
     assert corruption_study.portable_command(cmd) == \
         "eval.py RUN_DIR --scenarios noise --out s0.json --seeds 0,1"
+
+
+def test_a_tagged_order_of_other_training_seeds_is_not_paired(tmp_path):
+    plain, tagged = tmp_path / "p.json", tmp_path / "t.json"
+    plain.write_text(json.dumps(_eval_doc(0, [40.0, 30.0], [45.0, 20.0])))
+    tagged.write_text(json.dumps(_eval_doc(1, [41.0, 36.0], [45.0, 20.0])))
+    out = tmp_path / "o.json"
+    assert corruption_study.main([str(plain), f"gate0.9={tagged}", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert "order_gate0.9" in d["methods"] and "order_gate0.9-order" not in d["paired"]

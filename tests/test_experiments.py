@@ -404,3 +404,23 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
             for j, eta in enumerate(c["ratios"]):
                 assert float(rows[(key, scen, eta)]["score_mean"]) == pytest.approx(
                     c["score_mean"][i][j], abs=1e-4)
+
+
+def test_a_config_written_before_a_field_existed_is_the_same_config(tmp_path):
+    cfg = phases.preset("quick", env="hopper")
+    old = cfg.to_dict()
+    for part in ("cont_proxy", "raw_proxy"):          # as written before corruption_gate existed
+        del old[part]["corruption_gate"]
+    assert old != cfg.to_dict()
+    assert phases.ExperimentConfig.complete(old) == cfg.to_dict()
+    old_ident = cfg.identity()
+    del old_ident["cont_proxy"]["corruption_gate"]
+    assert phases.ExperimentConfig.complete(old_ident) == cfg.identity()
+    # a value that differs stays different
+    assert phases.ExperimentConfig.complete(dict(old, fixed_seed=7)) != cfg.to_dict()
+    # an earlier train_extras call's summary is found through such a file
+    (tmp_path / "experiments_config.json").write_text(json.dumps(old))
+    (tmp_path / "experiments_summary.json").write_text(json.dumps({"methods": ["iql_r"]}))
+    assert phases._earlier_summary(tmp_path, cfg) == {"methods": ["iql_r"]}
+    (tmp_path / "experiments_config.json").write_text(json.dumps(dict(old, fixed_seed=7)))
+    assert phases._earlier_summary(tmp_path, cfg) == {}

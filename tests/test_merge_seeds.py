@@ -151,3 +151,36 @@ def test_fixed_functions_must_match(tmp_path, capsys):
     assert merge_seeds.main([a, b, "--out", str(tmp_path / "m.json")]) == 0
     merged = json.loads((tmp_path / "m.json").read_text())
     assert sorted(merged["fixed"]["methods"]["order"]["per_seed_mean"], key=int) == ["0", "1", "2", "3", "4"]
+
+
+def test_fixed_curves_seeds_and_ragged_grids_are_refused(tmp_path, capsys):
+    v = _values()
+    fixed = lambda seeds: {"mask": [1, 0], "hidden_share": 0.5, "hidden_factors": ["x"],  # noqa: E731
+                           "episodes_per_seed": 80,
+                           "methods": {"order": {**_curve({s: v["order"][s] for s in seeds}),
+                                                 "ratios": [0.5], "scenarios": ["fixed"]}}}
+    a = _write(tmp_path, "a.json", _file([0, 1, 2], v, fixed=fixed([0, 1, 2])))
+    # the second file's fixed curve holds seed 0, not its own seeds 3 and 4
+    b = _write(tmp_path, "b.json", _file([3, 4], v, fixed=fixed([0, 4])))
+    assert merge_seeds.main([a, b, "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err
+    assert f"{b}: fixed.methods.order.per_seed_mean has seeds [0, 4]" in err
+    ragged = _file([3, 4], v)
+    ragged["methods"]["order"]["per_seed_mean"]["4"] = [[1.0], [2.0, 3.0]]
+    b = _write(tmp_path, "b.json", ragged)
+    a = _write(tmp_path, "a.json", _file([0, 1, 2], v))
+    assert merge_seeds.main([a, b, "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "methods.order.per_seed_mean" in err and err.count("\n") == 0
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_sources_tell_two_runs_results_apart(tmp_path):
+    v = _values()
+    (tmp_path / "run1").mkdir(), (tmp_path / "run2").mkdir()
+    a = tmp_path / "run1" / "results.json"
+    b = tmp_path / "run2" / "results.json"
+    a.write_text(json.dumps(_file([0, 1, 2], v)))
+    b.write_text(json.dumps(_file([3, 4], v)))
+    merged = merge_seeds.merge([str(a), str(b)])
+    assert [s["file"] for s in merged["sources"]] == ["run1/results.json", "run2/results.json"]

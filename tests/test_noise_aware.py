@@ -177,3 +177,28 @@ def test_gated_acting_takes_the_head_only_where_it_is_confident():
     np.testing.assert_array_equal(idx, want)
     assert (p_max >= gate).any() and (p_max < gate).any()
     assert not np.array_equal(want, own) and not np.array_equal(want, head)   # the test can tell
+
+
+def test_gated_sampling_draws_masked_codes_and_takes_the_confident_code_of_a_reading():
+    vq_cfg, vq_params, _ = _setup()
+    data = _episodes_data()
+    cfg_t = proxy.ProxyConfig(**SMALL, window=6, corruption="train")
+    params = proxy.init(jax.random.PRNGKey(0), cfg_t, 3, 8, 2, 1)
+    obs, prev = data.observations[:6], jnp.zeros((6, 1))
+    mask = jnp.asarray(np.tile([1.0, 1.0, 0.0], (6, 1)))                       # factor 2 masked
+    carry = proxy.init_carry(cfg_t, 6)
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)
+    lg, _ = proxy.step_logits(params, cfg_t, vq_params, vq_cfg, carry, obs, mask, prev)
+    p_max = np.asarray(jax.nn.softmax(lg, -1)).max(-1)
+    gate = float(np.median(p_max[:, :2]))
+    cfg_g = proxy.ProxyConfig(**SMALL, window=6, corruption="train", corruption_gate=gate)
+    idx, _ = proxy.step(params, cfg_g, vq_params, vq_cfg, carry, obs, mask, prev, keys)
+    own, head = np.asarray(vq.encode_indices(vq_params, vq_cfg, obs)), np.asarray(lg).argmax(-1)
+    drawn = np.asarray(jax.vmap(lambda k, l: jax.random.categorical(k, l, axis=-1))(keys, lg))
+    idx = np.asarray(idx)
+    observed = np.asarray(mask) > 0
+    confident = p_max >= gate
+    np.testing.assert_array_equal(idx[observed & confident], head[observed & confident])
+    np.testing.assert_array_equal(idx[observed & ~confident], own[observed & ~confident])
+    np.testing.assert_array_equal(idx[~observed], drawn[~observed])            # Eq. (5) draws
+    assert (observed & confident).any() and (observed & ~confident).any()

@@ -112,6 +112,8 @@ def summarise(docs: list[tuple[str, dict]], tags=None) -> dict:
     for a, b in pairs([t for t in dict.fromkeys(tags) if t is not None]):
         if a in methods and b in methods:
             common = sorted(set(methods[a]["per_seed_mean"]) & set(methods[b]["per_seed_mean"]))
+            if not common:      # trained on other seeds: nothing to pair
+                continue
             diff = {s: [[x - y for x, y in zip(ra, rb)] for ra, rb in
                          zip(methods[a]["per_seed_mean"][s], methods[b]["per_seed_mean"][s])]
                     for s in common}

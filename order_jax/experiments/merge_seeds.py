@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from order_jax import atomic
@@ -44,11 +45,18 @@ def merge_curves(curves: Sequence[dict]) -> dict:
 
     per_seed = {}
     for c in curves:
+        twice = sorted(set(per_seed) & set(c["per_seed_mean"]), key=int)
+        if twice:
+            raise ValueError(f"per_seed_mean: training seed(s) {', '.join(twice)} in two curves")
         per_seed.update(c["per_seed_mean"])
     if len(per_seed) < 2:
-        raise ValueError("merge_curves: need two training seeds or more")
+        raise ValueError("per_seed_mean: need two training seeds or more")
     keys = sorted(per_seed, key=int)
-    means = np.stack([np.asarray(per_seed[k], dtype=np.float64) for k in keys])   # [n, S, E]
+    try:
+        means = np.stack([np.asarray(per_seed[k], dtype=np.float64) for k in keys])   # [n, S, E]
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"per_seed_mean: expected a [scenario][η] grid of numbers per seed, "
+                         f"all of one shape ({e})") from None
     first = curves[0]
     out = {"ratios": list(first["ratios"]), "scenarios": list(first["scenarios"]),
            "score_mean": means.mean(0).tolist(),
@@ -77,8 +85,26 @@ def _merge_methods(paths, groups: Sequence[dict], where: str) -> tuple[dict, dic
     for m in common:
         for field in SAME_CURVE:
             _check_same(paths, [g[m].get(field) for g in groups], f"{where}.{m}.{field}")
-        merged[m] = merge_curves([g[m] for g in groups])
+        try:
+            merged[m] = merge_curves([g[m] for g in groups])
+        except ValueError as e:
+            raise ValueError(f"{', '.join(paths)}: {where}.{m}.{e}") from None
     return merged, dropped
+
+
+def _check_seeds(path: str, group: dict, seeds, where: str) -> None:
+    for name, curve in group.items():
+        have = sorted(int(k) for k in curve["per_seed_mean"])
+        if have != sorted(seeds):
+            raise ValueError(f"{path}: {where}.{name}.per_seed_mean has seeds {have}, train_seeds "
+                             f"{sorted(seeds)}; expected the same")
+
+
+def _source_name(path: str) -> str:
+    """The file's name, with its folder's when it is a run's results.json (two runs' files
+    would otherwise read alike)."""
+    p = Path(path)
+    return f"{p.parent.name}/{p.name}" if p.name == "results.json" and p.parent.name else p.name
 
 
 def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
@@ -98,16 +124,14 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
             if s in seen:
                 raise ValueError(f"{p}: training seed {s} is also in {seen[s]}; expected disjoint seeds")
             seen[s] = p
-        for name, curve in f["methods"].items():
-            if sorted(map(int, curve["per_seed_mean"])) != sorted(seeds):
-                raise ValueError(f"{p}: methods.{name}.per_seed_mean has seeds "
-                                 f"{sorted(map(int, curve['per_seed_mean']))}, train_seeds {sorted(seeds)}")
+        _check_seeds(p, f["methods"], seeds, "methods")
+        _check_seeds(p, (f.get("fixed") or {}).get("methods") or {}, seeds, "fixed.methods")
     methods, dropped = _merge_methods(paths, [f["methods"] for f in files], "methods")
     out = {k: files[0][k] for k in SAME_TOP}
     out.update(train_seeds=sorted(seen), methods=methods,
                command=command_line("python -m order_jax.experiments.merge_seeds", argv),
                git_revision=git_revision(),
-               sources=[{"file": p.rsplit("/", 1)[-1], "train_seeds": f["train_seeds"],
+               sources=[{"file": _source_name(p), "train_seeds": f["train_seeds"],
                          **{k: f[k] for k in ("git_revision", "command", "note", "wall_seconds")
                             if k in f}} for p, f in zip(paths, files)])
     fixed = [f.get("fixed") for f in files]

@@ -101,6 +101,23 @@ class ExperimentConfig:
         d.pop("checkpoint_every")
         return d
 
+    @classmethod
+    def complete(cls, saved: dict) -> dict:
+        """A config dict written by an earlier version with every field added since (at any
+        depth) filled in at its default, so it compares equal to `to_dict()` / `identity()`
+        of the same config: a new field's default keeps the earlier behaviour."""
+        return _with_defaults(saved, cls().to_dict())
+
+
+def _with_defaults(saved, defaults):
+    if not (isinstance(saved, dict) and isinstance(defaults, dict)):
+        return saved
+    out = {k: _with_defaults(v, defaults.get(k)) for k, v in saved.items()}
+    for k, v in defaults.items():
+        if k not in out and k != "checkpoint_every":   # identity() leaves that one out
+            out[k] = v
+    return out
+
 
 def preset(name: str, env: str | None = None, **overrides) -> ExperimentConfig:
     """tiny (tests, smoke runs: seconds), quick (minutes on a 2-core CPU; every head, IQL_R
@@ -178,6 +195,8 @@ def _resumable(name: str, state, run_dir: Path, ident: dict, log: Callable):
         saved = json.loads(path.read_text()).get("ident")
     except (OSError, json.JSONDecodeError, AttributeError):
         saved = None
+    if isinstance(saved, dict) and isinstance(saved.get("config"), dict):
+        saved = dict(saved, config=ExperimentConfig.complete(saved["config"]))
     if saved != ident:
         if store.all_steps():
             log(f"[{name}] checkpoints in {store.folder} are from another config or seeds; starting over")
@@ -246,7 +265,7 @@ def _earlier_summary(run_dir: Path, exp_cfg: ExperimentConfig) -> dict:
     """The summary an earlier train_extras call left in run_dir with this same config, else {}."""
     summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
     try:
-        if json.loads(conf.read_text()) == exp_cfg.to_dict():
+        if ExperimentConfig.complete(json.loads(conf.read_text())) == exp_cfg.to_dict():
             return json.loads(summ.read_text())
     except (OSError, json.JSONDecodeError):
         pass

@@ -430,7 +430,8 @@ def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
     summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
     if summ.exists() and conf.exists():
         old = json.loads(summ.read_text())
-        if json.loads(conf.read_text()) == exp_cfg.to_dict() and set(methods) <= set(old["methods"]):
+        if (phases.ExperimentConfig.complete(json.loads(conf.read_text())) == exp_cfg.to_dict()
+                and set(methods) <= set(old["methods"])):
             log(f"[reproduce] {run_dir}: extra methods {methods} already trained, reusing them")
             return float(sum(old["wall_seconds"].values()))
     summary = phases.train_extras(cfg, exp_cfg, run_dir, methods=methods, log=log)
