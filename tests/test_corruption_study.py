@@ -108,3 +108,21 @@ def test_a_tagged_order_of_other_training_seeds_is_not_paired(tmp_path):
     assert corruption_study.main([str(plain), f"gate0.9={tagged}", "--out", str(out)]) == 0
     d = json.loads(out.read_text())
     assert "order_gate0.9" in d["methods"] and "order_gate0.9-order" not in d["paired"]
+
+
+def test_the_gate_table_labels_gates_and_shows_only_the_named_pairs(tmp_path):
+    from order_jax.experiments import report
+
+    files = {}
+    for tag, scores in ((None, [40.0, 30.0]), ("noise_aware", [10.0, 9.0]), ("gate0.6", [38.0, 33.0])):
+        f = tmp_path / f"{tag}.json"
+        f.write_text(json.dumps(_eval_doc(1, scores, [45.0, 20.0])))
+        files[tag] = f
+    out = tmp_path / "o.json"
+    assert corruption_study.main([str(files[None]), f"noise_aware={files['noise_aware']}",
+                                  f"gate0.6={files['gate0.6']}", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = report._corruption_table(lambda path: doc, "x.json", pairs=("order_gate0.6-order",)).splitlines()
+    assert "| noise | ORDER, noise-aware proxy, gate 0.6 | 38.0 ± 1.0 | 33.0 ± 2.0 |" in rows
+    assert "| noise | gate 0.6 − plain ORDER, seed-paired | -2.0 | 3.0 |" in rows
+    assert not any("noise-aware − plain ORDER" in r for r in rows)

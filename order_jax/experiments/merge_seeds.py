@@ -20,6 +20,7 @@ would be read as the five-seed number). Each source's revision, command and note
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -164,7 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    atomic.write_json(a.out, merged, indent=1)
+    # in the sources' order (methods as reproduce lists them), not sorted
+    atomic.write_text(a.out, json.dumps(merged, indent=1))
     n = len(merged["train_seeds"])
     print(f"wrote {a.out}: {len(merged['methods'])} methods over {n} training seeds "
           f"{merged['train_seeds']}" + (f"; dropped (not in every file): "

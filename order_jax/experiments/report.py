@@ -772,25 +772,36 @@ CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL or
                   "order_noise_aware-order": "noise-aware − plain ORDER, seed-paired"}
 
 
-def _corruption_table(read, name: str, sym: str = "s") -> str:
-    """Methods (and seed-paired differences) × strengths (`sym` s, or η for mask scenarios)
-    per scenario of a corruption_study file."""
+def _corrupt_label(name: str) -> str:
+    """CORRUPT_LABELS, and the gated noise-aware ORDERs (`order_gate<G>`) and their pairs."""
+    if name in CORRUPT_LABELS:
+        return CORRUPT_LABELS[name]
+    m = re.fullmatch(r"order_gate([0-9.]+)(-order)?", name)
+    if m:
+        return (f"gate {m.group(1)} − plain ORDER, seed-paired" if m.group(2)
+                else f"ORDER, noise-aware proxy, gate {m.group(1)}")
+    return name
+
+
+def _corruption_table(read, name: str, sym: str = "s", pairs: Sequence[str] | None = None) -> str:
+    """Methods (and seed-paired differences: all, or those named in `pairs`) × strengths
+    (`sym` s, or η for mask scenarios) per scenario of a corruption_study file."""
     src = str(RESULTS / name)
     d = read(src)
     methods = _field(d, "methods", where=src)
     strengths = _field(d, "ratios", where=src)
     E = len(strengths)
+    shown = {k: p for k, p in d["paired"].items() if pairs is None or k in pairs}
 
     def cells(mean, se, i):
         return [f"{mean[i][j]:.1f}" if se is None else _pm(mean[i][j], se[i][j]) for j in range(E)]
 
-    rows = [["clean", CORRUPT_LABELS.get(m, m), _pm(c["score_mean"][0][0], c["score_se"][0][0])]
+    rows = [["clean", _corrupt_label(m), _pm(c["score_mean"][0][0], c["score_se"][0][0])]
             + [""] * (E - 1) for m, c in methods.items() if c["full_state"]]
     for i, scen in enumerate(_field(d, "scenarios", where=src)):
-        rows += [[scen, CORRUPT_LABELS.get(m, m)] + cells(c["score_mean"], c["score_se"], i)
+        rows += [[scen, _corrupt_label(m)] + cells(c["score_mean"], c["score_se"], i)
                  for m, c in methods.items() if not c["full_state"]]
-        rows += [[scen, CORRUPT_LABELS.get(k, k)] + cells(p["mean"], p["se"], i)
-                 for k, p in d["paired"].items()]
+        rows += [[scen, _corrupt_label(k)] + cells(p["mean"], p["se"], i) for k, p in shown.items()]
     return markdown(["scenario", "method"] + [f"{sym}={s:g}" for s in strengths], rows)
 
 
@@ -800,6 +811,15 @@ def corrupt_hopper_quick(read) -> str:
 
 def corrupt_noise_aware(read) -> str:
     return _corruption_table(read, NOISE_AWARE_FILE)
+
+
+GATE_FILE = "corrupt-noise-aware-gate-hopper-quick.json"
+
+
+def corrupt_noise_aware_gate(read) -> str:
+    """The gated noise-aware ORDER beside plain ORDER and the ungated variant; the pairs are
+    each gate against plain ORDER."""
+    return _corruption_table(read, GATE_FILE, pairs=("order_gate0.6-order", "order_gate0.9-order"))
 
 
 PROFILE_FILES = ("profile_phases_quick.json", "profile_phases_paper.json")
@@ -952,6 +972,7 @@ TABLES: dict[str, Table] = {
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
+    **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
@@ -959,6 +980,7 @@ TABLES: dict[str, Table] = {
        for name, f in MAZE_IQL_SETTINGS.items()},
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _iql_curve(str(RESULTS / f)))
        for name, f in HALFCHEETAH_IQL_CURVES.items()},
+    "readme-claims-hopper": Table("README.md", (str(RESULTS / CLAIMS_FILE),), readme_claims),
     "claims-quick": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_matrix),
     "claims-quick-comparisons": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_comparisons),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
@@ -968,6 +990,7 @@ TABLES: dict[str, Table] = {
     "multihost-params": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
                               multihost_params),
     "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
+    "corrupt-noise-aware-gate": Table("docs/RESULTS.md", (str(RESULTS / GATE_FILE),), corrupt_noise_aware_gate),
     "corrupt-noise-aware": Table("docs/RESULTS.md", (str(RESULTS / NOISE_AWARE_FILE),), corrupt_noise_aware),
 }
 
