@@ -80,16 +80,21 @@ def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
     assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]
 
 
-def test_every_tagged_order_is_paired_with_the_plain_one(tmp_path):
-    files = {}
-    for tag, scores in ((None, [40.0, 30.0]), ("noise_aware", [41.0, 36.0]), ("gate0.9", [38.0, 33.0])):
+def _tagged_study(tmp_path, runs) -> dict:
+    """corruption_study over one eval file per (tag, ORDER scores) of training seed 1, the
+    first untagged; returns the summary."""
+    args = []
+    for tag, scores in runs:
         f = tmp_path / f"{tag}.json"
         f.write_text(json.dumps(_eval_doc(1, scores, [45.0, 20.0])))
-        files[tag] = f
+        args.append(str(f) if tag is None else f"{tag}={f}")
     out = tmp_path / "o.json"
-    assert corruption_study.main([str(files[None]), f"noise_aware={files['noise_aware']}",
-                                  f"gate0.9={files['gate0.9']}", "--out", str(out)]) == 0
-    d = json.loads(out.read_text())
+    assert corruption_study.main(args + ["--out", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_every_tagged_order_is_paired_with_the_plain_one(tmp_path):
+    d = _tagged_study(tmp_path, ((None, [40.0, 30.0]), ("noise_aware", [41.0, 36.0]), ("gate0.9", [38.0, 33.0])))
     assert list(d["paired"]) == ["order-iql_fz", "order_noise_aware-order", "order_gate0.9-order"]
     assert d["paired"]["order_gate0.9-order"]["mean"] == [[-2.0, 3.0]]
 
@@ -113,15 +118,7 @@ def test_a_tagged_order_of_other_training_seeds_is_not_paired(tmp_path):
 def test_the_gate_table_labels_gates_and_shows_only_the_named_pairs(tmp_path):
     from order_jax.experiments import report
 
-    files = {}
-    for tag, scores in ((None, [40.0, 30.0]), ("noise_aware", [10.0, 9.0]), ("gate0.6", [38.0, 33.0])):
-        f = tmp_path / f"{tag}.json"
-        f.write_text(json.dumps(_eval_doc(1, scores, [45.0, 20.0])))
-        files[tag] = f
-    out = tmp_path / "o.json"
-    assert corruption_study.main([str(files[None]), f"noise_aware={files['noise_aware']}",
-                                  f"gate0.6={files['gate0.6']}", "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    doc = _tagged_study(tmp_path, ((None, [40.0, 30.0]), ("noise_aware", [10.0, 9.0]), ("gate0.6", [38.0, 33.0])))
     rows = report._corruption_table(lambda path: doc, "x.json", pairs=("order_gate0.6-order",)).splitlines()
     assert "| noise | ORDER, noise-aware proxy, gate 0.6 | 38.0 ± 1.0 | 33.0 ± 2.0 |" in rows
     assert "| noise | gate 0.6 − plain ORDER, seed-paired | -2.0 | 3.0 |" in rows
