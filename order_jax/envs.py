@@ -149,9 +149,10 @@ ENV_SPECS: dict[str, EnvSpec] = {
         termination=("terminates when unhealthy: healthy iff 0.8 < torso z < 2.0 and "
                      "-1 < qpos[2] < 1; truncated at 1000 steps"),
         d4rl_random=1.629008, d4rl_expert=4592.3,
-        physics=FAST,
-        physics_note=("iterations 1 / ls 4: PPO trains under it without NaN; "
-                      "same speed/fidelity trade as hopper"),
+        physics=MJX_DEFAULT,
+        physics_note=("default MJX options (iterations 4 / ls 50): SAC under iterations 1 / "
+                      "ls 4 stayed at 4-8 normalised for 300k steps; under these a SAC run "
+                      "reached D4RL's medium level (docs/DATASETS.md)"),
         dt=0.008,
     ),
     "halfcheetah": EnvSpec(

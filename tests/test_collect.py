@@ -278,7 +278,7 @@ def test_score_cli_last_line(tmp_path, capsys):
                          str(tmp_path)]) == 2
 
 
-def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800.0)):
+def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800.0), run_seed=0):
     """A SAC run directory as `collect train` leaves it (config, actor checkpoints, curve,
     replay files), with untrained hopper-sized actors and a synthetic replay."""
     import json
@@ -293,7 +293,7 @@ def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800
     os.makedirs(os.path.join(run_dir, "ckpt"))
     os.makedirs(os.path.join(run_dir, "replay"))
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(sac.run_config("hopper", 0, st, spec.physics.as_dict()), f)
+        json.dump(sac.run_config("hopper", run_seed, st, spec.physics.as_dict()), f)
     rng = np.random.default_rng(0)
     lines = []
     for i, (s, r) in enumerate(zip(steps, returns)):
@@ -349,7 +349,7 @@ def test_export_of_a_sac_run_loads_back(tmp_path):
     from order_jax.data import behaviour
 
     run = str(tmp_path / "run")
-    _fake_sac_run(run)
+    _fake_sac_run(run, run_seed=7)
     src = collect._policy_source("hopper", "medium", run_dir=run, policies=None, seed=0,
                                  settings=None, no_train=True, medium_fraction=1 / 3,
                                  medium_return=None, medium_step=None, log=lambda s: None)
@@ -357,6 +357,7 @@ def test_export_of_a_sac_run_loads_back(tmp_path):
     pol = behaviour.load_behaviour("hopper", "expert", str(tmp_path / "pol"))
     assert pol.info["trainer"] == "sac" and pol.info["step"] == 3000
     assert pol.info["eval_return"] == 2800.0 and pol.info["sac"]["batch_size"] == 256
+    assert pol.info["seed"] == 7          # the run's training seed, not the recording seed 0
     with open(os.path.join(run, "ckpt", "step_0000003000.msgpack"), "rb") as a, \
             open(tmp_path / "pol" / "hopper-expert.msgpack", "rb") as b:
         assert a.read() == b.read()

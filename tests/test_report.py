@@ -147,11 +147,15 @@ def test_the_datasets_table_joins_its_files_under_one_header():
                 "mean_return": ret, "stderr_return": 1.0, "normalized": 10.0, "recording_wall_s": 5.0,
                 "parts": [{"role": level, "checkpoint_step": 7}]}
 
-    files = {report.D4RL_SIZE_FILES[0]: {"datasets": [ds("hopper", "medium", 100.0)]},
-             report.D4RL_SIZE_FILES[1]: {"datasets": [ds("halfcheetah", "expert", 200.0),
-                                                      {**ds("halfcheetah", "medium-replay", 50.0),
-                                                       "parts": [{"n": 1000, "replay_steps": [0, 1000]}]}]}}
+    by_env = {"hopper": [ds("hopper", "medium", 100.0)], "walker2d": [ds("walker2d", "medium", 150.0)],
+              "halfcheetah": [ds("halfcheetah", "expert", 200.0),
+                              {**ds("halfcheetah", "medium-replay", 50.0),
+                               "parts": [{"n": 1000, "replay_steps": [0, 1000]}]}]}
+    assert [n.split("-")[1] for n in report.D4RL_SIZE_FILES] == ["hopper", "walker2d", "halfcheetah"]
+    files = {n: {"datasets": by_env[n.split("-")[1]]} for n in report.D4RL_SIZE_FILES}
     lines = report.datasets_d4rl_size(lambda p: files[Path(p).name]).splitlines()
-    assert len(lines) == 5 and lines[0].startswith("| env | level |") and lines[1].startswith("|---|")
-    assert [line.split(" | ")[1] for line in lines[2:]] == ["medium", "expert", "medium-replay"]
-    assert lines[4].endswith("| the run's replay, env steps 0–1,000 |")
+    assert len(lines) == 6 and lines[0].startswith("| env | level |") and lines[1].startswith("|---|")
+    assert [line.split(" | ")[0:2] for line in lines[2:]] == [
+        ["| hopper", "medium"], ["| walker2d", "medium"], ["| halfcheetah", "expert"],
+        ["| halfcheetah", "medium-replay"]]
+    assert lines[5].endswith("| the run's replay, env steps 0–1,000 |")

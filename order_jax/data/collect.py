@@ -231,6 +231,12 @@ def _export(env: str, src: dict, folder: str, seed: int, log) -> None:
 
     spec = get_spec(env)
     trainer, settings_d = src["trainer"], src["settings"]
+    # the training run's own seed (its config.json), not this call's recording seed
+    try:
+        with open(os.path.join(src["run_dir"], "config.json")) as f:
+            seed = int(json.load(f).get("seed", seed))
+    except (OSError, ValueError, TypeError):
+        pass
     for role, c in (("medium", src["chosen"]["medium"]), ("expert", src["chosen"]["best"])):
         p = os.path.join(folder, f"{env}-{role}.msgpack")
         info = {"env": env, "role": role, "trainer": trainer, trainer: settings_d,

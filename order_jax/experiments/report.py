@@ -126,7 +126,8 @@ def _datasets(read, src: str) -> str:
                      "normalised", "recording wall (s)", "policies (step: part's return)"], rows)
 
 
-D4RL_SIZE_FILES = ("datasets-hopper-d4rl-size.json", "datasets-halfcheetah-d4rl-size.json")
+D4RL_SIZE_FILES = ("datasets-hopper-d4rl-size.json", "datasets-walker2d-d4rl-size.json",
+                   "datasets-halfcheetah-d4rl-size.json")
 
 
 def datasets_d4rl_size(read) -> str:
@@ -143,8 +144,8 @@ def datasets_embedded(read) -> str:
     return _datasets(read, str(RESULTS / "datasets-embedded-hopper-medium.json"))
 
 
-SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json", "score-halfcheetah-medium.json",
-               "score-halfcheetah-expert.json")
+SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json", "score-walker2d-medium.json",
+               "score-halfcheetah-medium.json", "score-halfcheetah-expert.json")
 
 
 def shipped_scores(read) -> str:
