@@ -68,29 +68,24 @@ def test_files_of_different_sweeps_or_a_repeated_seed_are_refused(tmp_path, caps
     assert "given twice" in capsys.readouterr().err
 
 
-def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
-    plain, tagged = tmp_path / "p.json", tmp_path / "t.json"
-    plain.write_text(json.dumps(_eval_doc(1, [40.0, 30.0], [45.0, 20.0])))
-    tagged.write_text(json.dumps(_eval_doc(1, [41.0, 36.0], [45.0, 20.0])))
-    out = tmp_path / "o.json"
-    assert corruption_study.main([str(plain), f"noise_aware={tagged}", "--out", str(out)]) == 0
-    d = json.loads(out.read_text())
-    assert {"order", "order_noise_aware", "iql_fz_noise_aware"} <= set(d["methods"])
-    assert d["train_seeds"] == [1]
-    assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]
-
-
 def _tagged_study(tmp_path, runs) -> dict:
-    """corruption_study over one eval file per (tag, ORDER scores) of training seed 1, the
-    first untagged; returns the summary."""
+    """corruption_study over one eval file per (tag, ORDER scores[, training seed, default 1]),
+    the first untagged; returns the summary."""
     args = []
-    for tag, scores in runs:
+    for tag, scores, *seed in runs:
         f = tmp_path / f"{tag}.json"
-        f.write_text(json.dumps(_eval_doc(1, scores, [45.0, 20.0])))
+        f.write_text(json.dumps(_eval_doc(seed[0] if seed else 1, scores, [45.0, 20.0])))
         args.append(str(f) if tag is None else f"{tag}={f}")
     out = tmp_path / "o.json"
     assert corruption_study.main(args + ["--out", str(out)]) == 0
     return json.loads(out.read_text())
+
+
+def test_a_tag_names_another_runs_methods_and_pairs_them(tmp_path):
+    d = _tagged_study(tmp_path, ((None, [40.0, 30.0]), ("noise_aware", [41.0, 36.0])))
+    assert {"order", "order_noise_aware", "iql_fz_noise_aware"} <= set(d["methods"])
+    assert d["train_seeds"] == [1]
+    assert d["paired"]["order_noise_aware-order"]["mean"] == [[1.0, 6.0]]
 
 
 def test_every_tagged_order_is_paired_with_the_plain_one(tmp_path):
@@ -106,12 +101,7 @@ def test_recorded_commands_name_no_machine_paths():
 
 
 def test_a_tagged_order_of_other_training_seeds_is_not_paired(tmp_path):
-    plain, tagged = tmp_path / "p.json", tmp_path / "t.json"
-    plain.write_text(json.dumps(_eval_doc(0, [40.0, 30.0], [45.0, 20.0])))
-    tagged.write_text(json.dumps(_eval_doc(1, [41.0, 36.0], [45.0, 20.0])))
-    out = tmp_path / "o.json"
-    assert corruption_study.main([str(plain), f"gate0.9={tagged}", "--out", str(out)]) == 0
-    d = json.loads(out.read_text())
+    d = _tagged_study(tmp_path, ((None, [40.0, 30.0], 0), ("gate0.9", [41.0, 36.0], 1)))
     assert "order_gate0.9" in d["methods"] and "order_gate0.9-order" not in d["paired"]
 
 

@@ -6,7 +6,8 @@ Why: a comparison grows seed by seed (three training seeds in one call, two more
 on another machine), and the paper's protocol is five. Every statistic of a reproduce file is a
 function of its per-seed means (`per_seed_mean`: each training seed's mean over its episodes),
 so the merged file recomputes them from the union of those: the mean and standard error over
-training seeds (`reproduce.aggregate`'s definitions) and `seed_stats` (`reproduce.seed_statistics`).
+training seeds (`reproduce.mean_se_over_seeds`, as `reproduce.aggregate` computes them) and
+`seed_stats` (`reproduce.seed_statistics`).
 
 The files must describe the same experiment, or the union is not a sample of one thing: the same
 env, preset, dataset, codebook sizes, and per method the same missing ratios, scenarios, episodes
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -59,9 +59,9 @@ def merge_curves(curves: Sequence[dict]) -> dict:
         raise ValueError(f"per_seed_mean: expected a [scenario][η] grid of numbers per seed, "
                          f"all of one shape ({e})") from None
     first = curves[0]
+    mean, se = reproduce.mean_se_over_seeds(means)
     out = {"ratios": list(first["ratios"]), "scenarios": list(first["scenarios"]),
-           "score_mean": means.mean(0).tolist(),
-           "score_se": (means.std(0, ddof=1) / math.sqrt(len(keys))).tolist(),
+           "score_mean": mean.tolist(), "score_se": se.tolist(),
            "per_seed_mean": {k: per_seed[k] for k in keys}, "se_over": "training seeds",
            "episodes_per_seed": first["episodes_per_seed"], "episode_length": first["episode_length"],
            "eval_wall_s": float(sum(c.get("eval_wall_s", 0.0) for c in curves))}

@@ -138,15 +138,22 @@ def aggregate(per_seed: dict) -> dict:
     first = results[0]
     means = np.stack([r.score_mean for r in results])                       # [n, S, E]
     if len(results) > 1:
-        se, over = means.std(0, ddof=1) / math.sqrt(len(results)), "training seeds"
+        mean, se = mean_se_over_seeds(means)
+        over = "training seeds"
     else:
-        se, over = first.score_se, "episodes"
+        mean, se, over = means.mean(0), first.score_se, "episodes"
     return {"ratios": list(first.config.ratios), "scenarios": list(first.config.scenarios),
-            "score_mean": means.mean(0).tolist(), "score_se": np.asarray(se).tolist(),
+            "score_mean": mean.tolist(), "score_se": np.asarray(se).tolist(),
             "per_seed_mean": {str(s): r.score_mean.tolist() for s, r in per_seed.items()},
             "se_over": over, "episodes_per_seed": int(first.config.episodes),
             "episode_length": int(first.episode_length),
             "eval_wall_s": float(sum(r.timings["compile_s"] + r.timings["run_s"] for r in results))}
+
+
+def mean_se_over_seeds(means):
+    """(mean, standard error) over axis 0 of per-seed means [n >= 2, ...]: sample std
+    (ddof 1) / sqrt(n). Every curve's score_mean / score_se over training seeds."""
+    return means.mean(0), means.std(0, ddof=1) / math.sqrt(means.shape[0])
 
 
 def seed_statistics(curve: dict, **bootstrap) -> list:
