@@ -181,3 +181,38 @@ def test_linear_explains_on_hand_cases():
     assert deviations.linear_explains(x, np.stack([2 * x + 1], 1)) == pytest.approx(1.0)
     # x on f = x² over x = 0..3: R² = cov(x, f)² / (var x · var f) = 15² / (5 · 49) by hand
     assert deviations.linear_explains(x, np.stack([x**2], 1)) == pytest.approx(225 / 245)
+
+
+def test_train_from_a_run_of_another_env_trains_on_its_env_and_data(tmp_path, monkeypatch, capsys):
+    # A walker2d source (e.g. reproduce's OUT/main): the variant's config takes the source's env
+    # and dataset, so the reused vq and head pass reuse_phases' check and the proxy trains on the
+    # same data; a conflicting --env is refused before anything is written.
+    from order_jax import config, pipeline
+
+    src_cfg = config.preset("quick", seeds=(0, 1), env="walker2d", dataset="w.hdf5")
+    src = _fake_run(tmp_path, "src", src_cfg)
+    seen = {}
+
+    def fake_train(cfg, out, resume, log, phases):
+        seen.update(cfg=cfg, out=out, resume=resume, phases=phases)
+        return {"policies": []}
+
+    monkeypatch.setattr(pipeline, "train", fake_train)
+    bad = tmp_path / "bad"
+    rc = deviations.main(["train", "noise_aware", "--seeds", "0,1", "--out", str(bad), "--from", str(src),
+                          "--reuse", "vq,head", "--env", "hopper"])
+    assert rc == 2 and not bad.exists() and not seen
+    assert "--env hopper" in capsys.readouterr().err
+    rc = deviations.main(["train", "noise_aware", "--seeds", "0,1", "--out", str(tmp_path / "none"),
+                          "--from", str(tmp_path / "missing"), "--reuse", "vq,head"])
+    assert rc == 2 and not (tmp_path / "none").exists()
+    out = tmp_path / "na"
+    rc = deviations.main(["train", "noise_aware", "--seeds", "0,1", "--out", str(out), "--from", str(src),
+                          "--reuse", "vq,head"])
+    assert rc == 0
+    assert (seen["cfg"].env, seen["cfg"].dataset) == ("walker2d", "w.hdf5")
+    assert seen["cfg"].proxy.corruption == "train" and src_cfg.proxy.corruption != "train"
+    assert seen["phases"] == ("proxy",) and seen["resume"]
+    assert (out / "checkpoints" / "head" / "1" / "marker").read_text() == "src/head"
+    saved = json.loads((out / "config.json").read_text())
+    assert (saved["env"], saved["dataset"]) == ("walker2d", "w.hdf5")

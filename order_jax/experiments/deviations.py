@@ -1,7 +1,7 @@
 """The measurements behind docs/RESULTS.md "Deviations from the paper": one run per setting.
 
     python -m order_jax.experiments.deviations train VARIANT --out DIR [--seeds 0,1,2]
-        [--from RUN_DIR --reuse vq[,head,...]] [--phases P[,P...]]
+        [--env ENV --dataset FILE] [--from RUN_DIR --reuse vq[,head,...]] [--phases P[,P...]]
     python -m order_jax.experiments.deviations eval DIR [DIR ...] --out FILE.json
         [--seeds 0,1,2] [--episodes 10] [--ratios 0,0.5]
     python -m order_jax.experiments.deviations positions DIR [DIR ...] --out FILE.json
@@ -29,7 +29,10 @@ candidates for closing the gap between the head on z and the head on Σ(z) (`HEA
   decoded_long    the head on Σ(z) with head_long's 60k updates (the budget's effect on the
                   other input, so the two inputs are compared at both budgets).
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
-trains them identically (checked: the phase configs must be equal), so only the rest trains.
+trains them identically (checked: the phase configs must be equal), so only the rest trains;
+the variant then trains on the source's env and dataset (a train.py or reproduce run of any
+env: e.g. reproduce's OUT/main). Without --from, --env and --dataset pick them as in train.py
+(default: hopper on the embedded data).
 The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
 ways on the same policies (methods "order" and "order_argmax") and the oracle.
 
@@ -77,12 +80,12 @@ EVAL_METHODS = ("oracle", "order", "order_argmax")
 POSITION_EDGES = (0, 32, 100, 300, 1000)
 
 
-def variant_config(name: str, seeds, preset: str = "quick"):
+def variant_config(name: str, seeds, preset: str = "quick", env: str = "hopper", dataset: str = "default"):
     from order_jax import config
 
     if name not in VARIANTS:
         raise ValueError(f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
-    cfg = config.preset(preset, seeds=tuple(seeds))
+    cfg = config.preset(preset, seeds=tuple(seeds), env=env, dataset=dataset)
     subs = {k: dataclasses.replace(getattr(cfg, k), **v) for k, v in VARIANTS[name].items()}
     return dataclasses.replace(cfg, **subs)
 
@@ -127,7 +130,21 @@ def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
 def cmd_train(a) -> int:
     from order_jax import pipeline
 
-    cfg = variant_config(a.variant, a.seeds)
+    env, dataset = a.env or "hopper", a.dataset or "default"
+    if a.source:
+        # The reused phases were trained on the source's data, so the rest trains on it too.
+        if not (Path(a.source) / pipeline.CONFIG_FILE).is_file():
+            print(f"deviations train: --from {a.source}: no {pipeline.CONFIG_FILE} there "
+                  f"(expected a train.py or reproduce run directory)", file=sys.stderr)
+            return 2
+        src, _ = pipeline.read_run_config(Path(a.source))
+        for flag, mine, theirs in (("--env", a.env, src.env), ("--dataset", a.dataset, src.dataset)):
+            if mine is not None and mine != theirs:
+                print(f"deviations train: {flag} {mine} differs from {a.source}/config.json's {theirs!r}; "
+                      f"drop it to train on the source's", file=sys.stderr)
+                return 2
+        env, dataset = src.env, src.dataset
+    cfg = variant_config(a.variant, a.seeds, env=env, dataset=dataset)
     out = Path(a.out)
     resume = a.resume
     if a.source:
@@ -415,6 +432,8 @@ def main(argv=None) -> int:
     t.add_argument("variant", choices=list(VARIANTS))
     t.add_argument("--out", required=True)
     t.add_argument("--seeds", type=_ints, default=[0, 1, 2])
+    t.add_argument("--env", default=None, help="as train.py's (default hopper, or the --from run's)")
+    t.add_argument("--dataset", default=None, help="as train.py's (default the embedded data, or the --from run's)")
     t.add_argument("--from", dest="source", default=None)
     t.add_argument("--reuse", type=lambda s: tuple(x for x in s.split(",") if x), default=())
     t.add_argument("--phases", type=lambda s: tuple(x for x in s.split(",") if x), default=None)
