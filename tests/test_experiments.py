@@ -382,6 +382,14 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     results = reproduce.run(a, env=ToyEnv(), log=lambda m: None)
     written = json.loads((out / "results.json").read_text())
     assert written == json.loads(json.dumps(results))
+    # provenance: the checkout's commit (as git itself reports it) and the data the run recorded
+    import subprocess
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(reproduce.__file__).parent,
+                          capture_output=True, text=True).stdout.strip()
+    assert written["git_revision"].split("+")[0] == head
+    assert written["dataset_fingerprint"] == json.loads((out / "main" / "config.json").read_text())["dataset_fingerprint"]
+    assert written["dataset_fingerprint"]["transitions"] == 960
     for name in ("results.csv", "results.md", "fig4_5.png", "fig6d.png"):
         assert (out / name).stat().st_size > 0, name
     assert set(written["methods"]) >= {"order", "oracle", "iql_fz", "iql_fa", "iql_r", "order_k5"}

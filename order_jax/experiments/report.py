@@ -491,6 +491,7 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
+REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
 
 
 def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
@@ -974,6 +975,7 @@ TABLES: dict[str, Table] = {
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
+    **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),

@@ -18,7 +18,8 @@ episodes when only one seed is given; the JSON says which).
 
 Writes OUT/results.json (everything, per-seed means included, and per cell `seed_stats`:
 mean, s.e., interquartile mean and their bootstrap intervals over training seeds, see
-experiments/stats.py), OUT/results.csv,
+experiments/stats.py; the command, the git revision the call started from and the main run's
+dataset fingerprint), OUT/results.csv,
 OUT/fig4_5.png (Figure 4 = dynamic panel, Figure 5 = reduction panel: order, iql_fa, iql_fz,
 iql_r, iql_r_fixed), OUT/fig6bc.png (discrete vs continuous vs raw, both scenarios) and
 OUT/fig6d.png (score averaged over η vs K, per scenario), and OUT/results.md (the same numbers
@@ -449,10 +450,13 @@ def run(a, env=None, log=print) -> dict:
     """Trains (or reuses) and evaluates everything `a` (parsed args) asks for; writes outputs."""
     import jax
 
-    from order_jax import config, envs, evaluate
+    from order_jax import config, envs, evaluate, pipeline
     from order_jax.experiments import phases
 
     t0 = time.time()
+    # The revision the call starts from: training and evaluation run that code even if the
+    # checkout moves on while they do.
+    git_rev = revision.git_revision()
     out = Path(a.out or f"runs/reproduce-{a.env}-{a.preset}")
     seeds = tuple(a.seeds)
     base = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds)
@@ -514,6 +518,9 @@ def run(a, env=None, log=print) -> dict:
                "default_codebook_size": default_k, "codebook_size_of": size_of,
                "command": revision.command_line("python -m order_jax.experiments.reproduce",
                                                 getattr(a, "argv", [])),
+               "git_revision": git_rev,
+               # what the main run was trained on (its config.json's record; None if absent)
+               "dataset_fingerprint": pipeline.read_run_config(out / "main")[1],
                "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods,
                "fixed": fixed}
     written = write_outputs(results, out, a.env)
