@@ -216,3 +216,12 @@ def test_train_from_a_run_of_another_env_trains_on_its_env_and_data(tmp_path, mo
     assert (out / "checkpoints" / "head" / "1" / "marker").read_text() == "src/head"
     saved = json.loads((out / "config.json").read_text())
     assert (saved["env"], saved["dataset"]) == ("walker2d", "w.hdf5")
+    # Interrupted, then continued: the same command again, or --resume alone, resumes that run on
+    # walker2d (not the options' hopper default) without copying the reused phases again.
+    (out / "checkpoints" / "head" / "1" / "marker").write_text("trained here")
+    for argv in (["--from", str(src), "--reuse", "vq,head"], ["--resume", "--phases", "proxy"]):
+        seen.clear()
+        assert deviations.main(["train", "noise_aware", "--seeds", "0,1", "--out", str(out), *argv]) == 0
+        assert (seen["cfg"].env, seen["cfg"].dataset, seen["resume"]) == ("walker2d", "w.hdf5", True)
+        assert (out / "checkpoints" / "head" / "1" / "marker").read_text() == "trained here"
+    assert deviations.main(["train", "noise_aware", "--out", str(out), "--resume", "--env", "hopper"]) == 2

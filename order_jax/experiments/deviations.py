@@ -31,8 +31,9 @@ candidates for closing the gap between the head on z and the head on Σ(z) (`HEA
 `--from RUN_DIR --reuse PHASES` copies those phases' checkpoints from a run whose config
 trains them identically (checked: the phase configs must be equal), so only the rest trains;
 the variant then trains on the source's env and dataset (a train.py or reproduce run of any
-env: e.g. reproduce's OUT/main). Without --from, --env and --dataset pick them as in train.py
-(default: hopper on the embedded data).
+env: e.g. reproduce's OUT/main), and the same command again continues the run after an
+interruption. `--resume` continues DIR on its own env and dataset. Otherwise --env and
+--dataset pick them as in train.py (default: hopper on the embedded data).
 The execution rule (sample / argmax) changes nothing in training: `eval` evaluates ORDER both
 ways on the same policies (methods "order" and "order_argmax") and the oracle.
 
@@ -130,25 +131,31 @@ def reuse_phases(cfg, run_dir: Path, source: Path, phases) -> None:
 def cmd_train(a) -> int:
     from order_jax import pipeline
 
+    out = Path(a.out)
+    # Where env and dataset come from: the --from run (the reused phases were trained on its
+    # data, so the rest trains on it too), else the run being resumed, else the options.
+    started = (out / pipeline.CONFIG_FILE).is_file()
+    origin = Path(a.source) if a.source else (out if a.resume and started else None)
     env, dataset = a.env or "hopper", a.dataset or "default"
-    if a.source:
-        # The reused phases were trained on the source's data, so the rest trains on it too.
-        if not (Path(a.source) / pipeline.CONFIG_FILE).is_file():
-            print(f"deviations train: --from {a.source}: no {pipeline.CONFIG_FILE} there "
+    if origin is not None:
+        if not (origin / pipeline.CONFIG_FILE).is_file():
+            print(f"deviations train: --from {origin}: no {pipeline.CONFIG_FILE} there "
                   f"(expected a train.py or reproduce run directory)", file=sys.stderr)
             return 2
-        src, _ = pipeline.read_run_config(Path(a.source))
+        src, _ = pipeline.read_run_config(origin)
         for flag, mine, theirs in (("--env", a.env, src.env), ("--dataset", a.dataset, src.dataset)):
             if mine is not None and mine != theirs:
-                print(f"deviations train: {flag} {mine} differs from {a.source}/config.json's {theirs!r}; "
-                      f"drop it to train on the source's", file=sys.stderr)
+                print(f"deviations train: {flag} {mine} differs from {origin}/{pipeline.CONFIG_FILE}'s "
+                      f"{theirs!r}; drop it to train on that run's", file=sys.stderr)
                 return 2
         env, dataset = src.env, src.dataset
     cfg = variant_config(a.variant, a.seeds, env=env, dataset=dataset)
-    out = Path(a.out)
     resume = a.resume
     if a.source:
-        reuse_phases(cfg, out, Path(a.source), a.reuse)
+        # The same command again after an interruption continues the run it started (its
+        # reused phases are already copied; pipeline.train checks the config is the same).
+        if not started:
+            reuse_phases(cfg, out, Path(a.source), a.reuse)
         resume = True
     phases = a.phases or tuple(p for p in ("vq", "head", "proxy") if p not in a.reuse)
     t0 = time.time()
