@@ -816,6 +816,7 @@ def corrupt_noise_aware(read) -> str:
 
 
 GATE_FILE = "corrupt-noise-aware-gate-hopper-quick.json"
+CORRUPT_WALKER2D = "corrupt-walker2d-quick.json"
 
 
 def corrupt_noise_aware_gate(read) -> str:
@@ -825,6 +826,12 @@ def corrupt_noise_aware_gate(read) -> str:
 
 
 PROFILE_FILES = ("profile_phases_quick.json", "profile_phases_paper.json")
+
+
+def corrupt_walker2d_quick(read) -> str:
+    """walker2d: the oracles, ORDER, raw IQL, the noise-aware proxy and its 0.9 gate, with every
+    seed-paired difference the study computed."""
+    return _corruption_table(read, CORRUPT_WALKER2D)
 
 
 def profile_phases(read) -> str:
@@ -995,6 +1002,7 @@ TABLES: dict[str, Table] = {
     "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
     "corrupt-noise-aware-gate": Table("docs/RESULTS.md", (str(RESULTS / GATE_FILE),), corrupt_noise_aware_gate),
     "corrupt-noise-aware": Table("docs/RESULTS.md", (str(RESULTS / NOISE_AWARE_FILE),), corrupt_noise_aware),
+    "corrupt-walker2d-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_WALKER2D),), corrupt_walker2d_quick),
 }
 
 
