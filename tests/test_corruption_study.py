@@ -113,3 +113,24 @@ def test_the_gate_table_labels_gates_and_shows_only_the_named_pairs(tmp_path):
     assert "| noise | ORDER, noise-aware proxy, gate 0.6 | 38.0 ± 1.0 | 33.0 ± 2.0 |" in rows
     assert "| noise | gate 0.6 − plain ORDER, seed-paired | -2.0 | 3.0 |" in rows
     assert not any("noise-aware − plain ORDER" in r for r in rows)
+
+
+def test_methods_of_one_seed_from_two_files_join_and_iql_r_is_paired_with_order(tmp_path):
+    # IQL_R evaluated later into its own file per seed: it joins that seed's other methods, and
+    # ORDER − IQL_R is paired seed by seed (hand-computed below).
+    docs = []
+    for seed, order, r in ((0, [40.0, 30.0], [20.0, 10.0]), (1, [50.0, 34.0], [22.0, 16.0])):
+        docs.append((f"main{seed}", _eval_doc(seed, order, [1.0, 1.0])))
+        d = _eval_doc(seed, order, [1.0, 1.0])
+        d["methods"] = {"iql_r": {"score_mean": [r], "score_se": [[1.0, 1.0]],
+                                  "spec": {"train_seed": seed, "kind": "iql_r"}}}
+        docs.append((f"r{seed}", d))
+    out = corruption_study.summarise(docs)
+    assert out["train_seeds"] == [0, 1] and out["methods"]["iql_r"]["score_mean"] == [[21.0, 13.0]]
+    p = out["paired"]["order-iql_r"]
+    assert p["mean"] == [[24.0, 19.0]]                              # (20, 28) and (20, 18)
+    assert p["se"][0][0] == pytest.approx(4.0) and p["se"][0][1] == pytest.approx(1.0)
+    assert "order-iql_r_norew" not in out["paired"]                  # not evaluated: no pair
+    docs.append(("again", docs[1][1]))
+    with pytest.raises(ValueError, match="given twice"):
+        corruption_study.summarise(docs)

@@ -5,7 +5,8 @@
 
 Each EVAL.json is one `eval.py RUN_DIR --scenarios noise,bias,stale,delay,stuck ...` output for
 one training seed's policies (the same sweep in each: scenarios, strengths, evaluation seeds,
-episodes). `TAG=EVAL.json` names that file's methods `<method>_<TAG>` (e.g. the noise-aware
+episodes); a seed may come in several files (e.g. methods added to its run later), as long as
+no method repeats. `TAG=EVAL.json` names that file's methods `<method>_<TAG>` (e.g. the noise-aware
 proxy's `order` as `order_noise_aware`, beside the plain run's `order`). Per method, a
 training seed's score in a cell is the mean over its episodes; the
 file holds the mean over training seeds ± the standard error over training seeds (over the
@@ -28,10 +29,12 @@ from pathlib import Path
 from order_jax import atomic
 from order_jax.revision import git_revision
 
-# (a, b): the difference a − b per training seed; IQL_FZ stands for every raw-state fill, which
-# act alike when every factor is observed. Every tagged ORDER (`order_<TAG>`, e.g. the
-# noise-aware proxy, or it with a gate) is also paired with the plain `order` (`pairs`).
-PAIRS = (("order", "iql_fz"),)
+# (a, b): the difference a − b per training seed, where the study has both; IQL_FZ stands for
+# every raw-state fill, which act alike when every factor is observed; the recurrent IQL_R
+# variants read the same corrupted history ORDER's proxy does. Every tagged ORDER
+# (`order_<TAG>`, e.g. the noise-aware proxy, or it with a gate) is also paired with the
+# plain `order` (`pairs`).
+PAIRS = (("order", "iql_fz"), ("order", "iql_r"), ("order", "iql_r_norew"))
 SWEEP_FIELDS = ("env", "scenarios", "ratios", "seeds", "episodes", "episode_length", "corruption_scale")
 
 

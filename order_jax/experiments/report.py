@@ -770,7 +770,10 @@ NOISE_AWARE_FILE = "corrupt-noise-aware-hopper-quick.json"
 CORRUPT_LABELS = {"oracle": "ORDER's oracle, clean state", "iql_oracle": "IQL oracle, clean state",
                   "order": "ORDER: h(Φ(õ))", "iql_fz": "IQL on õ (= IQL_FZ = IQL_FA)",
                   "order_noise_aware": "ORDER, noise-aware proxy",
+                  "iql_r": "IQL_R on õ (recurrent)", "iql_r_norew": "IQL_R w/o r_{t−1} on õ",
                   "order-iql_fz": "ORDER − IQL, seed-paired",
+                  "order-iql_r": "ORDER − IQL_R, seed-paired",
+                  "order-iql_r_norew": "ORDER − IQL_R w/o r_{t−1}, seed-paired",
                   "order_noise_aware-order": "noise-aware − plain ORDER, seed-paired"}
 
 
