@@ -820,6 +820,7 @@ def corrupt_noise_aware(read) -> str:
 
 GATE_FILE = "corrupt-noise-aware-gate-hopper-quick.json"
 CORRUPT_WALKER2D = "corrupt-walker2d-quick.json"
+CORRUPT_HOPPER_IQL_R = "corrupt-hopper-quick-seeds34.json"
 
 
 def corrupt_noise_aware_gate(read) -> str:
@@ -835,6 +836,12 @@ def corrupt_walker2d_quick(read) -> str:
     """walker2d: the oracles, ORDER, raw IQL, the noise-aware proxy and its 0.9 gate, with every
     seed-paired difference the study computed."""
     return _corruption_table(read, CORRUPT_WALKER2D)
+
+
+def corrupt_hopper_iql_r(read) -> str:
+    """hopper's training seeds 3 and 4, the run that has IQL_R: every method, ORDER paired with
+    raw IQL and both IQL_R variants."""
+    return _corruption_table(read, CORRUPT_HOPPER_IQL_R)
 
 
 def profile_phases(read) -> str:
@@ -1005,6 +1012,8 @@ TABLES: dict[str, Table] = {
     "corrupt-hopper-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_FILE),), corrupt_hopper_quick),
     "corrupt-noise-aware-gate": Table("docs/RESULTS.md", (str(RESULTS / GATE_FILE),), corrupt_noise_aware_gate),
     "corrupt-noise-aware": Table("docs/RESULTS.md", (str(RESULTS / NOISE_AWARE_FILE),), corrupt_noise_aware),
+    "corrupt-hopper-quick-seeds34": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_HOPPER_IQL_R),),
+                                          corrupt_hopper_iql_r),
     "corrupt-walker2d-quick": Table("docs/RESULTS.md", (str(RESULTS / CORRUPT_WALKER2D),), corrupt_walker2d_quick),
 }
 
