@@ -653,8 +653,9 @@ def _iql_curve(src: str) -> Callable[[Callable[[str], dict]], str]:
     return render
 
 
-HALFCHEETAH_IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json",
-                          "halfcheetah-medium-iql-300k": "halfcheetah-medium-iql-300k.json"}
+IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json",
+              "halfcheetah-medium-iql-300k": "halfcheetah-medium-iql-300k.json",
+              "walker2d-medium-iql-100k": "walker2d-medium-iql-100k.json"}
 
 
 CLAIMS_FILE = "claims-quick.json"
@@ -999,7 +1000,7 @@ TABLES: dict[str, Table] = {
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _maze_iql_settings(str(RESULTS / f)))
        for name, f in MAZE_IQL_SETTINGS.items()},
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _iql_curve(str(RESULTS / f)))
-       for name, f in HALFCHEETAH_IQL_CURVES.items()},
+       for name, f in IQL_CURVES.items()},
     "readme-claims-hopper": Table("README.md", (str(RESULTS / CLAIMS_FILE),), readme_claims),
     "claims-quick": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_matrix),
     "claims-quick-comparisons": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_comparisons),
