@@ -387,7 +387,7 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
 
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(reproduce.__file__).parent,
                           capture_output=True, text=True).stdout.strip()
-    assert written["git_revision"].split("+")[0] == head
+    assert (written["git_revision"] or "").split("+")[0] == head     # None outside a git checkout
     assert written["dataset_fingerprint"] == json.loads((out / "main" / "config.json").read_text())["dataset_fingerprint"]
     assert written["dataset_fingerprint"]["transitions"] == 960
     for name in ("results.csv", "results.md", "fig4_5.png", "fig6d.png"):

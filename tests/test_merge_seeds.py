@@ -184,3 +184,20 @@ def test_sources_tell_two_runs_results_apart(tmp_path):
     b.write_text(json.dumps(_file([3, 4], v)))
     merged = merge_seeds.merge([str(a), str(b)])
     assert [s["file"] for s in merged["sources"]] == ["run1/results.json", "run2/results.json"]
+
+
+def test_files_of_other_data_under_one_name_are_refused(tmp_path, capsys):
+    # reproduce records the data's sha256: two files naming the same dataset file but trained on
+    # different data are refused; a file without the record (older) joins, and the merged file
+    # keeps the record.
+    v = _values()
+    fp = {"sha256": "a" * 64, "transitions": 10}
+    a = _write(tmp_path, "a.json", dict(_file([0, 1, 2], v), dataset_fingerprint=fp))
+    old = _write(tmp_path, "old.json", _file([3], v))
+    assert merge_seeds.merge([a, old])["dataset_fingerprint"] == fp
+    other = _write(tmp_path, "b.json", dict(_file([3, 4], v), dataset_fingerprint=dict(fp, sha256="b" * 64)))
+    out = tmp_path / "merged.json"
+    assert merge_seeds.main([a, other, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "dataset_fingerprint.sha256" in err and other in err and err.count("\n") == 0
+    assert not out.exists()

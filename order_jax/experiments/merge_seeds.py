@@ -10,7 +10,8 @@ training seeds (`reproduce.mean_se_over_seeds`, as `reproduce.aggregate` compute
 `seed_stats` (`reproduce.seed_statistics`).
 
 The files must describe the same experiment, or the union is not a sample of one thing: the same
-env, preset, dataset, codebook sizes, and per method the same missing ratios, scenarios, episodes
+env, preset, dataset (its name, and its sha256 where the files record `dataset_fingerprint`, as
+reproduce does), codebook sizes, and per method the same missing ratios, scenarios, episodes
 per seed and episode length; the same fixed observation function (mask, episodes per seed).
 Their training seeds must not overlap. A method missing from some file is left out of the merged
 one and listed in `dropped_methods` (a curve over fewer seeds than the file's `train_seeds`
@@ -116,6 +117,13 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
                                         "episode_length"), ("per_seed_mean",)) for p in paths]
     for field in SAME_TOP:
         _check_same(paths, [f.get(field) for f in files], field)
+    # The data's own hash, where recorded (reproduce writes it; older files lack it): one dataset
+    # name can hold other data on another machine.
+    known = [(p, f["dataset_fingerprint"]) for p, f in zip(paths, files) if f.get("dataset_fingerprint")]
+    for p, fp in known[1:]:
+        if fp.get("sha256") != known[0][1].get("sha256"):
+            raise ValueError(f"{p}: dataset_fingerprint.sha256 is {fp.get('sha256')!r}, {known[0][0]} has "
+                             f"{known[0][1].get('sha256')!r}; expected the same data")
     seen: dict[int, str] = {}
     for p, f in zip(paths, files):
         seeds = f.get("train_seeds")
@@ -132,6 +140,7 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
     out.update(train_seeds=sorted(seen), methods=methods,
                command=command_line("python -m order_jax.experiments.merge_seeds", argv),
                git_revision=git_revision(),
+               **({"dataset_fingerprint": known[0][1]} if known else {}),
                sources=[{"file": _source_name(p), "train_seeds": f["train_seeds"],
                          **{k: f[k] for k in ("git_revision", "command", "note", "wall_seconds")
                             if k in f}} for p, f in zip(paths, files)])
