@@ -1,7 +1,7 @@
 """Speed vs fidelity of the MJX solver settings: one fixed behaviour policy, several physics.
 
 For each physics setting (default: the MJX default 4 / 50 and the project's FAST 1 / 4) the
-shipped behaviour policy (`order_jax/assets/policies/<env>-<role>`) runs `--episodes` full
+shipped behaviour policy (`order_jax/assets/policies/<env>-<role>`, or `--policies DIR`) runs `--episodes` full
 episodes, deterministic (tanh of the mean) and stochastic (as the data are recorded), in one
 jitted program per setting: vmap over episodes, `lax.scan` over the episode's steps, the
 reward counted until the first `done`. It reports return (mean ± standard error), normalised
@@ -9,7 +9,9 @@ score, mean length and env-steps/s of a second call (compile excluded), and writ
 the command, git revision and machine load to a JSON file (atomically).
 
     python benchmarks/physics_fidelity.py --env hopper --role expert --episodes 32 \
-        --out docs/results/physics_fidelity_hopper.json
+        --policies order_jax/assets/policies/hopper-ppo-3m --out docs/results/physics_fidelity_hopper.json
+
+(the committed file was measured with the hopper expert shipped then, kept in `hopper-ppo-3m/`).
 
 `python -m order_jax.experiments.report` renders the file as the table of docs/ENVS.md.
 Speeds depend on the machine and its load; the returns do not (fixed keys).
@@ -69,8 +71,9 @@ def make_rollout(env_obj, act_det, act_sto, episodes: int, length: int):
     return jax.jit(run)
 
 
-def measure(env: str, role: str, physics_name: str, episodes: int, seed: int) -> list[dict]:
-    pol = behaviour.load_behaviour(env, role)
+def measure(env: str, role: str, physics_name: str, episodes: int, seed: int,
+            policies: str | None = None) -> list[dict]:
+    pol = behaviour.load_behaviour(env, role, policies)
     if pol.info.get("trainer", "ppo") != "ppo":
         raise SystemExit(f"physics_fidelity: --role {role}: a PPO policy is needed for the "
                          f"deterministic variant, the file holds {pol.info.get('trainer')!r}")
@@ -110,6 +113,8 @@ def main(argv=None) -> int:
     p.add_argument("--role", default="expert", help="shipped behaviour policy (default: expert)")
     p.add_argument("--physics", default="default,fast",
                    help="comma-separated settings among: " + ", ".join(SETTINGS))
+    p.add_argument("--policies", default=None,
+                   help="folder of policy files (default: the shipped ones)")
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON file to write (default: print only)")
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
         p.error(f"--episodes: expected an integer >= 2 (a standard error), got {a.episodes}")
     rows = []
     for name in names:
-        got = measure(a.env, a.role, name, a.episodes, a.seed)
+        got = measure(a.env, a.role, name, a.episodes, a.seed, a.policies)
         for r in got:
             print(f"{name:8s} {r['policy']:13s} return {r['mean_return']:.1f} ± {r['stderr_return']:.1f}"
                   f"  normalised {r['normalized']:.1f}  length {r['mean_length']:.1f}"
@@ -130,7 +135,7 @@ def main(argv=None) -> int:
         rows += got
     out = {"command": "python benchmarks/physics_fidelity.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "git_revision": revision.git_revision(), "env": a.env, "role": a.role,
-           "policy_step": behaviour.load_behaviour(a.env, a.role).info.get("step"),
+           "policy_step": behaviour.load_behaviour(a.env, a.role, a.policies).info.get("step"),
            "machine": _common.machine_info(), "rows": rows}
     if a.out:
         atomic.write_json(a.out, out, indent=1)

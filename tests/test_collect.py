@@ -198,11 +198,13 @@ def test_score_line_matches_numpy():
 def test_shipped_policy_files_name_what_they_hold():
     from order_jax.data import behaviour
 
-    for name in sorted(os.listdir(behaviour.POLICY_DIR)):
-        if not name.endswith(".json"):
-            continue
+    # the shipped pairs and, in sub-folders, the earlier pairs kept for the data made from them
+    files = [(root, name) for root, _, names in os.walk(behaviour.POLICY_DIR)
+             for name in sorted(names) if name.endswith(".json")]
+    assert any(root != behaviour.POLICY_DIR for root, _ in files)
+    for root, name in files:
         env, role = name[:-5].split("-", 1)
-        with open(os.path.join(behaviour.POLICY_DIR, name)) as f:
+        with open(os.path.join(root, name)) as f:
             info = __import__("json").load(f)
         assert info["env"] == env and info["role"] == role
         for k in ("seed", "step", "physics"):
@@ -210,7 +212,7 @@ def test_shipped_policy_files_name_what_they_hold():
         trainer = info.get("trainer", "ppo")
         assert trainer in info, (name, "training settings")
         assert "eval_return" in info or "ppo_eval_return" in info
-        assert os.path.exists(os.path.join(behaviour.POLICY_DIR, name[:-5] + ".msgpack"))
+        assert os.path.exists(os.path.join(root, name[:-5] + ".msgpack"))
 
 
 def test_policy_file_with_wrong_env_refused(tmp_path):
@@ -388,6 +390,47 @@ def test_sac_run_under_other_physics_is_not_recorded(tmp_path):
     assert e.value.code == 2 and not (tmp_path / "ppo").exists()
 
 
+def test_ppo_run_is_read_and_exported_under_its_own_settings(tmp_path):
+    """A PPO run trained under settings other than the env's defaults (here 101 evaluations
+    over 10M steps, as `collect train --ppo-evals 101 --steps 10000000`) is read, chosen from
+    and exported under the settings its config.json records, not the defaults; options that
+    contradict them with --no-train are refused, naming the file."""
+    import dataclasses
+    import json
+
+    import jax
+
+    from order_jax.data import behaviour, ppo
+
+    st = dataclasses.replace(ppo.default_ppo_settings("hopper"), num_timesteps=10_000_000,
+                             num_evals=101, hidden=(16, 16))
+    assert st != ppo.default_ppo_settings("hopper")
+    run = tmp_path / "ppo"
+    (run / "ckpt").mkdir(parents=True)
+    json.dump({"env": "hopper", "seed": 3, "ppo": st.as_dict()}, open(run / "config.json", "w"))
+    lines = []
+    for i, (step, ret) in enumerate(((102400, 500.0), (204800, 3300.0), (307200, 1200.0))):
+        params = jax.tree_util.tree_map(lambda x, i=i: x + i, ppo._param_template("hopper", st))
+        (run / "ckpt" / f"step_{step:010d}.msgpack").write_bytes(ppo.params_to_bytes(params))
+        lines.append(json.dumps({"step": step, "eval_return": ret, "wall_s": 1.0}))
+    (run / "progress.jsonl").write_text("\n".join(lines) + "\n")
+    src = collect._policy_source("hopper", "expert", run_dir=str(run), policies=None, seed=0,
+                                 settings=None, no_train=True, medium_fraction=1 / 3,
+                                 medium_return=None, medium_step=None, log=lambda s: None)
+    assert src["settings"] == st.as_dict() and src["collection"]["ppo"]["num_evals"] == 101
+    collect._export("hopper", src, str(tmp_path / "pol"), 0, lambda s: None)
+    exp = behaviour.load_behaviour("hopper", "expert", str(tmp_path / "pol"))
+    assert exp.info["ppo"]["num_timesteps"] == 10_000_000 and exp.info["step"] == 204800
+    assert exp.info["seed"] == 3 and exp.info["ppo"]["hidden"] == [16, 16]
+    # medium: nearest 3300 / 3 = 1100 among the checkpoints up to the best -> 500 at 102400
+    assert behaviour.load_behaviour("hopper", "medium", str(tmp_path / "pol")).info["step"] == 102400
+    with pytest.raises(ValueError, match=r"config.json: ppo settings .* --no-train"):
+        collect._policy_source("hopper", "expert", run_dir=str(run), policies=None, seed=0,
+                               settings=ppo.default_ppo_settings("hopper"), no_train=True,
+                               medium_fraction=1 / 3, medium_return=None, medium_step=None,
+                               log=lambda s: None)
+
+
 @pytest.mark.slow  # one recorder compile
 def test_expert_level_from_shipped_policies(tmp_path):
     out = tmp_path / "he.hdf5"
@@ -395,7 +438,8 @@ def test_expert_level_from_shipped_policies(tmp_path):
                     num_envs=4, log=lambda s: None)
     arrays, m = read_dataset(str(out), env="hopper")
     assert arrays["rewards"].shape == (400,)
-    assert m["collection"]["policies"]["expert"]["step"] == 2457600
+    with open(os.path.join(ASSETS, "policies", "hopper-expert.json")) as f:
+        assert m["collection"]["policies"]["expert"]["step"] == __import__("json").load(f)["step"]
     rets, _ = _loop_episodes(arrays["rewards"], arrays["terminals"], arrays["timeouts"])
     if len(rets):
         np.testing.assert_allclose(m["behaviour"]["mean_return"], np.mean(rets), rtol=1e-5)

@@ -390,11 +390,14 @@ def test_every_slot_steps_a_hopper_episode_alike_under_the_sweep_compile_setting
     scalar remainder, which rounds differently: without `evaluate.SLOT_PAD` the last 8 of the
     64 slots end this episode with another return (checked on this machine), so a cell's
     returns would depend on the slots its rows got and so on the sweep around them. The
-    shipped hopper-medium behaviour policy under dynamic missing keeps the episode going long
-    enough through contact for 1e-6 to show; compiled as eval.py compiles it."""
+    hopper-medium behaviour policy of the embedded data (kept in `policies/hopper-ppo-3m`, the
+    one this was checked with) under dynamic missing keeps the episode going long enough
+    through contact for 1e-6 to show; compiled as eval.py compiles it."""
+    import os
+
     from order_jax.data import behaviour
 
-    bp = behaviour.load_behaviour("hopper", "medium")
+    bp = behaviour.load_behaviour("hopper", "medium", os.path.join(behaviour.POLICY_DIR, "hopper-ppo-3m"))
     act = jax.vmap(bp.act, in_axes=(None, 0, 0))
     policy = policies.Policy(lambda p, b: (), lambda p, c, o, mk, pa, k: (act(p, o, k), c))
     env = envs.make_env("hopper")

@@ -15,6 +15,7 @@ policies is order_jax.data.ppo (PPO) and order_jax.data.sac (SAC), recording and
 statistics order_jax.data.recording (whose names used here are importable from this module too).
 
   choose_checkpoints(ckpts, level, ...)     which policies make a level (medium / best / replay).
+  ppo_run_settings(run_dir)                 the PPO settings a run's config.json records.
   collect(env, level, transitions, out, ...)  the whole thing; used by the CLI (policies
                                             from files (behaviour.py), a SAC run or a PPO run).
   dataset_stats(path)                       a dataset file's statistics (the `stats` command).
@@ -118,6 +119,18 @@ def run_trainer(run_dir: str) -> str:
         return json.load(f).get("trainer", "ppo")
 
 
+def ppo_run_settings(run_dir: str) -> PPOSettings | None:
+    """The PPO settings a run directory's config.json records (None if it has none)."""
+    cpath = os.path.join(run_dir, "config.json")
+    if not os.path.exists(cpath):
+        return None
+    try:
+        with open(cpath) as f:
+            return PPOSettings.from_dict(json.load(f)["ppo"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{cpath}: no readable 'ppo' settings ({e})") from e
+
+
 def _level_policies(level: str, medium: dict, best: dict, replay: Sequence[dict]):
     """The checkpoints a level records, in order."""
     return {"medium": [medium], "expert": [best], "medium-expert": [medium, best],
@@ -188,7 +201,16 @@ def _policy_source(env: str, level: str, *, run_dir, policies, seed, settings, n
         wall = ckpts[-1]["wall_s"]
         finished = os.path.exists(os.path.join(run_dir, "DONE"))
     else:
-        settings = settings or default_ppo_settings(env)
+        # a PPO run's checkpoints were trained under its config.json's settings (e.g. `collect
+        # train --ppo-evals 101 --steps 10000000`): record and export under those, not the
+        # defaults, so the datasets' and policy files' settings say how the policy was trained
+        run_settings = ppo_run_settings(run_dir)
+        if settings is None:
+            settings = run_settings or default_ppo_settings(env)
+        elif no_train and run_settings is not None and settings != run_settings:
+            raise ValueError(f"{os.path.join(run_dir, 'config.json')}: ppo settings "
+                             f"{run_settings.as_dict()} differ from the options' "
+                             f"{settings.as_dict()}; leave --ppo-steps out with --no-train")
         if no_train:
             ckpts = list_checkpoints(run_dir)
             if not ckpts:
@@ -618,9 +640,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         get_spec(a.env)
     except ValueError as e:
         p.error(str(e))
-    settings = default_ppo_settings(a.env)
+    settings = None  # a PPO run's own settings (config.json), else the env's defaults
     if a.ppo_steps is not None:
-        settings = dataclasses.replace(settings, num_timesteps=a.ppo_steps)
+        settings = dataclasses.replace(default_ppo_settings(a.env), num_timesteps=a.ppo_steps)
     policies = a.policies
     if policies == "shipped":
         from order_jax.data.behaviour import POLICY_DIR
