@@ -117,6 +117,10 @@ def _datasets(read, src: str) -> str:
             pol = f"the run's replay, env steps {a:,}–{b:,}"
         elif len(parts) == 1:
             pol = f"{role[0]} {parts[0]['checkpoint_step']:,}"
+        elif set(role) == {"replay"}:  # a PPO run's checkpoints re-recorded, an equal share each
+            steps = [p["checkpoint_step"] for p in parts]
+            pol = (f"{len(parts)} checkpoints re-recorded, steps {min(steps):,}–{max(steps):,}: "
+                   f"{parts[0]['mean_return']:.1f} to {parts[-1]['mean_return']:.1f}")
         else:
             pol = "; ".join(f"{r} {p['checkpoint_step']:,}: {p['mean_return']:.1f}" for r, p in zip(role, parts))
         rows.append([ds["env"], ds["level"], f"{ds['transitions']:,}", f"{ds['episodes_complete']:,}",
