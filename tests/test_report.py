@@ -147,15 +147,21 @@ def test_the_datasets_table_joins_its_files_under_one_header():
                 "mean_return": ret, "stderr_return": 1.0, "normalized": 10.0, "recording_wall_s": 5.0,
                 "parts": [{"role": level, "checkpoint_step": 7}]}
 
-    by_env = {"hopper": [ds("hopper", "medium", 100.0)], "walker2d": [ds("walker2d", "medium", 150.0)],
+    ppo_replay = {**ds("hopper", "medium-replay", 60.0),
+                  "parts": [{"role": "replay", "checkpoint_step": s, "mean_return": r}
+                            for s, r in ((0, 11.25), (102400, 121.0), (204800, 160.75))]}
+    by_env = {"hopper": [ds("hopper", "medium", 100.0), ppo_replay],
+              "walker2d": [ds("walker2d", "medium", 150.0)],
               "halfcheetah": [ds("halfcheetah", "expert", 200.0),
                               {**ds("halfcheetah", "medium-replay", 50.0),
                                "parts": [{"n": 1000, "replay_steps": [0, 1000]}]}]}
     assert [n.split("-")[1] for n in report.D4RL_SIZE_FILES] == ["hopper", "walker2d", "halfcheetah"]
     files = {n: {"datasets": by_env[n.split("-")[1]]} for n in report.D4RL_SIZE_FILES}
     lines = report.datasets_d4rl_size(lambda p: files[Path(p).name]).splitlines()
-    assert len(lines) == 6 and lines[0].startswith("| env | level |") and lines[1].startswith("|---|")
+    assert len(lines) == 7 and lines[0].startswith("| env | level |") and lines[1].startswith("|---|")
     assert [line.split(" | ")[0:2] for line in lines[2:]] == [
-        ["| hopper", "medium"], ["| walker2d", "medium"], ["| halfcheetah", "expert"],
-        ["| halfcheetah", "medium-replay"]]
-    assert lines[5].endswith("| the run's replay, env steps 0–1,000 |")
+        ["| hopper", "medium"], ["| hopper", "medium-replay"], ["| walker2d", "medium"],
+        ["| halfcheetah", "expert"], ["| halfcheetah", "medium-replay"]]
+    # a PPO run's replay: its re-recorded checkpoints summed up, first and last part's return
+    assert lines[3].endswith("| 3 checkpoints re-recorded, steps 0–204,800: 11.2 to 160.8 |")
+    assert lines[6].endswith("| the run's replay, env steps 0–1,000 |")
