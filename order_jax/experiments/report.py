@@ -496,6 +496,8 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
 REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
+REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
+REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 
 
 def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
@@ -998,6 +1000,8 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
+    **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
+    **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
