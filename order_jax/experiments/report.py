@@ -471,6 +471,7 @@ def maze_umaze_quick_defaults(read) -> str:
 
 
 MAZE_QUICK_LN = {"maze-umaze-quick-ln": "maze-umaze-quick-ln.json",
+                 "maze-umaze-quick-ln-5seeds": "maze-umaze-quick-ln-5seeds.json",
                  "maze-medium-quick-ln": "maze-medium-quick-ln.json"}
 
 
