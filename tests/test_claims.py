@@ -163,3 +163,118 @@ def test_cli_writes_and_refuses(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         claims.main([f"hopper={good}", "--etas", "0.3,x", "--json", str(out2)])
     assert e.value.code == 2 and not out2.exists()
+
+
+def test_one_sided_and_lower_is_better_comparisons_count_pairs():
+    # X above Y on every pair: credibly above, so "not above" is against
+    c = claims.compare_not_above([5.0, 6.0, 7.0], [1.0, 2.0, 3.0], reps=2000)
+    assert (c["p"], c["judged"], c["one_sided"]) == (1.0, "against", True)
+    # x = [1, 3], y = [2, 2]: 2 of 4 pairs won, no credible gain -> for
+    c = claims.compare_not_above([1.0, 3.0], [2.0, 2.0], reps=2000)
+    assert (c["p"], c["judged"]) == (0.5, "for")
+    assert claims.compare_not_above([1.0, 2.0], [5.0, 6.0], reps=2000)["judged"] == "for"
+    # errors: X lower on every pair beats Y; the means stay the errors themselves
+    c = claims.compare_lower([0.1, 0.2], [0.5, 0.6, 0.7], reps=2000)
+    assert (c["p"], c["judged"], c["x_mean"], c["y_mean"]) == (1.0, "for", pytest.approx(0.15), 0.6)
+    # x = [0.1, 0.9], y = [0.5]: one of two pairs lower -> ½
+    c = claims.compare_lower([0.1, 0.9], [0.5], reps=2000)
+    assert (c["p"], c["judged"]) == (0.5, "unresolved")
+
+
+def _with_codebook_sweep(k80_rows):
+    d = _results()
+    order = d["methods"]["order"]
+    per = order["per_seed_mean"]
+    below = lambda v: [[x - 20.0 for x in row] for row in v]   # noqa: E731  every cell 20 lower
+    d["methods"]["order_k5"] = dict(order, per_seed_mean={s: below(v) for s, v in per.items()})
+    d["methods"]["order_k10"] = dict(order, per_seed_mean={s: below(v) for s, v in per.items()})
+    d["methods"]["order_k80"] = dict(order, per_seed_mean={
+        s: [[x + k80_rows[int(s)] for x in row] for row in v] for s, v in per.items()})
+    d["codebook_size_of"] = {"order": 40, "order_k5": 5, "order_k10": 10, "order_k80": 80}
+    return d
+
+
+def test_saturation_claim_on_a_hand_made_codebook_sweep():
+    # K = 80 shifted by -3, 0, +3 on seeds 0, 1, 2: ORDER's seeds differ by 2 and the
+    # shifts keep some pairs on each side at every cell, so K = 80 is not credibly above
+    d = _with_codebook_sweep([-3.0, 0.0, 3.0])
+    sat = claims.judge(d, "saturates_above_40_codes", etas=(0.3, 0.5), reps=2000)
+    rows = {r["comparison"]: r for r in sat["comparisons"]}
+    assert len(rows) == 2 * 2 * 3                       # scenarios x η x (5, 10, 80)
+    assert rows["K=40 > K=5, dynamic η 0.3"]["judged"] == "for"
+    assert rows["K=40 > K=10, reduction η 0.5"]["p"] == 1.0
+    k80 = rows["K=80 not above K=40, dynamic η 0.5"]
+    assert k80["judged"] == "for" and k80["one_sided"]
+    # ORDER's seeds at dynamic η 0.5 are 50, 52, 54, K = 80's 47, 52, 57: by counting, K = 80
+    # above in (52>50), (57>50), (57>52), (57>54); ties (52, 52) count ½ -> 4.5 / 9
+    assert k80["p"] == pytest.approx(4.5 / 9)
+    assert sat["verdict"] == "holds"
+    # K = 80 ahead on every seed by 30: credibly above -> against, with the rising part for
+    d = _with_codebook_sweep([30.0, 30.0, 30.0])
+    sat = claims.judge(d, "saturates_above_40_codes", etas=(0.3, 0.5), reps=2000)
+    assert sat["verdict"] == "mixed"
+    assert {r["judged"] for r in sat["comparisons"] if r["comparison"].startswith("K=80")} == {"against"}
+    # a sweep without K = 40 does not measure the claim
+    d["codebook_size_of"] = {"order_k5": 5, "order_k80": 80}
+    assert claims.judge(d, "saturates_above_40_codes")["verdict"] == "not measured"
+
+
+def _alignment_file(discrete, continuous, raw, ratios=(0.3, 0.5)):
+    def variant(per_seed):
+        return {"ratios": list(ratios), "nmse_per_seed": {str(s): list(v) for s, v in enumerate(per_seed)}}
+    return {"command": "python -m order_jax.experiments.alignment RUN", "scenario": "dynamic",
+            "variants": {"discrete": variant(discrete), "continuous": variant(continuous),
+                         "raw": variant(raw)}}
+
+
+def test_alignment_claim_on_hand_made_errors():
+    # discrete below continuous on every seed at both η; against raw level at 0.5
+    al = _alignment_file(discrete=[[0.1, 0.2], [0.2, 0.3], [0.15, 0.25]],
+                         continuous=[[0.5, 0.6], [0.6, 0.7], [0.55, 0.65]],
+                         raw=[[0.3, 0.1], [0.4, 0.4], [0.35, 0.25]])
+    res = claims.judge(_results(), "discrete_aligns_better", etas=(0.3, 0.5), alignment=al, reps=2000)
+    rows = {r["comparison"]: r for r in res["comparisons"]}
+    assert list(rows) == ["discrete < continuous (normalised MSE), dynamic η 0.3",
+                          "discrete < raw (normalised MSE), dynamic η 0.3",
+                          "discrete < continuous (normalised MSE), dynamic η 0.5",
+                          "discrete < raw (normalised MSE), dynamic η 0.5"]
+    assert rows["discrete < continuous (normalised MSE), dynamic η 0.5"]["judged"] == "for"
+    assert rows["discrete < raw (normalised MSE), dynamic η 0.3"]["p"] == 1.0
+    # at 0.5 discrete 0.2, 0.3, 0.25 against raw 0.1, 0.4, 0.25: lower in (0.2<0.4), (0.2<0.25),
+    # (0.3<0.4), (0.25<0.4), a tie (0.25, 0.25) ½ -> 4.5 / 9
+    raw05 = rows["discrete < raw (normalised MSE), dynamic η 0.5"]
+    assert raw05["p"] == pytest.approx(4.5 / 9) and raw05["judged"] == "unresolved"
+    assert raw05["x_mean"] == pytest.approx(0.25) and raw05["y_mean"] == pytest.approx(0.25)
+    assert res["verdict"] == "unresolved"
+    # an η the alignment file lacks is not measured; no file, no comparisons
+    res = claims.judge(_results(), "discrete_aligns_better", etas=(0.7,), alignment=al)
+    assert [r["judged"] for r in res["comparisons"]] == ["not measured"] * 2
+    assert claims.judge(_results(), "discrete_aligns_better")["comparisons"] == []
+
+
+def test_cli_reads_alignment_files_and_refuses_bad_ones(tmp_path, capsys):
+    good = tmp_path / "hopper.json"
+    good.write_text(json.dumps(_results()))
+    al = tmp_path / "alignment.json"
+    al.write_text(json.dumps(_alignment_file([[0.1, 0.1]] * 3, [[0.9, 0.9]] * 3, [[0.8, 0.8]] * 3)))
+    out = tmp_path / "claims.json"
+    assert claims.main([f"hopper={good}", "--alignment", f"hopper={al}", "--etas", "0.3,0.5",
+                        "--json", str(out)]) == 0
+    (env,) = json.loads(out.read_text())["envs"]
+    assert env["alignment_file"] == "alignment.json"
+    aligned = next(c for c in env["claims"] if c["claim"] == "discrete_aligns_better")
+    assert aligned["verdict"] == "holds" and len(aligned["comparisons"]) == 4
+    out2 = tmp_path / "claims2.json"
+    assert claims.main([f"hopper={good}", "--alignment", f"walker2d={al}", "--json", str(out2)]) == 2
+    assert "--alignment: walker2d has no result file among hopper" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"variants": {"discrete": {"ratios": [0.3], "nmse_per_seed": {"0": []}}}}))
+    assert claims.main([f"hopper={good}", "--alignment", f"hopper={broken}", "--json", str(out2)]) == 2
+    assert "broken.json: variants.discrete: expected 'ratios' and 'nmse_per_seed'" in capsys.readouterr().err
+    (tmp_path / "old.json").write_text(json.dumps({"discrete": {}}))   # the earlier bare layout
+    assert claims.main([f"hopper={good}", "--alignment", f"hopper={tmp_path / 'old.json'}",
+                        "--json", str(out2)]) == 2
+    assert "old.json: variants: expected an alignment file's variants" in capsys.readouterr().err
+    assert claims.main([f"hopper={good}", "--alignment", "hopper", "--json", str(out2)]) == 2
+    assert "--alignment: expected ENV=FILE (an alignment.json)" in capsys.readouterr().err
+    assert not out2.exists()

@@ -208,7 +208,7 @@ def test_reproduce_cli_errors_name_the_flag(argv, flag, capsys):
 
 
 @pytest.mark.slow
-def test_alignment_measures_on_masked_factors(trained):
+def test_alignment_measures_on_masked_factors(trained, tmp_path):
     from order_jax.experiments import alignment
 
     cfg, run_dir, _ = trained
@@ -223,7 +223,17 @@ def test_alignment_measures_on_masked_factors(trained):
         np.testing.assert_allclose(r["measure"], per.mean(0))
         np.testing.assert_allclose(r["measure_se"], per.std(0, ddof=1) / np.sqrt(len(SEEDS)))
         np.testing.assert_allclose(r["nmse"], r["measure"])              # continuous / raw: same
+        nmse = np.array([r["nmse_per_seed"][s] for s in r["per_seed"]])   # what claims reads
+        np.testing.assert_allclose(r["nmse"], nmse.mean(0))
+        np.testing.assert_allclose(r["nmse_se"], nmse.std(0, ddof=1) / np.sqrt(len(SEEDS)))
     assert not np.allclose(*res["raw"]["per_seed"].values())            # seeds really differ
+    # the command's file: the same variants, with what made them
+    argv = [str(run_dir), "--ratios", "0.1,0.9", "--windows", "4", "--window", "8", "--out", str(tmp_path)]
+    assert alignment.main(argv) == 0
+    doc = json.loads((tmp_path / "alignment.json").read_text())
+    assert doc["command"] == "python -m order_jax.experiments.alignment " + " ".join(argv)
+    assert (doc["scenario"], doc["windows"], doc["window"]) == ("dynamic", 4, 8)
+    np.testing.assert_allclose(doc["variants"]["raw"]["nmse_per_seed"]["0"], res["raw"]["nmse_per_seed"]["0"])
     with pytest.raises(FileNotFoundError, match="config.json"):
         alignment.alignment(run_dir / "seed-0", ratios=(0.5,))
 

@@ -33,6 +33,10 @@ scikit-learn is the optional `figures` extra (pip install -e '.[figures]'), so
   python -m order_jax.experiments.alignment RUN_DIR [--ratios ...] [--scenario dynamic]
       [--windows 64] [--window 32] [--out DIR] [--tsne] [--points 400]
       [--tsne-source generated|dataset] [--trajectories 10] [--length 1000]
+
+The command writes DIR/alignment.json: {"command", "git_revision", "scenario", "windows",
+"window", "variants": alignment(...)}; `experiments.claims --alignment ENV=FILE` judges the
+paper's "discrete proxies align better" on its per-seed normalised MSEs.
 """
 
 from __future__ import annotations
@@ -176,7 +180,7 @@ def _one_seed(run_dir: Path, w, ratios, scenario: str, k_mask) -> dict:
 def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows: int = 64,
               window: int = 32, key=None) -> dict:
     """{variant: {"method", "name", "ratios", "measure", "measure_se", "nmse", "nmse_se",
-    "per_seed"}} over `ratios`: mean over the run's training seeds (± s.e. over them; 0 for one
+    "per_seed", "nmse_per_seed"}} over `ratios`: mean over the run's training seeds (± s.e. over them; 0 for one
     seed). "nmse" is the normalised MSE for every variant (for the discrete one, between the
     predicted and the true code vectors), so the three can be compared on one scale. Every
     seed, variant and ratio sees the same windows; masks at different η come from the same key
@@ -196,7 +200,8 @@ def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows
         out[variant] = {"method": VARIANTS[variant], "name": MEASURES[variant],
                         "ratios": [float(r) for r in ratios], "measure": vals.mean(0).tolist(),
                         "measure_se": se(vals), "nmse": nmse.mean(0).tolist(), "nmse_se": se(nmse),
-                        "per_seed": {str(s): per_seed[s][variant][0] for s in per_seed}}
+                        "per_seed": {str(s): per_seed[s][variant][0] for s in per_seed},
+                        "nmse_per_seed": {str(s): per_seed[s][variant][1] for s in per_seed}}
     return out
 
 
@@ -349,7 +354,15 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     from order_jax import atomic
 
-    atomic.write_json(out / "alignment.json", res)
+    from order_jax.revision import command_line, git_revision
+
+    # the variants with what made them, so a copy under docs/results/ is traceable (and
+    # experiments.claims --alignment reads its nmse_per_seed)
+    atomic.write_json(out / "alignment.json", {
+        "command": command_line("python -m order_jax.experiments.alignment",
+                                sys.argv[1:] if argv is None else argv),
+        "git_revision": git_revision(), "scenario": a.scenario, "windows": a.windows,
+        "window": a.window, "variants": res}, indent=1)
     measure_figure(res, out / "fig6a_measure.png", f"{a.scenario} missing")
     for v, r in res.items():
         print(f"{v:<11} {r['name']:<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in

@@ -2,7 +2,7 @@
 and environment, with the comparisons behind it.
 
     python -m order_jax.experiments.claims hopper=repro-hopper.json halfcheetah=... \\
-        [--etas 0.3,0.5,0.7] --json OUT.json
+        [--alignment hopper=alignment.json ...] [--etas 0.3,0.5,0.7] --json OUT.json
 
 A claim is a set of comparisons "X beats Y" between two cells (a method under a scenario at a
 missing ratio η, or on the fixed observation function), each judged by the probability of
@@ -35,8 +35,17 @@ The claims (the η of each comparison: `--etas`, those the file has):
   comparison.
 - `order_degrades_more_under_reduction`: ORDER under dynamic missing beats ORDER under factor
   reduction at the same η (paired by training seed).
-- `discrete_aligns_better`, `saturates_above_40_codes`: the alignment figure and the codebook
-  sweep; judged from their own files, not from a `reproduce` file (not measured here).
+- `discrete_aligns_better` (Figure 6a): the discrete proxy's masked-factor representation is
+  closer to the true one than the continuous and the raw-state proxies', at every η: each
+  variant's normalised MSE per training seed (`experiments.alignment`'s "nmse_per_seed", one
+  scale for the three), lower is better, so X beats Y where X's error is below Y's. Judged
+  from an alignment file given with `--alignment ENV=FILE`; not measured without one.
+- `saturates_above_40_codes` (Figure 6d): on a `reproduce` file with a codebook sweep
+  (`codebook_size_of`), ORDER with K = 40 codes beats each smaller K, and no larger K is
+  credibly above K = 40, under both scenarios at every η. A plateau cannot be shown by a test
+  of difference, so a larger K's comparison is one-sided: **against** the claim when
+  P(K > 40 beats K = 40)'s interval lies above ½, **for** it otherwise (no credible gain;
+  with few seeds that is weak evidence, and the rising part carries the claim's weight).
 """
 
 from __future__ import annotations
@@ -63,7 +72,10 @@ CLAIMS = {
     "discrete_aligns_better": "discrete proxies align better than continuous and raw ones",
     "saturates_above_40_codes": "performance saturates above ~40 codes",
 }
-NOT_FROM_REPRODUCE = ("discrete_aligns_better", "saturates_above_40_codes")
+#: the codebook size the paper's saturation claim is about
+SATURATION_K = 40
+#: the proxies discrete_aligns_better compares the discrete one with (alignment's variants)
+ALIGNMENT_OTHERS = ("continuous", "raw")
 
 
 def _cell(results: dict, method: str, scenario: str, eta: float | None) -> list[float] | None:
@@ -100,6 +112,20 @@ def compare_paired(x: Sequence[float], y: Sequence[float], **kw) -> dict:
     return {**_judged(p, x, y), "paired": True}
 
 
+def compare_not_above(x: Sequence[float], y: Sequence[float], **kw) -> dict:
+    """One-sided: X is *not* credibly above Y. P(X > Y) as `compare`, judged against where its
+    interval lies above ½ and for otherwise (no credible gain of X over Y)."""
+    p = stats.probability_of_improvement_ci(x, y, **kw)
+    return {**_judged(p, x, y), "judged": "against" if p.low > 0.5 else "for", "one_sided": True}
+
+
+def compare_lower(x: Sequence[float], y: Sequence[float], **kw) -> dict:
+    """X beats Y where X is *lower* (an error): P(X < Y) over seeds, judged as `compare`; the
+    means are X's and Y's own."""
+    p = stats.probability_of_improvement_ci([-v for v in x], [-v for v in y], **kw)
+    return {**_judged(p, x, y), "lower_is_better": True}
+
+
 def _judged(p, x, y) -> dict:
     judged = "for" if p.low > 0.5 else "against" if p.high < 0.5 else "unresolved"
     return {"p": p.estimate, "p_low": p.low, "p_high": p.high,
@@ -129,62 +155,136 @@ def _same_fills(results: dict) -> bool:
 
 
 def _pairs(results: dict, claim: str, etas: Sequence[float]):
-    """(label, X cell, Y cell, paired) of each comparison of `claim` among the methods the
-    file has; a cell the file lacks (an η, a scenario) is judged "not measured" later."""
+    """(label, X cell, Y cell, how) of each comparison of `claim` among the methods the file
+    has, `how` one of COMPARE's keys; a cell the file lacks (an η, a scenario) is judged "not
+    measured" later."""
     methods = results.get("methods", {})
     if claim == "order_best_dynamic":
         if "order" not in methods:
             return []
-        return [(f"order > {m}, dynamic η {e:g}", ("order", "dynamic", e), (m, "dynamic", e), False)
+        return [(f"order > {m}, dynamic η {e:g}", ("order", "dynamic", e), (m, "dynamic", e), "x > y")
                 for e in etas for m in BASELINES if m in methods]
     if claim == "fa_ge_fz_dynamic":
         if "iql_fa" not in methods or "iql_fz" not in methods:
             return []
         return [(f"iql_fa > iql_fz, dynamic η {e:g}", ("iql_fa", "dynamic", e),
-                 ("iql_fz", "dynamic", e), False) for e in etas]
+                 ("iql_fz", "dynamic", e), "x > y") for e in etas]
     if claim == "r_worst_dynamic":
         if "iql_r" not in methods:
             return []
-        return [(f"{m} > iql_r, dynamic η {e:g}", (m, "dynamic", e), ("iql_r", "dynamic", e), False)
+        return [(f"{m} > iql_r, dynamic η {e:g}", (m, "dynamic", e), ("iql_r", "dynamic", e), "x > y")
                 for e in etas for m in ("order", "iql_fz", "iql_fa") if m in methods]
     if claim == "r_good_fixed":
         fixed = (results.get("fixed") or {}).get("methods", {})
         # identical fills are one piece of evidence, not two
         fills = (("iql_fz = iql_fa", "iql_fz"),) if _same_fills(results) else \
             tuple((m, m) for m in ("iql_fz", "iql_fa") if m in fixed)
-        return [(f"{r} > {label}, fixed", (r, "fixed", None), (m, "fixed", None), False)
+        return [(f"{r} > {label}, fixed", (r, "fixed", None), (m, "fixed", None), "x > y")
                 for r in ("iql_r", "iql_r_fixed") if r in fixed for label, m in fills]
     if claim == "order_degrades_more_under_reduction":
         if "order" not in methods:
             return []
         return [(f"order dynamic > order reduction, η {e:g} (paired by seed)",
-                 ("order", "dynamic", e), ("order", "reduction", e), True) for e in etas]
+                 ("order", "dynamic", e), ("order", "reduction", e), "paired") for e in etas]
+    if claim == "saturates_above_40_codes":
+        by_k = {int(k): m for m, k in (results.get("codebook_size_of") or {}).items() if m in methods}
+        if SATURATION_K not in by_k or len(by_k) < 2:
+            return []
+        ref = by_k[SATURATION_K]
+        out = []
+        for scen in ("dynamic", "reduction"):
+            for e in etas:
+                for k in sorted(by_k):
+                    if k < SATURATION_K:
+                        out.append((f"K={SATURATION_K} > K={k}, {scen} η {e:g}", (ref, scen, e),
+                                    (by_k[k], scen, e), "x > y"))
+                    elif k > SATURATION_K:
+                        out.append((f"K={k} not above K={SATURATION_K}, {scen} η {e:g}",
+                                    (by_k[k], scen, e), (ref, scen, e), "x not above y"))
+        return out
     return []
 
 
-def judge(results: dict, claim: str, etas: Sequence[float] = DEFAULT_ETAS, **kw) -> dict:
-    """One claim on one `reproduce` result dict: its verdict and every comparison."""
+COMPARE = {"x > y": compare, "paired": compare_paired, "x not above y": compare_not_above,
+           "x below y": compare_lower}
+
+
+def _alignment_pairs(alignment: dict, etas: Sequence[float]):
+    """discrete_aligns_better's comparisons on an alignment file: (label, X, Y) per-seed
+    normalised MSEs of the discrete proxy and of each other variant at each η; None where the
+    file lacks the variant or the η."""
+    variants = alignment.get("variants", {})
+    if "discrete" not in variants:
+        return []
+    scen = alignment.get("scenario", "dynamic")
+
+    def per_seed(v, e):
+        c = variants.get(v)
+        if c is None or e not in c["ratios"]:
+            return None
+        j = c["ratios"].index(e)
+        return [float(c["nmse_per_seed"][s][j]) for s in sorted(c["nmse_per_seed"], key=int)]
+
+    return [(f"discrete < {o} (normalised MSE), {scen} η {e:g}", per_seed("discrete", e), per_seed(o, e))
+            for e in etas for o in ALIGNMENT_OTHERS]
+
+
+def judge(results: dict, claim: str, etas: Sequence[float] = DEFAULT_ETAS,
+          alignment: dict | None = None, **kw) -> dict:
+    """One claim on one `reproduce` result dict (and, for discrete_aligns_better, an alignment
+    file's dict): its verdict and every comparison."""
     if claim not in CLAIMS:
         raise ValueError(f"claim: unknown {claim!r}; expected one of {', '.join(CLAIMS)}")
+    if claim == "discrete_aligns_better":
+        cells = [(label, x, y, "x below y") for label, x, y in _alignment_pairs(alignment or {}, etas)]
+    else:
+        cells = [(label, _cell(results, *xc), _cell(results, *yc), how)
+                 for label, xc, yc, how in _pairs(results, claim, etas)]
     rows = []
-    for label, xc, yc, paired in _pairs(results, claim, etas):
-        x, y = _cell(results, *xc), _cell(results, *yc)
+    for label, x, y, how in cells:
         if x is None or y is None:
             rows.append({"comparison": label, "judged": "not measured"})
             continue
-        rows.append({"comparison": label, **(compare_paired if paired else compare)(x, y, **kw)})
+        rows.append({"comparison": label, **COMPARE[how](x, y, **kw)})
     return {"claim": claim, "sentence": CLAIMS[claim],
             "verdict": verdict([r["judged"] for r in rows]), "comparisons": rows}
 
 
-def _parse_files(items: Sequence[str]) -> list[tuple[str, str]]:
+def _parse_files(items: Sequence[str], what: str = "files",
+                 kind: str = "a reproduce results.json") -> list[tuple[str, str]]:
     out = []
     for it in items:
         env, sep, path = it.partition("=")
         if not sep or not env or not path:
-            raise ValueError(f"files: expected ENV=FILE (a reproduce results.json), got {it!r}")
+            raise ValueError(f"{what}: expected ENV=FILE ({kind}), got {it!r}")
         out.append((env, path))
     return out
+
+
+def read_alignment(path: str) -> dict:
+    """An `experiments.alignment` file (its alignment.json), checked for what the claim reads:
+    "variants" -> {variant: {"ratios": [η], "nmse_per_seed": {seed: [per η]}}}."""
+    import json
+
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the alignment file ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
+    variants = d.get("variants") if isinstance(d, dict) else None
+    if not isinstance(variants, dict) or "discrete" not in variants:
+        raise ValueError(f"{path}: variants: expected an alignment file's variants with 'discrete' "
+                         "(python -m order_jax.experiments.alignment RUN_DIR writes it)")
+    for v, c in variants.items():
+        n = len(c.get("ratios") or []) if isinstance(c, dict) else 0
+        per = c.get("nmse_per_seed") if isinstance(c, dict) else None
+        if not n or not isinstance(per, dict) or not per or any(
+                not isinstance(r, list) or len(r) != n for r in per.values()):
+            raise ValueError(f"{path}: variants.{v}: expected 'ratios' and 'nmse_per_seed' "
+                             f"(per training seed, one value per ratio)")
+    return d
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -192,6 +292,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m order_jax.experiments.claims",
                                 description="The paper's §5 claims judged on reproduce result files.")
     p.add_argument("files", nargs="+", metavar="ENV=FILE")
+    p.add_argument("--alignment", action="append", default=[], metavar="ENV=FILE",
+                   help="an alignment file (experiments.alignment's alignment.json) for ENV, "
+                        "for discrete_aligns_better; repeatable")
     p.add_argument("--etas", default=",".join(f"{e:g}" for e in DEFAULT_ETAS),
                    help="missing ratios of the dynamic / reduction comparisons")
     p.add_argument("--json", required=True, help="the claims file (written atomically)")
@@ -207,6 +310,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for env, path in files}
         if len(read) != len(files):
             raise ValueError("files: name each environment once")
+        aligned = _parse_files(a.alignment, "--alignment", "an alignment.json")
+        align = {env: read_alignment(path) for env, path in aligned}
+        if len(align) != len(aligned):
+            raise ValueError("--alignment: name each environment once")
+        stray = sorted(set(align) - set(read))
+        if stray:
+            raise ValueError(f"--alignment: {', '.join(stray)} has no result file among "
+                             f"{', '.join(read)}")
         have = {e for d in read.values() for c in d["methods"].values() for e in c["ratios"]}
         absent = [e for e in etas if e not in have]
         if absent:
@@ -222,7 +333,9 @@ def main(argv: Sequence[str] | None = None) -> int:
            # a list, in the order given (the file is written with sorted keys)
            "envs": [{"env": env, "file": path.rsplit("/", 1)[-1],
                      "train_seeds": read[env].get("train_seeds"), "preset": read[env].get("preset"),
-                     "claims": [judge(read[env], c, etas) for c in CLAIMS]} for env, path in files]}
+                     **({"alignment_file": dict(aligned)[env].rsplit("/", 1)[-1]} if env in align else {}),
+                     "claims": [judge(read[env], c, etas, align.get(env)) for c in CLAIMS]}
+                    for env, path in files]}
     atomic.write_json(a.json, out, indent=1)
     for e in out["envs"]:
         for c in e["claims"]:
