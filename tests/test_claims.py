@@ -261,9 +261,15 @@ def test_cli_reads_alignment_files_and_refuses_bad_ones(tmp_path, capsys):
     assert claims.main([f"hopper={good}", "--alignment", f"hopper={al}", "--etas", "0.3,0.5",
                         "--json", str(out)]) == 0
     (env,) = json.loads(out.read_text())["envs"]
-    assert env["alignment_file"] == "alignment.json"
     aligned = next(c for c in env["claims"] if c["claim"] == "discrete_aligns_better")
     assert aligned["verdict"] == "holds" and len(aligned["comparisons"]) == 4
+    assert aligned["from_file"] == "alignment.json"
+    from order_jax.experiments import report
+
+    doc = json.loads(out.read_text())
+    rows = report.claims_comparisons(lambda path: doc).splitlines()
+    assert ("| hopper | discrete_aligns_better | discrete < raw (normalised MSE), dynamic η 0.5 | "
+            "0.100 vs 0.800 | 1.00 [1.00, 1.00] | for |") in rows
     out2 = tmp_path / "claims2.json"
     assert claims.main([f"hopper={good}", "--alignment", f"walker2d={al}", "--json", str(out2)]) == 2
     assert "--alignment: walker2d has no result file among hopper" in capsys.readouterr().err
@@ -277,4 +283,35 @@ def test_cli_reads_alignment_files_and_refuses_bad_ones(tmp_path, capsys):
     assert "old.json: variants: expected an alignment file's variants" in capsys.readouterr().err
     assert claims.main([f"hopper={good}", "--alignment", "hopper", "--json", str(out2)]) == 2
     assert "--alignment: expected ENV=FILE (an alignment.json)" in capsys.readouterr().err
+    assert not out2.exists()
+
+
+def test_cli_judges_saturation_on_a_separate_sweep_file(tmp_path, capsys):
+    main = tmp_path / "hopper.json"
+    main.write_text(json.dumps(_results()))
+    sweep = tmp_path / "sweep.json"
+    sweep.write_text(json.dumps(dict(_with_codebook_sweep([-3.0, 0.0, 3.0]), train_seeds=[0, 1, 2])))
+    out = tmp_path / "claims.json"
+    assert claims.main([f"hopper={main}", "--codebook", f"hopper={sweep}", "--etas", "0.3,0.5",
+                        "--json", str(out)]) == 0
+    (env,) = json.loads(out.read_text())["envs"]
+    by = {c["claim"]: c for c in env["claims"]}
+    sat = by["saturates_above_40_codes"]
+    assert (sat["verdict"], sat["from_file"], sat["train_seeds"]) == ("holds", "sweep.json", [0, 1, 2])
+    assert len(sat["comparisons"]) == 12 and "from_file" not in by["order_best_dynamic"]
+    from order_jax.experiments import report
+
+    doc = json.loads(out.read_text())
+    matrix = report.claims_matrix(lambda path: doc).splitlines()
+    assert ("| performance saturates above ~40 codes | holds (12 for, 0 against, 0 unresolved, "
+            "from sweep.json, 3 seeds) |") in matrix
+    # the main file alone has no sweep: not measured
+    assert claims.main([f"hopper={main}", "--json", str(out)]) == 0
+    (env,) = json.loads(out.read_text())["envs"]
+    assert next(c for c in env["claims"] if c["claim"] == "saturates_above_40_codes")["verdict"] == "not measured"
+    out2 = tmp_path / "claims2.json"
+    assert claims.main([f"hopper={main}", "--codebook", f"hopper={main}", "--json", str(out2)]) == 2
+    assert "hopper.json: codebook_size_of: expected a codebook sweep" in capsys.readouterr().err
+    assert claims.main([f"hopper={main}", "--codebook", f"maze2d-umaze={sweep}", "--json", str(out2)]) == 2
+    assert "--codebook: maze2d-umaze has no result file among hopper" in capsys.readouterr().err
     assert not out2.exists()

@@ -2,7 +2,8 @@
 and environment, with the comparisons behind it.
 
     python -m order_jax.experiments.claims hopper=repro-hopper.json halfcheetah=... \\
-        [--alignment hopper=alignment.json ...] [--etas 0.3,0.5,0.7] --json OUT.json
+        [--alignment hopper=alignment.json ...] [--codebook hopper=repro-k.json ...] \\
+        [--etas 0.3,0.5,0.7] --json OUT.json
 
 A claim is a set of comparisons "X beats Y" between two cells (a method under a scenario at a
 missing ratio η, or on the fixed observation function), each judged by the probability of
@@ -41,7 +42,8 @@ The claims (the η of each comparison: `--etas`, those the file has):
   scale for the three), lower is better, so X beats Y where X's error is below Y's. Judged
   from an alignment file given with `--alignment ENV=FILE`; not measured without one.
 - `saturates_above_40_codes` (Figure 6d): on a `reproduce` file with a codebook sweep
-  (`codebook_size_of`), ORDER with K = 40 codes beats each smaller K, and no larger K is
+  (`codebook_size_of`; the ENV=FILE one, or another given with `--codebook ENV=FILE`, whose
+  training seeds the claim's entry then records), ORDER with K = 40 codes beats each smaller K, and no larger K is
   credibly above K = 40, under both scenarios at every η. A plateau cannot be shown by a test
   of difference, so a larger K's comparison is one-sided: **against** the claim when
   P(K > 40 beats K = 40)'s interval lies above ½, **for** it otherwise (no credible gain;
@@ -230,11 +232,14 @@ def _alignment_pairs(alignment: dict, etas: Sequence[float]):
 
 
 def judge(results: dict, claim: str, etas: Sequence[float] = DEFAULT_ETAS,
-          alignment: dict | None = None, **kw) -> dict:
-    """One claim on one `reproduce` result dict (and, for discrete_aligns_better, an alignment
-    file's dict): its verdict and every comparison."""
+          alignment: dict | None = None, sweep: dict | None = None, **kw) -> dict:
+    """One claim on one `reproduce` result dict (for discrete_aligns_better an alignment file's
+    dict, for saturates_above_40_codes `sweep`, a reproduce dict with the codebook sweep, where
+    given): its verdict and every comparison."""
     if claim not in CLAIMS:
         raise ValueError(f"claim: unknown {claim!r}; expected one of {', '.join(CLAIMS)}")
+    if claim == "saturates_above_40_codes" and sweep is not None:
+        results = sweep
     if claim == "discrete_aligns_better":
         cells = [(label, x, y, "x below y") for label, x, y in _alignment_pairs(alignment or {}, etas)]
     else:
@@ -259,6 +264,16 @@ def _parse_files(items: Sequence[str], what: str = "files",
             raise ValueError(f"{what}: expected ENV=FILE ({kind}), got {it!r}")
         out.append((env, path))
     return out
+
+
+def _sourced(judged: dict, claim: str, align_path, sweep_path, sweep) -> dict:
+    """A judged claim with the file it was judged from, where that is not ENV's own."""
+    if claim == "discrete_aligns_better" and align_path:
+        return {**judged, "from_file": align_path.rsplit("/", 1)[-1]}
+    if claim == "saturates_above_40_codes" and sweep_path:
+        return {**judged, "from_file": sweep_path.rsplit("/", 1)[-1],
+                "train_seeds": sweep.get("train_seeds")}
+    return judged
 
 
 def read_alignment(path: str) -> dict:
@@ -295,6 +310,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--alignment", action="append", default=[], metavar="ENV=FILE",
                    help="an alignment file (experiments.alignment's alignment.json) for ENV, "
                         "for discrete_aligns_better; repeatable")
+    p.add_argument("--codebook", action="append", default=[], metavar="ENV=FILE",
+                   help="a reproduce results file with a codebook sweep for ENV, for "
+                        "saturates_above_40_codes (default: ENV's own file); repeatable")
     p.add_argument("--etas", default=",".join(f"{e:g}" for e in DEFAULT_ETAS),
                    help="missing ratios of the dynamic / reduction comparisons")
     p.add_argument("--json", required=True, help="the claims file (written atomically)")
@@ -318,6 +336,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if stray:
             raise ValueError(f"--alignment: {', '.join(stray)} has no result file among "
                              f"{', '.join(read)}")
+        swept = _parse_files(a.codebook, "--codebook")
+        sweeps = {env: reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"),
+                                              ("per_seed_mean",)) for env, path in swept}
+        if len(sweeps) != len(swept):
+            raise ValueError("--codebook: name each environment once")
+        for env, path in swept:
+            if env not in read:
+                raise ValueError(f"--codebook: {env} has no result file among {', '.join(read)}")
+            if len(sweeps[env].get("codebook_size_of") or {}) < 2:
+                raise ValueError(f"{path}: codebook_size_of: expected a codebook sweep (reproduce "
+                                 "--codebook-sizes with two or more sizes)")
         have = {e for d in read.values() for c in d["methods"].values() for e in c["ratios"]}
         absent = [e for e in etas if e not in have]
         if absent:
@@ -333,8 +362,9 @@ def main(argv: Sequence[str] | None = None) -> int:
            # a list, in the order given (the file is written with sorted keys)
            "envs": [{"env": env, "file": path.rsplit("/", 1)[-1],
                      "train_seeds": read[env].get("train_seeds"), "preset": read[env].get("preset"),
-                     **({"alignment_file": dict(aligned)[env].rsplit("/", 1)[-1]} if env in align else {}),
-                     "claims": [judge(read[env], c, etas, align.get(env)) for c in CLAIMS]}
+                     "claims": [_sourced(judge(read[env], c, etas, align.get(env), sweeps.get(env)),
+                                         c, dict(aligned).get(env), dict(swept).get(env), sweeps.get(env))
+                                for c in CLAIMS]}
                     for env, path in files]}
     atomic.write_json(a.json, out, indent=1)
     for e in out["envs"]:

@@ -675,7 +675,16 @@ def _claims_counts(c: dict) -> str:
     counts = [f"{j.count(k)} {k}" for k in ("for", "against", "unresolved")]
     if j.count("not measured"):
         counts.append(f"{j.count('not measured')} not measured")
+    if c.get("from_file"):      # judged from another file than the env's column (its seeds)
+        seeds = c.get("train_seeds")
+        counts.append(f"from {c['from_file']}" + (f", {len(seeds)} seeds" if seeds else ""))
     return f"{c['verdict']} ({', '.join(counts)})"
+
+
+def _means(r: dict) -> str:
+    """A comparison's two means: scores to 0.1, errors (lower is better) to 0.001."""
+    f = ".3f" if r.get("lower_is_better") else ".1f"
+    return f"{r['x_mean']:{f}} vs {r['y_mean']:{f}}"
 
 
 def claims_matrix(read) -> str:
@@ -694,7 +703,7 @@ def claims_comparisons(read) -> str:
     paired one: the share of seeds with X > Y) and the two means."""
     src = str(RESULTS / CLAIMS_FILE)
     envs = _field(read(src), "envs", where=src)
-    rows = [[e["env"], c["claim"], r["comparison"], f"{r['x_mean']:.1f} vs {r['y_mean']:.1f}",
+    rows = [[e["env"], c["claim"], r["comparison"], _means(r),
              f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]", r["judged"]]
             if "p" in r else [e["env"], c["claim"], r["comparison"], "", "", r["judged"]]
             for e in envs for c in e["claims"] for r in c["comparisons"]]
@@ -726,7 +735,7 @@ def readme_claims(read, env: str = "hopper", eta: str = "η 0.5") -> str:
         shown = [r for r in c["comparisons"]
                  if "p" in r and (eta in r["comparison"] or r["comparison"].endswith("fixed"))]
         detail = "; ".join(
-            f"{_short(r['comparison'].split(',')[0])}: {r['x_mean']:.1f} vs {r['y_mean']:.1f}, "
+            f"{_short(r['comparison'].split(',')[0])}: {_means(r)}, "
             f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]" for r in shown)
         rows.append([c["sentence"], _claims_counts(c), detail])
     n = len(e.get("train_seeds") or [])
