@@ -180,8 +180,8 @@ def _one_seed(run_dir: Path, w, ratios, scenario: str, k_mask) -> dict:
 def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows: int = 64,
               window: int = 32, key=None) -> dict:
     """{variant: {"method", "name", "ratios", "measure", "measure_se", "nmse", "nmse_se",
-    "per_seed", "nmse_per_seed"}} over `ratios`: mean over the run's training seeds (± s.e. over them; 0 for one
-    seed). "nmse" is the normalised MSE for every variant (for the discrete one, between the
+    "per_seed", "nmse_per_seed"}} over `ratios`: mean over the run's training seeds (± s.e.
+    over them; 0 for one seed; "per_seed" / "nmse_per_seed" each seed's own). "nmse" is the normalised MSE for every variant (for the discrete one, between the
     predicted and the true code vectors), so the three can be compared on one scale. Every
     seed, variant and ratio sees the same windows; masks at different η come from the same key
     (nested)."""
@@ -353,7 +353,6 @@ def main(argv=None) -> int:
     res = alignment(a.run_dir, ratios, a.scenario, a.windows, a.window)
     out.mkdir(parents=True, exist_ok=True)
     from order_jax import atomic
-
     from order_jax.revision import command_line, git_revision
 
     # the variants with what made them, so a copy under docs/results/ is traceable (and
