@@ -472,7 +472,8 @@ def maze_umaze_quick_defaults(read) -> str:
 
 MAZE_QUICK_LN = {"maze-umaze-quick-ln": "maze-umaze-quick-ln.json",
                  "maze-umaze-quick-ln-5seeds": "maze-umaze-quick-ln-5seeds.json",
-                 "maze-medium-quick-ln": "maze-medium-quick-ln.json"}
+                 "maze-medium-quick-ln": "maze-medium-quick-ln.json",
+                 "maze-medium-quick-ln-5seeds": "maze-medium-quick-ln-5seeds.json"}
 
 
 def repro_halfcheetah_medium_quick(read) -> str:
