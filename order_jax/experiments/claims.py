@@ -43,8 +43,8 @@ The claims (the η of each comparison: `--etas`, those the file has):
   from an alignment file given with `--alignment ENV=FILE`; not measured without one.
 - `saturates_above_40_codes` (Figure 6d): on a `reproduce` file with a codebook sweep
   (`codebook_size_of`; the ENV=FILE one, or another given with `--codebook ENV=FILE`, whose
-  training seeds the claim's entry then records), ORDER with K = 40 codes beats each smaller K, and no larger K is
-  credibly above K = 40, under both scenarios at every η. A plateau cannot be shown by a test
+  training seeds the claim's entry then records), ORDER with K = 40 codes beats each smaller
+  K, and no larger K is credibly above K = 40, under both scenarios at every η. A plateau cannot be shown by a test
   of difference, so a larger K's comparison is one-sided: **against** the claim when
   P(K > 40 beats K = 40)'s interval lies above ½, **for** it otherwise (no credible gain;
   with few seeds that is weak evidence, and the rising part carries the claim's weight).
