@@ -266,28 +266,39 @@ def _parse_files(items: Sequence[str], what: str = "files",
     return out
 
 
-def _sourced(judged: dict, claim: str, align_path, sweep_path, sweep) -> dict:
-    """A judged claim with the file it was judged from, where that is not ENV's own."""
-    if claim == "discrete_aligns_better" and align_path:
-        return {**judged, "from_file": align_path.rsplit("/", 1)[-1]}
-    if claim == "saturates_above_40_codes" and sweep_path:
-        return {**judged, "from_file": sweep_path.rsplit("/", 1)[-1],
-                "train_seeds": sweep.get("train_seeds")}
+def _read_results(path: str) -> dict:
+    """A reproduce results file with the fields the claims read."""
+    return reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"), ("per_seed_mean",))
+
+
+def _side_files(items: Sequence[str], flag: str, kind: str, reader, envs) -> dict:
+    """{env: (path, contents)} of a repeatable `flag` ENV=FILE, each env named once and among
+    `envs` (those with a result file)."""
+    parsed = _parse_files(items, flag, kind)
+    out = {env: (path, reader(path)) for env, path in parsed}
+    if len(out) != len(parsed):
+        raise ValueError(f"{flag}: name each environment once")
+    stray = sorted(set(out) - set(envs))
+    if stray:
+        raise ValueError(f"{flag}: {', '.join(stray)} has no result file among {', '.join(envs)}")
+    return out
+
+
+def _sourced(judged: dict, claim: str, align, sweep) -> dict:
+    """A judged claim with the file it was judged from, where that is not ENV's own (`align`,
+    `sweep`: that env's (path, contents) or None)."""
+    if claim == "discrete_aligns_better" and align:
+        return {**judged, "from_file": align[0].rsplit("/", 1)[-1]}
+    if claim == "saturates_above_40_codes" and sweep:
+        return {**judged, "from_file": sweep[0].rsplit("/", 1)[-1],
+                "train_seeds": sweep[1].get("train_seeds")}
     return judged
 
 
 def read_alignment(path: str) -> dict:
     """An `experiments.alignment` file (its alignment.json), checked for what the claim reads:
     "variants" -> {variant: {"ratios": [η], "nmse_per_seed": {seed: [per η]}}}."""
-    import json
-
-    try:
-        with open(path) as f:
-            d = json.load(f)
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read the alignment file ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
+    d = reproduce.read_json(path)
     variants = d.get("variants") if isinstance(d, dict) else None
     if not isinstance(variants, dict) or "discrete" not in variants:
         raise ValueError(f"{path}: variants: expected an alignment file's variants with 'discrete' "
@@ -323,28 +334,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--etas: expected comma-separated numbers, got {a.etas!r}")
     try:
         files = _parse_files(a.files)
-        read = {env: reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"),
-                                              ("per_seed_mean",))
-                for env, path in files}
+        read = {env: _read_results(path) for env, path in files}
         if len(read) != len(files):
             raise ValueError("files: name each environment once")
-        aligned = _parse_files(a.alignment, "--alignment", "an alignment.json")
-        align = {env: read_alignment(path) for env, path in aligned}
-        if len(align) != len(aligned):
-            raise ValueError("--alignment: name each environment once")
-        stray = sorted(set(align) - set(read))
-        if stray:
-            raise ValueError(f"--alignment: {', '.join(stray)} has no result file among "
-                             f"{', '.join(read)}")
-        swept = _parse_files(a.codebook, "--codebook")
-        sweeps = {env: reproduce.read_results(path, ("ratios", "scenarios", "per_seed_mean"),
-                                              ("per_seed_mean",)) for env, path in swept}
-        if len(sweeps) != len(swept):
-            raise ValueError("--codebook: name each environment once")
-        for env, path in swept:
-            if env not in read:
-                raise ValueError(f"--codebook: {env} has no result file among {', '.join(read)}")
-            if len(sweeps[env].get("codebook_size_of") or {}) < 2:
+        align = _side_files(a.alignment, "--alignment", "an alignment.json", read_alignment, read)
+        sweeps = _side_files(a.codebook, "--codebook", "a reproduce results.json", _read_results, read)
+        for path, sweep in sweeps.values():
+            if len(sweep.get("codebook_size_of") or {}) < 2:
                 raise ValueError(f"{path}: codebook_size_of: expected a codebook sweep (reproduce "
                                  "--codebook-sizes with two or more sizes)")
         have = {e for d in read.values() for c in d["methods"].values() for e in c["ratios"]}
@@ -362,9 +358,9 @@ def main(argv: Sequence[str] | None = None) -> int:
            # a list, in the order given (the file is written with sorted keys)
            "envs": [{"env": env, "file": path.rsplit("/", 1)[-1],
                      "train_seeds": read[env].get("train_seeds"), "preset": read[env].get("preset"),
-                     "claims": [_sourced(judge(read[env], c, etas, align.get(env), sweeps.get(env)),
-                                         c, dict(aligned).get(env), dict(swept).get(env), sweeps.get(env))
-                                for c in CLAIMS]}
+                     "claims": [_sourced(judge(read[env], c, etas, align.get(env, (None, None))[1],
+                                               sweeps.get(env, (None, None))[1]),
+                                         c, align.get(env), sweeps.get(env)) for c in CLAIMS]}
                     for env, path in files]}
     atomic.write_json(a.json, out, indent=1)
     for e in out["envs"]:

@@ -356,19 +356,25 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def read_json(path: str):
+    """A JSON file's contents; a one-line ValueError naming the file where it cannot be read
+    or is not JSON."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+
+
 def read_results(path: str, curve_fields: tuple[str, ...] = ("ratios", "scenarios", "score_mean",
                                                               "score_se"),
                  fixed_fields: tuple[str, ...] = ()) -> dict:
     """A results.json (this module's, or a copy under docs/results/) with `env`, `methods`,
     each method's `curve_fields` and (where the file has a fixed function) each of its
     methods' `fixed_fields` checked; a ValueError naming the file and the field otherwise."""
-    try:
-        with open(path) as f:
-            d = json.load(f)
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+    d = read_json(path)
     for k in ("env", "methods"):
         if not isinstance(d, dict) or k not in d:
             raise ValueError(f"{path}: field {k!r} missing; expected a reproduce results.json")
