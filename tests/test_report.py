@@ -165,3 +165,41 @@ def test_the_datasets_table_joins_its_files_under_one_header():
     # a PPO run's replay: its re-recorded checkpoints summed up, first and last part's return
     assert lines[3].endswith("| 3 checkpoints re-recorded, steps 0–204,800: 11.2 to 160.8 |")
     assert lines[6].endswith("| the run's replay, env steps 0–1,000 |")
+
+
+def test_the_codebook_and_alignment_tables_from_hand_made_files(tmp_path):
+    """report.codebook_table rows sorted by K with the default marked, each cell the file's
+    mean ± s.e. at that scenario and η; report.alignment_table one row per variant for its own
+    measure and one for the normalised MSE, to three decimals; a file without a sweep is an
+    error naming the field."""
+    def curve(dyn, red):   # score_mean at η 0, 0.3, 0.5, 0.7; s.e. 0.5 everywhere
+        return {"ratios": [0.0, 0.3, 0.5, 0.7], "scenarios": ["dynamic", "reduction"],
+                "score_mean": [dyn, red], "score_se": [[0.5] * 4, [0.5] * 4]}
+    sweep = {"default_codebook_size": 40, "codebook_size_of": {"order": 40, "order_k80": 80, "order_k5": 5},
+             "methods": {"order": curve([40, 30, 20, 10], [40, 25, 15, 5]),
+                         "order_k5": curve([20, 10, 5, 1], [20, 8, 4, 2]),
+                         "order_k80": curve([41, 31, 21, 11], [41, 26, 16, 6])}}
+    (tmp_path / "k.json").write_text(json.dumps(sweep))
+    read = lambda p: json.loads(open(p).read())
+    lines = report.codebook_table(read, str(tmp_path / "k.json")).splitlines()
+    assert lines[0] == ("| K | full state | dynamic η=0.3 | dynamic η=0.5 | dynamic η=0.7 | "
+                        "reduction η=0.3 | reduction η=0.5 | reduction η=0.7 |")
+    assert lines[2] == "| 5 | 20.0 ± 0.5 | 10.0 ± 0.5 | 5.0 ± 0.5 | 1.0 ± 0.5 | 8.0 ± 0.5 | 4.0 ± 0.5 | 2.0 ± 0.5 |"
+    assert lines[3].startswith("| 40 (default) | 40.0 ± 0.5 | 30.0 ± 0.5 |")
+    assert lines[4].endswith("| 26.0 ± 0.5 | 16.0 ± 0.5 | 6.0 ± 0.5 |") and len(lines) == 5
+    (tmp_path / "one.json").write_text(json.dumps(dict(sweep, codebook_size_of={"order": 40})))
+    with pytest.raises(ValueError, match="codebook_size_of"):
+        report.codebook_table(read, str(tmp_path / "one.json"))
+
+    align = {"variants": {
+        "discrete": {"name": "code accuracy", "ratios": [0.3, 0.7], "measure": [0.8, 0.6],
+                     "measure_se": [0.01, 0.02], "nmse": [0.1234, 0.25], "nmse_se": [0.001, 0.0026]},
+        "raw": {"name": "normalised MSE", "ratios": [0.3, 0.7], "measure": [0.5, 0.9],
+                "measure_se": [0.05, 0.04], "nmse": [0.5, 0.9], "nmse_se": [0.05, 0.04]}}}
+    (tmp_path / "a.json").write_text(json.dumps(align))
+    lines = report.alignment_table(read, str(tmp_path / "a.json")).splitlines()
+    assert lines[0] == "| proxy | measure | η=0.3 | η=0.7 |"
+    assert lines[2:] == ["| discrete | code accuracy | 0.800 ± 0.010 | 0.600 ± 0.020 |",
+                         "| raw | normalised MSE | 0.500 ± 0.050 | 0.900 ± 0.040 |",
+                         "| discrete | normalised MSE | 0.123 ± 0.001 | 0.250 ± 0.003 |",
+                         "| raw | normalised MSE | 0.500 ± 0.050 | 0.900 ± 0.040 |"]

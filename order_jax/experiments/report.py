@@ -490,6 +490,39 @@ def _fixed_table(read, src: str) -> str:
     return markdown(["method", f"fixed observation function: {hidden} hidden ({share:.0%})"], rows)
 
 
+def codebook_table(read, src: str, etas: Sequence[float] = (0.3, 0.5, 0.7)) -> str:
+    """A `reproduce` file's codebook sweep (Figure 6d as numbers): per codebook size K (its
+    `codebook_size_of`, the default K's ORDER included) ORDER's score on the full state and at
+    each η under both scenarios, mean ± s.e. over training seeds."""
+    d = read(src)
+    size_of = _field(d, "codebook_size_of", where=src)
+    if len(size_of) < 2:
+        raise ValueError(f"{src}: codebook_size_of: expected a codebook sweep (two or more sizes)")
+    methods = d["methods"]
+    rows = [[f"{k}" + (" (default)" if k == d.get("default_codebook_size") else ""),
+             _cell(methods, name, "dynamic", 0.0)]
+            + [_cell(methods, name, scen, e) for scen in ("dynamic", "reduction") for e in etas]
+            for name, k in sorted(size_of.items(), key=lambda kv: kv[1])]
+    return markdown(["K", "full state"] + [f"{scen} η={e:g}" for scen in ("dynamic", "reduction") for e in etas],
+                    rows)
+
+
+def alignment_table(read, src: str) -> str:
+    """An `experiments.alignment` file (Figure 6a as numbers): per proxy variant its own measure
+    (the discrete proxy's code accuracy, the others' normalised MSE) and the normalised MSE in
+    its own representation space (the common scale), mean ± s.e. over training seeds, per η."""
+    d = read(src)
+    variants = _field(d, "variants", where=src)
+    ratios = next(iter(variants.values()))["ratios"]
+    rows = []
+    for key in ("own", "nmse"):
+        for name, v in variants.items():
+            vals, ses = (v["measure"], v["measure_se"]) if key == "own" else (v["nmse"], v["nmse_se"])
+            rows.append([name, v["name"] if key == "own" else "normalised MSE"]
+                        + [f"{m:.3f} ± {e:.3f}" for m, e in zip(vals, ses)])
+    return markdown(["proxy", "measure"] + [f"η={r:g}" for r in ratios], rows)
+
+
 #: the cells the statistics tables show: the full state, then η = 0.5 under each scenario
 STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0.5),
                ("reduction η = 0.5", "reduction", 0.5))
