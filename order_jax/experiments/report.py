@@ -149,7 +149,7 @@ def datasets_embedded(read) -> str:
 
 
 SCORE_FILES = ("score-hopper-medium.json", "score-hopper-expert.json", "score-walker2d-medium.json",
-               "score-halfcheetah-medium.json", "score-halfcheetah-expert.json")
+               "score-walker2d-expert.json", "score-halfcheetah-medium.json", "score-halfcheetah-expert.json")
 
 
 def shipped_scores(read) -> str:
