@@ -169,9 +169,9 @@ def test_the_datasets_table_joins_its_files_under_one_header():
 
 def test_the_codebook_and_alignment_tables_from_hand_made_files(tmp_path):
     """report.codebook_table rows sorted by K with the default marked, each cell the file's
-    mean ± s.e. at that scenario and η; report.alignment_table one row per variant for its own
-    measure and one for the normalised MSE, to three decimals; a file without a sweep is an
-    error naming the field."""
+    mean ± s.e. at that scenario and η; report.alignment_table one normalised-MSE row per variant,
+    then a row for a variant whose own measure is another, to three decimals; a file without a
+    sweep is an error naming the field."""
     def curve(dyn, red):   # score_mean at η 0, 0.3, 0.5, 0.7; s.e. 0.5 everywhere
         return {"ratios": [0.0, 0.3, 0.5, 0.7], "scenarios": ["dynamic", "reduction"],
                 "score_mean": [dyn, red], "score_se": [[0.5] * 4, [0.5] * 4]}
@@ -199,7 +199,6 @@ def test_the_codebook_and_alignment_tables_from_hand_made_files(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(align))
     lines = report.alignment_table(read, str(tmp_path / "a.json")).splitlines()
     assert lines[0] == "| proxy | measure | η=0.3 | η=0.7 |"
-    assert lines[2:] == ["| discrete | code accuracy | 0.800 ± 0.010 | 0.600 ± 0.020 |",
+    assert lines[2:] == ["| discrete | normalised MSE | 0.123 ± 0.001 | 0.250 ± 0.003 |",
                          "| raw | normalised MSE | 0.500 ± 0.050 | 0.900 ± 0.040 |",
-                         "| discrete | normalised MSE | 0.123 ± 0.001 | 0.250 ± 0.003 |",
-                         "| raw | normalised MSE | 0.500 ± 0.050 | 0.900 ± 0.040 |"]
+                         "| discrete | code accuracy | 0.800 ± 0.010 | 0.600 ± 0.020 |"]

@@ -24,19 +24,23 @@ environment under factor reduction, 10 trajectories per η by default, the full 
 recorded beside what the policy saw), so each panel shows the states that model's policy
 visits; `tsne_figure(..., source="dataset")` keeps the former panels on dataset windows.
 scikit-learn is the optional `figures` extra (pip install -e '.[figures]'), so
-`tsne_figure` imports it only when asked.
+`tsne_points` imports it only when asked.
 
   alignment(run_dir, ratios, scenario, windows, window, key) -> {variant: {"ratios", "measure", "name"}}
   generate(env, policy, params, masks [B, T, M], key) -> Trajectories [B, T, ...]
-  tsne_figure(run_dir, path, ratios, scenario, windows, window, points, key, source,
-              trajectories, length, env) -> path
+  tsne_points(run_dir, ratios, scenario, windows, window, points, key, source,
+              trajectories, length, env) -> {"scenario", "source", "ratios", "panels"}
+  draw_tsne(points, path) -> path;  tsne_figure(run_dir, path, ...) = draw_tsne(tsne_points(...))
+  read_tsne(path) -> points (a tsne.json checked)
   python -m order_jax.experiments.alignment RUN_DIR [--ratios ...] [--scenario dynamic]
       [--windows 64] [--window 32] [--out DIR] [--tsne] [--points 400]
       [--tsne-source generated|dataset] [--trajectories 10] [--length 1000]
 
 The command writes DIR/alignment.json: {"command", "git_revision", "scenario", "windows",
 "window", "variants": alignment(...)}; `experiments.claims --alignment ENV=FILE` judges the
-paper's "discrete proxies align better" on its per-seed normalised MSEs.
+paper's "discrete proxies align better" on its per-seed normalised MSEs. With --tsne also
+DIR/tsne.json ({"command", "git_revision"} + tsne_points(...)); `experiments.figures` redraws
+both figures from copies of the two files.
 """
 
 from __future__ import annotations
@@ -236,26 +240,25 @@ def _save(fig, path: Path) -> Path:
     return save_figure(fig, path, dpi=110)
 
 
-def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "reduction", windows: int = 64,
+def tsne_points(run_dir, ratios=(0.1, 0.5, 0.9), scenario: str = "reduction", windows: int = 64,
                 window: int = 32, points: int = 400, key=None, source: str = "generated",
-                trajectories: int = 10, length: int = 1000, env=None) -> Path:
-    """Rows = variants, columns = ratios: t-SNE of the flattened true and proxy representations
-    of `points` valid steps that have at least one masked factor. source "generated": the
-    steps of `trajectories` episodes of `length` steps that each variant's own policy
-    generates under `scenario` masks at that η (the paper's Figure 6a: factor reduction);
-    "dataset": dataset windows (`windows` x `window`) under those masks."""
+                trajectories: int = 10, length: int = 1000, env=None) -> dict:
+    """The t-SNE panels' points, rows = variants, columns = ratios: t-SNE of the flattened true
+    and proxy representations of `points` valid steps that have at least one masked factor.
+    source "generated": the steps of `trajectories` episodes of `length` steps that each
+    variant's own policy generates under `scenario` masks at that η (the paper's Figure 6a:
+    factor reduction); "dataset": dataset windows (`windows` x `window`) under those masks.
+    Returns {"scenario", "source", "ratios", "panels": {variant: [{"true": [[x, y]], "proxy":
+    [[x, y]]} or None (no masked step) per ratio]}}, coordinates to 2 decimals; `draw_tsne`
+    draws it."""
     if source not in TSNE_SOURCES:
-        raise ValueError(f"tsne_figure: source must be one of {TSNE_SOURCES}, got {source!r}")
+        raise ValueError(f"tsne_points: source must be one of {TSNE_SOURCES}, got {source!r}")
     try:
         from sklearn.manifold import TSNE
     except ImportError:
         raise ImportError("the t-SNE panels need scikit-learn, the project's optional 'figures' "
                           "extra: pip install -e '.[figures]' (see docs/REPRODUCE.md), or run "
                           "without --tsne for the numeric measure") from None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
     key = jax.random.PRNGKey(0) if key is None else key
@@ -267,10 +270,8 @@ def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "reductio
         B, T = w_data.observations.shape[:2]
     else:
         B, T = trajectories, length
-    loaded = _loaded(run_dir)
-    fig, axes = plt.subplots(len(loaded), len(ratios), figsize=(3.2 * len(ratios), 3.0 * len(loaded)),
-                             squeeze=False)
-    for i, (variant, (spec, params)) in enumerate(loaded.items()):
+    panels = {}
+    for variant, (spec, params) in _loaded(run_dir).items():
         gen = None
         if source == "generated":
             from order_jax import envs
@@ -278,7 +279,8 @@ def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "reductio
             env = env if env is not None else envs.make_env(spec["env"])
             policy = policy_io.load_policy(run_dir, VARIANTS[variant])[0]
             gen = jax.jit(lambda p, m, k, policy=policy: generate(env, policy, p, m, k))
-        for j, eta in enumerate(ratios):
+        panels[variant] = []
+        for eta in ratios:
             mask = masks_lib.sample_masks(k_mask, scenario, float(eta), B, T, M)
             # every variant and η starts from the same states (same key); masks are nested in η
             w = w_data if gen is None else gen(params, mask, k_win)
@@ -290,23 +292,72 @@ def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "reductio
                 idx = idx[np.linspace(0, len(idx) - 1, min(points, len(idx))).astype(int)] if len(idx) else idx
             t = np.asarray(true).reshape(B * T, -1)[idx]
             p = np.asarray(pred).reshape(B * T, -1)[idx]
-            ax = axes[i, j]
-            ax.set_xticks([])
-            ax.set_yticks([])
             if len(t) < 2:    # factor reduction at a small η can leave every factor observed
-                ax.set_title(f"{variant}, η={eta:g}: no masked steps", fontsize=9)
+                panels[variant].append(None)
                 continue
             emb = TSNE(n_components=2, perplexity=min(30.0, max(2.0, (len(t) - 1) / 3)),
                        init="pca", random_state=0).fit_transform(np.concatenate([t, p]))
-            ax.scatter(*emb[:len(t)].T, s=4, alpha=0.6, label="true")
-            ax.scatter(*emb[len(t):].T, s=4, alpha=0.6, label="proxy")
+            emb = np.round(emb.astype(np.float64), 2).tolist()
+            panels[variant].append({"true": emb[:len(t)], "proxy": emb[len(t):]})
+    return {"scenario": scenario, "source": source, "ratios": [float(r) for r in ratios],
+            "trajectories": trajectories if source == "generated" else None, "panels": panels}
+
+
+def draw_tsne(pts: dict, path) -> Path:
+    """Figure 6a's t-SNE panels from `tsne_points`' dict (or a tsne.json holding it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels, ratios = pts["panels"], pts["ratios"]
+    fig, axes = plt.subplots(len(panels), len(ratios), figsize=(3.2 * len(ratios), 3.0 * len(panels)),
+                             squeeze=False)
+    for i, (variant, row) in enumerate(panels.items()):
+        for j, (eta, panel) in enumerate(zip(ratios, row)):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if panel is None:
+                ax.set_title(f"{variant}, η={eta:g}: no masked steps", fontsize=9)
+                continue
+            ax.scatter(*np.asarray(panel["true"]).T, s=4, alpha=0.6, label="true")
+            ax.scatter(*np.asarray(panel["proxy"]).T, s=4, alpha=0.6, label="proxy")
             ax.set_title(f"{variant}, η={eta:g}", fontsize=9)
-    axes[0, 0].legend(fontsize=7, markerscale=3)
-    where = (f"{trajectories} trajectories generated by each model" if source == "generated"
+    drawn = [ax for ax in axes.flat if ax.collections]
+    if drawn:
+        drawn[0].legend(fontsize=7, markerscale=3)
+    where = (f"{pts.get('trajectories')} trajectories generated by each model" if pts.get("source") == "generated"
              else "dataset windows")
-    fig.suptitle(f"t-SNE of true vs proxy representations ({scenario} missing, {where})")
+    fig.suptitle(f"t-SNE of true vs proxy representations ({pts['scenario']} missing, {where})")
     fig.tight_layout()
     return _save(fig, Path(path))
+
+
+def tsne_figure(run_dir, path, ratios=(0.1, 0.5, 0.9), scenario: str = "reduction", windows: int = 64,
+                window: int = 32, points: int = 400, key=None, source: str = "generated",
+                trajectories: int = 10, length: int = 1000, env=None) -> Path:
+    """`tsne_points` drawn by `draw_tsne` into `path`."""
+    return draw_tsne(tsne_points(run_dir, ratios, scenario, windows, window, points, key, source,
+                                 trajectories, length, env), path)
+
+
+def read_tsne(path: str) -> dict:
+    """A tsne.json (the CLI's --tsne output, or a copy under docs/results/), checked for what
+    draw_tsne reads; a one-line ValueError naming the file and field otherwise."""
+    from order_jax.experiments import reproduce
+
+    d = reproduce.read_json(path)
+    ratios = d.get("ratios") if isinstance(d, dict) else None
+    panels = d.get("panels") if isinstance(d, dict) else None
+    if not isinstance(ratios, list) or not ratios or not isinstance(panels, dict) or not panels or "scenario" not in d:
+        raise ValueError(f"{path}: expected a tsne.json with 'scenario', 'ratios' and 'panels' "
+                         "(python -m order_jax.experiments.alignment RUN_DIR --tsne writes it)")
+    for v, row in panels.items():
+        if not isinstance(row, list) or len(row) != len(ratios) or any(
+                c is not None and not (isinstance(c, dict) and {"true", "proxy"} <= set(c)) for c in row):
+            raise ValueError(f"{path}: panels.{v}: expected one {{'true', 'proxy'}} panel (or null) per ratio")
+    return d
 
 
 def main(argv=None) -> int:
@@ -370,8 +421,13 @@ def main(argv=None) -> int:
             print(f"{v:<11} {'normalised MSE':<15} " + " ".join(f"η={e:g}: {m:.3f}±{se:.3f}" for e, m, se in
                                                                 zip(r["ratios"], r["nmse"], r["nmse_se"])))
     if a.tsne:
-        tsne_figure(a.run_dir, out / "fig6a_tsne.png", tsne_ratios, a.tsne_scenario, a.windows, a.window,
-                    a.points, source=a.tsne_source, trajectories=a.trajectories, length=a.length)
+        pts = tsne_points(a.run_dir, tsne_ratios, a.tsne_scenario, a.windows, a.window, a.points,
+                          source=a.tsne_source, trajectories=a.trajectories, length=a.length)
+        # the points with what made them, so `experiments.figures` redraws the panels from a copy
+        atomic.write_json(out / "tsne.json", {"command": command_line(
+            "python -m order_jax.experiments.alignment", sys.argv[1:] if argv is None else argv),
+            "git_revision": git_revision(), **pts}, indent=None)
+        draw_tsne(pts, out / "fig6a_tsne.png")
     print(f"wrote {out}")
     return 0
 

@@ -508,18 +508,17 @@ def codebook_table(read, src: str, etas: Sequence[float] = (0.3, 0.5, 0.7)) -> s
 
 
 def alignment_table(read, src: str) -> str:
-    """An `experiments.alignment` file (Figure 6a as numbers): per proxy variant its own measure
-    (the discrete proxy's code accuracy, the others' normalised MSE) and the normalised MSE in
-    its own representation space (the common scale), mean ± s.e. over training seeds, per η."""
+    """An `experiments.alignment` file (Figure 6a as numbers), mean ± s.e. over training seeds
+    per η: every proxy variant's normalised MSE in its own representation space (the common
+    scale), then the own measure of a variant whose measure is another (the discrete proxy's
+    code accuracy)."""
     d = read(src)
     variants = _field(d, "variants", where=src)
     ratios = next(iter(variants.values()))["ratios"]
-    rows = []
-    for key in ("own", "nmse"):
-        for name, v in variants.items():
-            vals, ses = (v["measure"], v["measure_se"]) if key == "own" else (v["nmse"], v["nmse_se"])
-            rows.append([name, v["name"] if key == "own" else "normalised MSE"]
-                        + [f"{m:.3f} ± {e:.3f}" for m, e in zip(vals, ses)])
+    row = lambda name, label, vals, ses: [name, label] + [f"{m:.3f} ± {e:.3f}" for m, e in zip(vals, ses)]  # noqa: E731
+    rows = [row(name, "normalised MSE", v["nmse"], v["nmse_se"]) for name, v in variants.items()]
+    rows += [row(name, v["name"], v["measure"], v["measure_se"]) for name, v in variants.items()
+             if v["name"] != "normalised MSE"]
     return markdown(["proxy", "measure"] + [f"η={r:g}" for r in ratios], rows)
 
 
@@ -530,6 +529,8 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
+REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations.json"
+ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}.json" for scen in ("dynamic", "reduction")}
 REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
 REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
@@ -1043,6 +1044,10 @@ TABLES: dict[str, Table] = {
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
+    **reproduce_tables("repro-hopper-medium-quick-ablations", REPRO_HOPPER_ABLATIONS),
+    **{f"alignment-hopper-quick-{scen}": Table("docs/RESULTS.md", (str(RESULTS / f),),
+                                               lambda read, f=f: alignment_table(read, str(RESULTS / f)))
+       for scen, f in ALIGNMENT_HOPPER.items()},
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
