@@ -169,7 +169,7 @@ def test_the_datasets_table_joins_its_files_under_one_header():
 
 def test_the_codebook_and_alignment_tables_from_hand_made_files(tmp_path):
     """report.codebook_table rows sorted by K with the default marked, each cell the file's
-    mean ± s.e. at that scenario and η; report.alignment_table one normalised-MSE row per variant,
+    mean ± s.e. at that scenario and η, the sweep's runs left out of the methods x η table; report.alignment_table one normalised-MSE row per variant,
     then a row for a variant whose own measure is another, to three decimals; a file without a
     sweep is an error naming the field."""
     def curve(dyn, red):   # score_mean at η 0, 0.3, 0.5, 0.7; s.e. 0.5 everywhere
@@ -187,6 +187,9 @@ def test_the_codebook_and_alignment_tables_from_hand_made_files(tmp_path):
     assert lines[2] == "| 5 | 20.0 ± 0.5 | 10.0 ± 0.5 | 5.0 ± 0.5 | 1.0 ± 0.5 | 8.0 ± 0.5 | 4.0 ± 0.5 | 2.0 ± 0.5 |"
     assert lines[3].startswith("| 40 (default) | 40.0 ± 0.5 | 30.0 ± 0.5 |")
     assert lines[4].endswith("| 26.0 ± 0.5 | 16.0 ± 0.5 | 6.0 ± 0.5 |") and len(lines) == 5
+    # the sweep's extra runs stay out of the methods x η table
+    main = report._reproduce_table(read, str(tmp_path / "k.json"), (0.0, 0.5)).splitlines()[2:]
+    assert [r.split("|")[2].strip() for r in main] == ["order", "order"]
     (tmp_path / "one.json").write_text(json.dumps(dict(sweep, codebook_size_of={"order": 40})))
     with pytest.raises(ValueError, match="codebook_size_of"):
         report.codebook_table(read, str(tmp_path / "one.json"))
