@@ -1053,6 +1053,9 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
     **reproduce_tables("repro-hopper-medium-quick-ablations", REPRO_HOPPER_ABLATIONS),
+    "repro-hopper-medium-quick-ablations-codebook": Table(
+        "docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER_ABLATIONS),),
+        lambda read: codebook_table(read, str(RESULTS / REPRO_HOPPER_ABLATIONS))),
     **{f"alignment-hopper-quick-{scen}": Table("docs/RESULTS.md", (str(RESULTS / f),),
                                                lambda read, f=f: alignment_table(read, str(RESULTS / f)))
        for scen, f in ALIGNMENT_HOPPER.items()},
