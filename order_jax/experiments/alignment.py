@@ -31,7 +31,7 @@ scikit-learn is the optional `figures` extra (pip install -e '.[figures]'), so
   tsne_points(run_dir, ratios, scenario, windows, window, points, key, source,
               trajectories, length, env) -> {"scenario", "source", "ratios", "panels"}
   draw_tsne(points, path) -> path;  tsne_figure(run_dir, path, ...) = draw_tsne(tsne_points(...))
-  read_tsne(path) -> points (a tsne.json checked)
+  read_tsne(path) -> points (a tsne.json checked);  check_tsne(contents, path) the same checks
   python -m order_jax.experiments.alignment RUN_DIR [--ratios ...] [--scenario dynamic]
       [--windows 64] [--window 32] [--out DIR] [--tsne] [--points 400]
       [--tsne-source generated|dataset] [--trajectories 10] [--length 1000]
@@ -347,7 +347,11 @@ def read_tsne(path: str) -> dict:
     draw_tsne reads; a one-line ValueError naming the file and field otherwise."""
     from order_jax.experiments import reproduce
 
-    d = reproduce.read_json(path)
+    return check_tsne(reproduce.read_json(path), path)
+
+
+def check_tsne(d, path: str) -> dict:
+    """`read_tsne`'s checks on contents already read from `path`; returns them."""
     ratios = d.get("ratios") if isinstance(d, dict) else None
     panels = d.get("panels") if isinstance(d, dict) else None
     if not isinstance(ratios, list) or not ratios or not isinstance(panels, dict) or not panels or "scenario" not in d:

@@ -298,7 +298,11 @@ def _sourced(judged: dict, claim: str, align, sweep) -> dict:
 def read_alignment(path: str) -> dict:
     """An `experiments.alignment` file (its alignment.json), checked for what the claim reads:
     "variants" -> {variant: {"ratios": [η], "nmse_per_seed": {seed: [per η]}}}."""
-    d = reproduce.read_json(path)
+    return check_alignment(reproduce.read_json(path), path)
+
+
+def check_alignment(d, path: str) -> dict:
+    """`read_alignment`'s checks on contents already read from `path`; returns them."""
     variants = d.get("variants") if isinstance(d, dict) else None
     if not isinstance(variants, dict) or "discrete" not in variants:
         raise ValueError(f"{path}: variants: expected an alignment file's variants with 'discrete' "

@@ -28,19 +28,20 @@ from typing import Sequence
 
 def read(path: str) -> tuple[str, dict]:
     """(kind, contents) of one FILE: "tsne" (a "panels" field), "alignment" (a "variants"
-    field) or "reproduce"; each checked by its reader (a one-line ValueError naming the file)."""
+    field) or "reproduce"; read once and checked as its reader checks it (a one-line ValueError
+    naming the file)."""
     from order_jax.experiments import alignment, claims, reproduce
 
     d = reproduce.read_json(path)
     if isinstance(d, dict) and "panels" in d:
-        return "tsne", alignment.read_tsne(path)
+        return "tsne", alignment.check_tsne(d, path)
     if isinstance(d, dict) and "variants" in d:
-        d = claims.read_alignment(path)
+        claims.check_alignment(d, path)
         for v, c in d["variants"].items():
             if not {"measure", "nmse"} <= set(c):
                 raise ValueError(f"{path}: variants.{v}: expected 'measure' and 'nmse' (the figure's two panels)")
         return "alignment", d
-    return "reproduce", reproduce.read_results(path)
+    return "reproduce", reproduce.check_results(d, path)
 
 
 def draw(kind: str, d: dict, out: Path, stem: str) -> list[Path]:

@@ -413,17 +413,17 @@ def maze_datasets(read) -> str:
 MAZE_ETAS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
 
 
-def _sweep_members(d: dict) -> set[str]:
-    """The codebook sweep's extra ORDER runs of a `reproduce` file (`order_k<K>`), which
-    `codebook_table` shows; the other tables leave them out."""
-    return {name for name in (d.get("codebook_size_of") or {}) if name != "order"}
+def _methods_but_sweep(d: dict, src: str) -> dict:
+    """A `reproduce` file's methods without the codebook sweep's extra ORDER runs
+    (`order_k<K>`), which `codebook_table` shows and the other tables leave out."""
+    sweep = {name for name in (d.get("codebook_size_of") or {}) if name != "order"}
+    return {k: v for k, v in _field(d, "methods", where=src).items() if k not in sweep}
 
 
 def _reproduce_table(read, src: str, etas: Sequence[float]) -> str:
     """A `reproduce` results file: the full-state rows once (measured at η = 0 only), then
     every other method per scenario and η (the codebook sweep's runs: `codebook_table`)."""
-    d = read(src)
-    methods = {k: v for k, v in _field(d, "methods", where=src).items() if k not in _sweep_members(d)}
+    methods = _methods_but_sweep(read(src), src)
     full = [m for m in ("oracle", "iql_oracle") if m in methods]
     rows = [["full state", name, _cell(methods, name, "dynamic", 0.0)] + [""] * (len(etas) - 1)
             for name in full]
@@ -450,8 +450,7 @@ def _seed_stats_table(read, src: str, cells: Sequence[tuple[str, str, float]], r
     (order_jax.experiments.stats; 50,000 resamples, fixed seed)."""
     from order_jax.experiments import stats
 
-    d = read(src)
-    methods = {k: v for k, v in _field(d, "methods", where=src).items() if k not in _sweep_members(d)}
+    methods = _methods_but_sweep(read(src), src)
     full = {"oracle", "iql_oracle"}
     rows = []
     for label, scenario, eta in cells:

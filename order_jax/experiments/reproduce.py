@@ -374,7 +374,13 @@ def read_results(path: str, curve_fields: tuple[str, ...] = ("ratios", "scenario
     """A results.json (this module's, or a copy under docs/results/) with `env`, `methods`,
     each method's `curve_fields` and (where the file has a fixed function) each of its
     methods' `fixed_fields` checked; a ValueError naming the file and the field otherwise."""
-    d = read_json(path)
+    return check_results(read_json(path), path, curve_fields, fixed_fields)
+
+
+def check_results(d, path: str, curve_fields: tuple[str, ...] = ("ratios", "scenarios", "score_mean",
+                                                                 "score_se"),
+                  fixed_fields: tuple[str, ...] = ()) -> dict:
+    """`read_results`' checks on contents already read from `path`; returns them."""
     for k in ("env", "methods"):
         if not isinstance(d, dict) or k not in d:
             raise ValueError(f"{path}: field {k!r} missing; expected a reproduce results.json")
