@@ -98,6 +98,10 @@ def parse_args(argv=None):
                         "smoke test of a few steps (sizes below)")
     p.add_argument("--seeds", type=_seeds, default=(0,), metavar="S[,S...]",
                    help="training seeds, e.g. 0,1,2 (default 0); all seeds train in one program (vmapped)")
+    p.add_argument("--raw-input", default="standardized", choices=["standardized", "raw"],
+                   help="the raw-state IQL's inputs (IQL_FZ / IQL_FA / full-state oracle): "
+                        "standardized (default; the data's mean and std, as ORDER's head and "
+                        "IQL_R read theirs) or raw (the reference IQL's unscaled states)")
     p.add_argument("--out", default=None, metavar="RUN_DIR",
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",
@@ -208,7 +212,8 @@ def main(argv=None) -> int:
         print(f"train.py: error: --compile-cache: {e}", file=sys.stderr)
         return 2
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds)
+    cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds,
+                        raw_input=args.raw_input)
     procs = distributed.current()
     if procs.count > len(args.seeds):   # --coordinator auto: the count is known only now
         print(f"train.py: error: --seeds: {len(args.seeds)} seed(s) for {procs.count} processes: "

@@ -5,7 +5,8 @@ phase and after its last one, a batch of episodes of that phase's policy for eve
 seed at once (the rollout is vmapped over the seeds' parameters):
 
   head   "oracle": h(a | Φ(s)) on the full state (the saved oracle policy, same actions);
-  raw    "iql_oracle": the raw-state IQL on the full state;
+  raw    "iql_oracle": the raw-state IQL on the full state (its input standardisation folded
+         into the actor, as in the saved policy);
   proxy  "order": h(a | Φ̃(τ)) under `scenario` masks at missing ratio `eta`.
 The VQ phase has no policy yet; its progress is the reconstruction loss in metrics.jsonl.
 
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from order_jax import envs as envs_lib
-from order_jax import evaluate, masks as masks_lib, policies, proxy
+from order_jax import evaluate, input_norm, masks as masks_lib, policies, proxy
 
 PHASE_METHODS = {"head": "oracle", "raw": "iql_oracle", "proxy": "order"}
 
@@ -82,7 +83,10 @@ def _runner(env, policy: policies.Policy, T: int, M: int):
 class ChunkEvaluator:
     """Holds the env and the compiled rollouts of one training run (see the module docstring)."""
 
-    def __init__(self, cfg: ChunkEvalConfig, train_cfg, obs_dim: int, act_dim: int, env=None):
+    def __init__(self, cfg: ChunkEvalConfig, train_cfg, obs_dim: int, act_dim: int, env=None,
+                 raw_stats=None):
+        """`raw_stats`: what the raw phase standardises its inputs by (input_norm.stats_for),
+        folded into the actor it evaluates, as the saved raw-state policies are."""
         spec = envs_lib.get_spec(train_cfg.env)
         self.cfg, self.train_cfg = cfg, train_cfg
         self.env = env if env is not None else envs_lib.make_env(train_cfg.env)
@@ -94,6 +98,7 @@ class ChunkEvaluator:
                          "raw": policies.iql_raw_policy(tc.raw, "none", obs_dim)}
         self._runs: dict[str, Any] = {}
         self._stand_in = None
+        self.raw_stats = raw_stats
 
     @staticmethod
     def describe(row: dict) -> str:
@@ -115,7 +120,8 @@ class ChunkEvaluator:
 
     def _params(self, phase: str, state, deps: dict):
         if phase == "raw":
-            return "raw", state.actor.params, masks_lib.DYNAMIC, 0.0
+            return ("raw", input_norm.fold_into_first_layer(state.actor.params, self.raw_stats),
+                    masks_lib.DYNAMIC, 0.0)
         vq_params = deps["vq"].params
         if phase == "head":
             params = {"vq": vq_params, "proxy": self._proxy_stand_in(vq_params),

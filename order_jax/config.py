@@ -12,6 +12,9 @@ Every preset follows the paper: the decision head reads z, the concatenated per-
 vectors, standardised per factor by their own codebook (VQConfig.head_input="standardized",
 a fixed affine map of z); Eq. (3) sums the reconstruction over factors; the proxy trains on
 sequences from episode starts and samples masked codes at execution (ProxyConfig defaults).
+The raw-state IQL behind the fill baselines reads states standardised by the data's mean and
+std (`raw_input="standardized"`, order_jax.input_norm), as the head reads standardised codes
+and IQL_R standardised observations; `raw_input="raw"` is the reference IQL's unscaled input.
 Configs round-trip through JSON (`to_dict` / `from_dict`), which is how a run directory
 records what trained it and how `--resume` refuses a checkpoint from another config.
 """
@@ -23,6 +26,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from order_jax.input_norm import RAW_INPUTS
 from order_jax.iql import IQLConfig
 from order_jax.proxy import ProxyConfig
 from order_jax.vq import VQConfig
@@ -40,11 +44,17 @@ class TrainConfig:
     chunk: int = 1000              # updates per jitted call; metrics are logged per chunk
     checkpoint_every: int = 5      # chunks between checkpoints (and one at each phase's end)
     scale_rewards: bool = True     # IQL locomotion reference: r · 1000 / (max − min return)
+    # The raw-state IQL's inputs (order_jax.input_norm): "standardized" (the data's mean / std,
+    # as ORDER's head and IQL_R read theirs) or "raw" (the reference IQL's unscaled states).
+    raw_input: str = "standardized"
     preset: str = "custom"
 
     def __post_init__(self):
         if not self.seeds:
             raise ValueError("TrainConfig.seeds must name at least one seed")
+        if self.raw_input not in RAW_INPUTS:
+            raise ValueError(f"TrainConfig.raw_input: expected one of {', '.join(RAW_INPUTS)}, "
+                             f"got {self.raw_input!r}")
         if self.chunk < 1 or self.checkpoint_every < 1:
             raise ValueError("TrainConfig.chunk and checkpoint_every must be >= 1")
         for name, steps in self.phase_steps().items():
@@ -69,7 +79,8 @@ class TrainConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
-        kw = {}
+        # A config.json from before raw_input existed was trained on raw states.
+        kw = {} if "raw_input" in d else {"raw_input": "raw"}
         for k, v in d.items():
             if k in sub:
                 kw[k] = _sub_from_dict(sub[k], v)

@@ -40,7 +40,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from order_jax import atomic, checkpoints, chunk_loop, distributed, iql, proxy, run_log, training, vq
+from order_jax import atomic, checkpoints, chunk_loop, distributed, input_norm, iql, proxy, run_log, training, vq
 from order_jax.config import TrainConfig
 from order_jax.data import dataset as ds
 from order_jax.data import fingerprint, formats
@@ -160,6 +160,8 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     time (a tiny-preset train.py spent about half its wall time there)."""
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
     batch = iql.as_batch(data)
+    # the raw-state IQL's data, standardised once here (cfg.raw_input; input_norm)
+    raw_batch = input_norm.standardize_batch(batch, input_norm.stats_for(cfg.raw_input, data.observations))
 
     @jax.jit
     def _vq_init(keys, observations):
@@ -194,7 +196,7 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     return {
         "vq": (lambda keys, deps: _vq_init(keys, data.observations), lambda deps: data.observations),
         "head": (iql_init(cfg.head, vq.head_dim(cfg.vq, obs_dim)), head_data),
-        "raw": (iql_init(cfg.raw, obs_dim), lambda deps: batch),
+        "raw": (iql_init(cfg.raw, obs_dim), lambda deps: raw_batch),
         "proxy": (lambda keys, deps: _proxy_init(keys, tuple(deps["vq"].params["codebook"].shape[-3:]), episodes),
                   proxy_data),
     }
@@ -395,7 +397,8 @@ class _Run:
             from order_jax.chunk_eval import ChunkEvaluator
 
             self.evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
-                                            int(data.actions.shape[1]), env=eval_env)
+                                            int(data.actions.shape[1]), env=eval_env,
+                                            raw_stats=input_norm.stats_for(cfg.raw_input, data.observations))
         self.deps: dict[str, Any] = {}
         self.wall: dict[str, float] = {}
 
@@ -596,7 +599,8 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     # Written as soon as their phases are complete, so the raw-state baselines can be evaluated
     # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).
     summary["policies"] = save_policies(cfg, run_dir, run.deps, obs_dim=int(data.observations.shape[1]),
-                                        act_dim=int(data.actions.shape[1]), processes=processes)
+                                        act_dim=int(data.actions.shape[1]), processes=processes,
+                                        raw_stats=input_norm.stats_for(cfg.raw_input, data.observations))
     processes.barrier("order_jax.pipeline.policies")   # every seed's policies are on disk
     if pending:
         return {**summary, "pending": pending}
@@ -606,11 +610,14 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
 
 
 def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act_dim: int,
-                  processes: distributed.Processes | None = None) -> list[str]:
+                  processes: distributed.Processes | None = None,
+                  raw_stats: input_norm.Stats | None = None) -> list[str]:
     """Writes, per training seed, the policies for eval.py whose phases are in `deps`: oracle /
     order (vq, head and proxy) and iql_fz / iql_fa / iql_oracle (raw). Returns their names.
     `processes`: under jax.distributed `deps` hold this process's block of the seeds, and it
-    writes only their folders (the folders a one-process run writes, the same bytes)."""
+    writes only their folders (the folders a one-process run writes, the same bytes).
+    `raw_stats`: what the raw phase standardised its inputs by (input_norm.stats_for), folded
+    into the raw actor's first layer, so the iql_* policies read raw observations."""
     from order_jax import policy_io
 
     d = cfg.to_dict()
@@ -624,6 +631,7 @@ def save_policies(cfg: TrainConfig, run_dir: Path, deps: dict, obs_dim: int, act
                     policy_io.Export("order", "order", order_params, order_spec)]
     if "raw" in deps:
         raw_spec = {**common, "configs": {"iql": d["raw"]}}
-        exports += [policy_io.Export(name, "raw", deps["raw"].actor.params, {**raw_spec, "fill": fill})
+        raw_actor = input_norm.fold_into_first_layer(deps["raw"].actor.params, raw_stats)
+        exports += [policy_io.Export(name, "raw", raw_actor, {**raw_spec, "fill": fill})
                     for name, fill in (("iql_fz", "zero"), ("iql_fa", "last"), ("iql_oracle", "none"))]
     return policy_io.export_per_seed(run_dir, cfg.seeds, exports, processes)

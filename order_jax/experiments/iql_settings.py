@@ -10,7 +10,8 @@ enter `iql.update` as traced values, so all members train in one scan (on a CPU 
 small kernels are overhead-bound and vmapping amortises that). A seed's members share their
 initial parameters and batches across settings (keys from the seed alone), so a difference
 between settings is not initialisation noise. The rest is the preset's raw-state IQL with
-the env's defaults (config.preset). After every chunk each member's deterministic policy runs
+the env's defaults (config.preset), on states standardised as the pipeline's (`--raw-input`,
+order_jax.input_norm). After every chunk each member's deterministic policy runs
 `--episodes` full-state episodes from the same start states (chunk_eval's episode keys, seed
 `--eval-seed`), scored by envs.normalized_score.
 
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from order_jax import atomic, config, iql, maze, pipeline, revision
+from order_jax import atomic, config, input_norm, iql, maze, pipeline, revision
 from order_jax.chunk_eval import ChunkEvalConfig, ChunkEvaluator
 from order_jax.data import dataset as ds
 
@@ -118,6 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="LayerNorm on the first hidden layer of IQL's networks (IQLConfig.layer_norm; default: the preset's)")
     p.add_argument("--actor-lr", type=float, default=None,
                    help="the actor's peak learning rate (IQLConfig.actor_lr; default: the preset's)")
+    p.add_argument("--raw-input", choices=input_norm.RAW_INPUTS, default=None,
+                   help="standardized: states scaled by the data's mean / std; raw: unscaled "
+                        "(TrainConfig.raw_input; default: the preset's, standardized)")
     p.add_argument("--out", required=True, help="folder for the resumable state")
     p.add_argument("--json", required=True, help="result file (written atomically at the end)")
     a = p.parse_args(argv)
@@ -138,13 +142,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--actor-lr must be > 0, got {a.actor_lr}")
     rev = revision.git_revision()
     kw = {} if a.scale_rewards is None else {"scale_rewards": a.scale_rewards == "on"}
+    if a.raw_input is not None:
+        kw["raw_input"] = a.raw_input
     cfg = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=(0,), **kw)
     raw = study_config(cfg.raw, a.steps, hidden=hidden, actor_lr=a.actor_lr,
                        layer_norm=None if a.layer_norm is None else a.layer_norm == "on")
     cfg = dataclasses.replace(cfg, raw=raw)
     data, meta, scale, path = pipeline.load_data(cfg)
+    # as the pipeline's raw phase: trained on standardised states, evaluated with the map folded in
+    stats = input_norm.stats_for(cfg.raw_input, data.observations)
+    data = input_norm.standardize_batch(data, stats)
     members = [(e, b, s) for e, b in settings for s in seeds]
     ident = {"env": a.env, "dataset": meta["fingerprint"]["sha256"], "raw": dataclasses.asdict(raw),
+             "raw_input": cfg.raw_input,
              "scale": scale, "members": members, "chunk": a.chunk, "episodes": a.episodes,
              "eval_seed": a.eval_seed}
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
@@ -161,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"[settings] resumed after {done} updates", flush=True)
     chunk = make_chunk(raw, iql.as_batch(data), a.chunk)
     evaluator = ChunkEvaluator(ChunkEvalConfig(episodes=a.episodes, seed=a.eval_seed), cfg,
-                               obs_dim, act_dim)
+                               obs_dim, act_dim, raw_stats=stats)
     E = jnp.asarray([m[0] for m in members], jnp.float32)
     B = jnp.asarray([m[1] for m in members], jnp.float32)
     t_start = time.time()
@@ -170,7 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = {
             "command": revision.command_line("python -m order_jax.experiments.iql_settings", argv or sys.argv[1:]),
             "git_revision": rev, "env": a.env, "dataset": path, "preset": a.preset,
-            "reward_scale": scale, "raw_iql": dataclasses.asdict(raw),
+            "reward_scale": scale, "raw_iql": dataclasses.asdict(raw), "raw_input": cfg.raw_input,
             "members": [{"expectile": e, "beta": b, "seed": s} for e, b, s in members],
             "episodes_per_member": a.episodes, "eval_seed": a.eval_seed,
             "updates_done": done, "complete": done == a.steps, "curve": curve,
@@ -178,7 +188,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "loadavg": open("/proc/loadavg").read().split()[:3],
         }
         if maze.is_maze(a.env):
-            result["value_at_rest"] = value_at_rest(raw, state.value.params, a.env)
+            value = input_norm.fold_into_first_layer(state.value.params, stats)
+            result["value_at_rest"] = value_at_rest(raw, value, a.env)
         atomic.write_json(a.json, result, indent=1)
 
     while done < a.steps:
