@@ -98,10 +98,10 @@ def parse_args(argv=None):
                         "smoke test of a few steps (sizes below)")
     p.add_argument("--seeds", type=_seeds, default=(0,), metavar="S[,S...]",
                    help="training seeds, e.g. 0,1,2 (default 0); all seeds train in one program (vmapped)")
-    p.add_argument("--raw-input", default="standardized", choices=["standardized", "raw"],
-                   help="the raw-state IQL's inputs (IQL_FZ / IQL_FA / full-state oracle): "
-                        "standardized (default; the data's mean and std, as ORDER's head and "
-                        "IQL_R read theirs) or raw (the reference IQL's unscaled states)")
+    p.add_argument("--raw-input", default="raw", choices=["raw", "standardized"],
+                   help="the raw-state IQL's inputs (IQL_FZ / IQL_FA / full-state oracle): raw "
+                        "(default; unscaled, as the reference IQL) or standardized (by the data's "
+                        "mean and std, as ORDER's head and IQL_R read theirs)")
     p.add_argument("--out", default=None, metavar="RUN_DIR",
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",

@@ -12,9 +12,9 @@ Every preset follows the paper: the decision head reads z, the concatenated per-
 vectors, standardised per factor by their own codebook (VQConfig.head_input="standardized",
 a fixed affine map of z); Eq. (3) sums the reconstruction over factors; the proxy trains on
 sequences from episode starts and samples masked codes at execution (ProxyConfig defaults).
-The raw-state IQL behind the fill baselines reads states standardised by the data's mean and
-std (`raw_input="standardized"`, order_jax.input_norm), as the head reads standardised codes
-and IQL_R standardised observations; `raw_input="raw"` is the reference IQL's unscaled input.
+The raw-state IQL behind the fill baselines reads unscaled states, as the reference IQL does
+(`raw_input="raw"`); `raw_input="standardized"` (order_jax.input_norm) scales them by the
+data's mean and std, as the head reads standardised codes and IQL_R standardised observations.
 Configs round-trip through JSON (`to_dict` / `from_dict`), which is how a run directory
 records what trained it and how `--resume` refuses a checkpoint from another config.
 """
@@ -44,9 +44,9 @@ class TrainConfig:
     chunk: int = 1000              # updates per jitted call; metrics are logged per chunk
     checkpoint_every: int = 5      # chunks between checkpoints (and one at each phase's end)
     scale_rewards: bool = True     # IQL locomotion reference: r · 1000 / (max − min return)
-    # The raw-state IQL's inputs (order_jax.input_norm): "standardized" (the data's mean / std,
-    # as ORDER's head and IQL_R read theirs) or "raw" (the reference IQL's unscaled states).
-    raw_input: str = "standardized"
+    # The raw-state IQL's inputs (order_jax.input_norm): "raw" (the reference IQL's unscaled
+    # states) or "standardized" (the data's mean / std, as ORDER's head and IQL_R read theirs).
+    raw_input: str = "raw"
     preset: str = "custom"
 
     def __post_init__(self):
@@ -79,8 +79,7 @@ class TrainConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
-        # A config.json from before raw_input existed was trained on raw states.
-        kw = {} if "raw_input" in d else {"raw_input": "raw"}
+        kw = {}
         for k, v in d.items():
             if k in sub:
                 kw[k] = _sub_from_dict(sub[k], v)

@@ -1,11 +1,12 @@
-"""Standardised inputs for the raw-state IQL (`TrainConfig.raw_input`).
+"""Standardised inputs for the raw-state IQL, an option (`TrainConfig.raw_input`).
 
-ORDER's decision head reads z standardised per factor (`VQConfig.head_input`) and IQL_R
-standardises its observations by the data's mean and std (baselines.recurrent_iql); the
-raw-state IQL behind IQL_FZ / IQL_FA / the full-state oracle reads the same standardised
-states by default (`raw_input="standardized"`), so no baseline trains on inputs scaled worse
-than ORDER's. `raw_input="raw"` is the reference IQL's unscaled states (Kostrikov et al.'s
-code does not scale locomotion states; CORL's IQL does, with the same ε as here).
+By default the raw-state IQL behind IQL_FZ / IQL_FA / the full-state oracle reads unscaled
+states, as the reference IQL does on locomotion (`raw_input="raw"`). ORDER's decision head
+reads z standardised per factor (`VQConfig.head_input`) and IQL_R standardises its
+observations by the data's mean and std (baselines.recurrent_iql); `raw_input="standardized"`
+gives the raw-state IQL the same (CORL's IQL does this, with the same ε). Measured at the
+quick preset's 20k updates it helps on walker2d and halfcheetah and hurts on hopper
+(docs/RESULTS.md, "The raw-state IQL's inputs"), so it is not the default.
 
 The raw phase trains on standardised observations; the actor it exports has the affine map
 folded into its first layer (W' = W / σ, b' = b − μ · W'), so a saved raw-state policy reads
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 #: TrainConfig.raw_input values: the default first.
-RAW_INPUTS = ("standardized", "raw")
+RAW_INPUTS = ("raw", "standardized")
 
 #: Added to every factor's std: a factor constant in the data gets scale 1 / EPS, not 1 / 0.
 EPS = 1e-3

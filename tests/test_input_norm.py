@@ -64,17 +64,16 @@ def test_fold_and_options_refuse_what_they_cannot_read():
     params = iql.init(jax.random.PRNGKey(0), iql.IQLConfig(hidden=(8,)), 4, 1).actor.params
     with pytest.raises(ValueError, match="reads 4 inputs, the statistics have 3"):
         input_norm.fold_into_first_layer(params, _stats(3))
-    with pytest.raises(ValueError, match="raw_input: expected one of standardized, raw, got 'scaled'"):
+    with pytest.raises(ValueError, match="raw_input: expected one of raw, standardized, got 'scaled'"):
         input_norm.stats_for("scaled", np.zeros((2, 2)))
     with pytest.raises(ValueError, match="TrainConfig.raw_input"):
         config.preset("tiny", raw_input="scaled")
 
 
-def test_a_config_written_before_raw_input_existed_reads_as_raw():
-    d = config.preset("tiny").to_dict()
-    assert d["raw_input"] == "standardized"
-    del d["raw_input"]
-    assert config.TrainConfig.from_dict(d).raw_input == "raw"
+def test_the_default_is_the_reference_iqls_raw_input_and_the_option_round_trips():
+    assert config.preset("tiny").raw_input == "raw"
+    cfg = config.preset("tiny", raw_input="standardized")
+    assert config.TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
 def _write(path, obs, nxt, src):
@@ -88,6 +87,7 @@ def _raw_cfg(path, raw_input):
     return dataclasses.replace(base, raw=dataclasses.replace(base.raw, steps=60, actor_lr=1e-3))
 
 
+@pytest.mark.slow
 def test_standardised_run_equals_a_raw_run_on_data_standardised_in_numpy(tmp_path):
     """Offsets and scales far from 0 / 1, so a fold that was wrong could not pass."""
     write_synthetic(tmp_path / "s.hdf5")
@@ -119,3 +119,64 @@ def test_standardised_run_equals_a_raw_run_on_data_standardised_in_numpy(tmp_pat
     # x · W' − μ · W' with |μ / σ| up to ~40 here
     np.testing.assert_allclose(got, actions("b", (x - mu) / sd), atol=1e-4)
     assert np.abs(got - actions("c", x)).max() > 1e-2   # and the option changes what is learned
+
+
+class _ShiftedToyEnv:
+    """test_experiments.ToyEnv seen through obs -> (obs − μ) / σ: the same trajectories for the
+    same actions, observed standardised."""
+
+    def __init__(self, mu, sd):
+        from test_experiments import ToyEnv
+        self.base, self.mu, self.sd = ToyEnv(), jnp.asarray(mu), jnp.asarray(sd)
+        self.action_size = self.base.action_size
+
+    def reset(self, key):
+        s = self.base.reset(key)
+        return s._replace(obs=(s.obs - self.mu) / self.sd)
+
+    def step(self, s, action):
+        raw = s._replace(obs=s.obs * self.sd + self.mu)
+        n = self.base.step(raw, action)
+        return n._replace(obs=(n.obs - self.mu) / self.sd)
+
+
+@pytest.mark.slow
+def test_iql_settings_standardised_scores_equal_a_raw_study_on_standardised_data(tmp_path, monkeypatch):
+    """Its between-chunk evaluation folds the map into the actor: a standardised study on data
+    far from 0 / 1 scores what a raw study on the same data standardised in numpy scores in an
+    env that shows it the same states standardised."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_experiments import ToyEnv
+    from order_jax import chunk_eval
+    from order_jax.experiments import iql_settings
+
+    write_synthetic(tmp_path / "s.hdf5")
+    src, _ = formats.read_dataset(str(tmp_path / "s.hdf5"))
+    scale = np.geomspace(0.2, 5.0, 11).astype(np.float32)
+    offset = np.linspace(-3.0, 6.0, 11).astype(np.float32)
+    obs, nxt = src["observations"] * scale + offset, src["next_observations"] * scale + offset
+    _write(tmp_path / "far.hdf5", obs, nxt, src)
+    stats = input_norm.observation_stats(obs)
+    mu, sd = np.asarray(stats.mean), np.asarray(stats.std)
+    _write(tmp_path / "std.hdf5", (obs - mu) / sd, (nxt - mu) / sd, src)
+
+    # the toy env's states are the data's raw units; the shifted one shows them standardised
+    def study(name, data, raw_input, env):
+        monkeypatch.setattr(chunk_eval.envs_lib, "make_env", lambda _name: env)
+        out = tmp_path / f"{name}.json"
+        assert iql_settings.main(["--env", "hopper", "--dataset", str(tmp_path / data), "--preset", "tiny",
+                                  "--settings", "0.7:3", "--seeds", "0", "--steps", "40", "--chunk", "20",
+                                  "--episodes", "2", "--raw-input", raw_input, "--out", str(tmp_path / name),
+                                  "--json", str(out)]) == 0
+        return json.loads(out.read_text())
+
+    a = study("a", "far.hdf5", "standardized", ToyEnv())
+    b = study("b", "std.hdf5", "raw", _ShiftedToyEnv(mu, sd))
+    assert a["raw_input"] == "standardized" and b["raw_input"] == "raw"
+    assert a["dataset"] == str(tmp_path / "far.hdf5")
+    for ra, rb in zip(a["curve"], b["curve"]):
+        np.testing.assert_allclose(ra["score"], rb["score"], rtol=1e-3, atol=1e-3)

@@ -141,6 +141,24 @@ def test_the_iql_curve_table_from_a_hand_made_file():
         report._iql_curve("f.json")(lambda p: doc)
 
 
+def test_the_input_curves_table_joins_two_hand_made_files_by_step():
+    def doc(scores, raw_input=None):
+        d = {"members": [{"expectile": 0.7, "beta": 3.0, "seed": s} for s in (0, 1)],
+             "curve": [{"step": t, "score": sc, "v_mean": [0.0, 0.0]} for t, sc in scores]}
+        return d if raw_input is None else {**d, "raw_input": raw_input}
+
+    files = {"raw.json": doc([(10000, [20.0, 24.0]), (20000, [30.0, 30.0])]),
+             "std.json": doc([(10000, [50.0, 60.0]), (20000, [70.0, 66.0]), (30000, [1.0, 1.0])], "standardized")}
+    render = report._input_curves({"raw": "raw.json", "standardized": "std.json"})
+    lines = render(files.__getitem__).splitlines()
+    # steps in both files only; (20, 24) -> 22.0 ± 2.0, (50, 60) -> 55.0 ± 5.0, (70, 66) -> 68.0 ± 2.0
+    assert lines == ["| IQL updates | raw states (2 training seeds) | standardized states (2 training seeds) |",
+                     "|---|---|---|", "| 10,000 | 22.0 ± 2.0 | 55.0 ± 5.0 |", "| 20,000 | 30.0 ± 0.0 | 68.0 ± 2.0 |"]
+    files["std.json"]["raw_input"] = "raw"   # a column must hold what its label says
+    with pytest.raises(ValueError, match="std.json: raw_input 'raw', expected 'standardized'"):
+        render(files.__getitem__)
+
+
 def test_the_datasets_table_joins_its_files_under_one_header():
     def ds(env, level, ret):
         return {"env": env, "level": level, "transitions": 1000, "episodes_complete": 2,

@@ -120,8 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--actor-lr", type=float, default=None,
                    help="the actor's peak learning rate (IQLConfig.actor_lr; default: the preset's)")
     p.add_argument("--raw-input", choices=input_norm.RAW_INPUTS, default=None,
-                   help="standardized: states scaled by the data's mean / std; raw: unscaled "
-                        "(TrainConfig.raw_input; default: the preset's, standardized)")
+                   help="raw: unscaled states; standardized: scaled by the data's mean / std "
+                        "(TrainConfig.raw_input; default: the preset's, raw)")
     p.add_argument("--out", required=True, help="folder for the resumable state")
     p.add_argument("--json", required=True, help="result file (written atomically at the end)")
     a = p.parse_args(argv)
@@ -179,7 +179,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     def write_result():
         result = {
             "command": revision.command_line("python -m order_jax.experiments.iql_settings", argv or sys.argv[1:]),
-            "git_revision": rev, "env": a.env, "dataset": path, "preset": a.preset,
+            # "default" as given: the resolved path of the embedded file is this machine's
+            "git_revision": rev, "env": a.env, "dataset": "default" if a.dataset == "default" else path,
+            "dataset_sha256": meta["fingerprint"]["sha256"], "preset": a.preset,
             "reward_scale": scale, "raw_iql": dataclasses.asdict(raw), "raw_input": cfg.raw_input,
             "members": [{"expectile": e, "beta": b, "seed": s} for e, b, s in members],
             "episodes_per_member": a.episodes, "eval_seed": a.eval_seed,

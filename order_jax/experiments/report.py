@@ -707,6 +707,41 @@ IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json",
               "walker2d-medium-iql-100k": "walker2d-medium-iql-100k.json"}
 
 
+def _input_curves(files: dict[str, str]) -> Callable[[Callable[[str], dict]], str]:
+    """experiments.iql_settings files of one (expectile, β) each, one per raw-state input
+    (`raw_input`, checked against the file's own record; a file from before the field
+    existed trained on raw states), side by side: per evaluated step the full-state score,
+    mean ± s.e. over training seeds."""
+
+    def render(read) -> str:
+        cols, steps = [], None
+        for label, src in files.items():
+            d = read(src)
+            got = d.get("raw_input", "raw")
+            if got != label:
+                raise ValueError(f"{src}: raw_input {got!r}, expected {label!r} for this column")
+            members = _field(d, "members", where=src)
+            if len({(m["expectile"], m["beta"]) for m in members}) != 1:
+                raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
+            by_step = {c["step"]: c["score"] for c in _field(d, "curve", where=src)}
+            steps = sorted(by_step) if steps is None else [t for t in steps if t in by_step]
+            cols.append((f"{label} states ({len(members)} training seeds)", by_step))
+        rows = [[f"{t:,}"] + [_pm(statistics.fmean(c[t]), statistics.stdev(c[t]) / len(c[t]) ** 0.5)
+                              for _, c in cols] for t in steps]
+        return markdown(["IQL updates"] + [h for h, _ in cols], rows)
+
+    return render
+
+
+#: The raw-state IQL's full-state learning curve on raw and on standardised states.
+INPUT_CURVES = {
+    "iql-inputs-hopper": {"raw": "iql-hopper-raw-20k.json", "standardized": "iql-hopper-std-20k.json"},
+    "iql-inputs-walker2d": {"raw": "walker2d-medium-iql-100k.json", "standardized": "iql-walker2d-std-100k.json"},
+    "iql-inputs-halfcheetah": {"raw": "halfcheetah-medium-iql-100k.json",
+                               "standardized": "iql-halfcheetah-std-100k.json"},
+}
+
+
 CLAIMS_FILE = "claims-quick.json"
 
 
@@ -1068,6 +1103,9 @@ TABLES: dict[str, Table] = {
        for name, f in MAZE_IQL_SETTINGS.items()},
     **{name: Table("docs/RESULTS.md", (str(RESULTS / f),), _iql_curve(str(RESULTS / f)))
        for name, f in IQL_CURVES.items()},
+    **{name: Table("docs/RESULTS.md", tuple(str(RESULTS / f) for f in files.values()),
+                   _input_curves({k: str(RESULTS / f) for k, f in files.items()}))
+       for name, files in INPUT_CURVES.items()},
     "readme-claims-hopper": Table("README.md", (str(RESULTS / CLAIMS_FILE),), readme_claims),
     "claims-quick": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_matrix),
     "claims-quick-comparisons": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_comparisons),

@@ -86,8 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
                    help=f"extra methods to train (default {','.join(EXTRA_METHODS)})")
-    p.add_argument("--raw-input", default="standardized", choices=["standardized", "raw"],
-                   help="the raw-state IQL's inputs (TrainConfig.raw_input; default standardized)")
+    p.add_argument("--raw-input", default="raw", choices=["raw", "standardized"],
+                   help="the raw-state IQL's inputs (TrainConfig.raw_input; default raw)")
     p.add_argument("--block-rows", type=int, default=None,
                    help="evaluation slots per device (default: the evaluator's, as eval.py; results "
                         "depend on it)")
