@@ -201,3 +201,74 @@ def test_files_of_other_data_under_one_name_are_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "dataset_fingerprint.sha256" in err and other in err and err.count("\n") == 0
     assert not out.exists()
+
+
+ALIGNMENT = ROOT / "docs" / "results" / "alignment-hopper-quick-reduction.json"
+
+
+def _alignment_subset(doc: dict, seeds) -> dict:
+    """The alignment file as if only `seeds` had been evaluated (the means stale on purpose)."""
+    out = copy.deepcopy(doc)
+    for v in out["variants"].values():
+        for field in ("per_seed", "nmse_per_seed"):
+            v[field] = {k: x for k, x in v[field].items() if int(k) in seeds}
+        v["measure"] = v["measure_se"] = v["nmse"] = v["nmse_se"] = "stale"
+    return out
+
+
+def test_split_and_joined_alignment_file_gives_back_alignments_numbers(tmp_path):
+    """Seeds 0, 1 and seed 2 of the committed Figure 6a file joined: the means and s.e. that
+    experiments.alignment computed from the seeds' windows come back."""
+    doc = json.loads(ALIGNMENT.read_text())
+    a = _write(tmp_path, "a.json", _alignment_subset(doc, {0, 1}))
+    b = _write(tmp_path, "b.json", _alignment_subset(doc, {2}))
+    out = tmp_path / "merged.json"
+    assert merge_seeds.main([a, b, "--out", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["scenario"] == doc["scenario"] and [s["file"] for s in got["sources"]] == ["a.json", "b.json"]
+    for name, v in doc["variants"].items():
+        g = got["variants"][name]
+        assert g["per_seed"] == v["per_seed"] and g["nmse_per_seed"] == v["nmse_per_seed"]
+        for field in ("measure", "measure_se", "nmse", "nmse_se"):
+            np.testing.assert_allclose(g[field], v[field], rtol=1e-12, err_msg=f"{name}.{field}")
+
+
+def test_hand_made_alignment_files_against_a_loop(tmp_path):
+    def doc(per_seed):
+        return {"scenario": "dynamic", "window": 4, "windows": 2, "variants": {"discrete": {
+            "method": "order", "name": "code accuracy", "ratios": [0.1, 0.5],
+            "measure": [0, 0], "measure_se": [0, 0], "nmse": [0, 0], "nmse_se": [0, 0],
+            "per_seed": per_seed, "nmse_per_seed": {k: [2 * x for x in v] for k, v in per_seed.items()}}}}
+
+    a = _write(tmp_path, "a.json", doc({"0": [0.2, 0.1], "1": [0.4, 0.3]}))
+    b = _write(tmp_path, "b.json", doc({"5": [0.9, 0.2]}))
+    out = tmp_path / "m.json"
+    assert merge_seeds.main([a, b, "--out", str(out)]) == 0
+    v = json.loads(out.read_text())["variants"]["discrete"]
+    for j, col in enumerate(([0.2, 0.4, 0.9], [0.1, 0.3, 0.2])):
+        m = sum(col) / 3
+        se = math.sqrt(sum((x - m) ** 2 for x in col) / 2) / math.sqrt(3)
+        assert v["measure"][j] == pytest.approx(m) and v["measure_se"][j] == pytest.approx(se)
+        assert v["nmse"][j] == pytest.approx(2 * m) and v["nmse_se"][j] == pytest.approx(2 * se)
+    assert list(v["per_seed"]) == ["0", "1", "5"]
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda d: d.update(scenario="dynamic"), "scenario"),
+    (lambda d: d["variants"]["raw"].update(ratios=[0.5]), "variants.raw.ratios"),
+    (lambda d: d["variants"]["raw"]["per_seed"].update({"0": [0.0] * 9}), "per_seed and nmse_per_seed"),
+    (lambda d: [v[f].update({"1": [0.0] * 9}) for v in d["variants"].values()
+                for f in ("per_seed", "nmse_per_seed")], "training seed 1 is also in"),
+    (lambda d: d.clear() or d.update(json.loads(HOPPER.read_text())), "expected files of one kind"),
+])
+def test_alignment_refusals_name_file_and_field_exit_2_and_write_nothing(tmp_path, capsys, change, field):
+    doc = json.loads(ALIGNMENT.read_text())
+    a = _write(tmp_path, "a.json", _alignment_subset(doc, {0, 1}))
+    bad = _alignment_subset(doc, {2})
+    change(bad)
+    b = _write(tmp_path, "b.json", bad)
+    out = tmp_path / "merged.json"
+    assert merge_seeds.main([a, b, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and field in err and b in err
+    assert not out.exists()

@@ -17,6 +17,13 @@ Their training seeds must not overlap. A method missing from some file is left o
 one and listed in `dropped_methods` (a curve over fewer seeds than the file's `train_seeds`
 would be read as the five-seed number). Each source's revision, command and note are kept under
 `sources`. Any mismatch is a one-line error naming the file and the field, exit 2, nothing written.
+
+`experiments.alignment` files (Figure 6a's alignment.json: "variants") are joined the same way:
+the same scenario, windows and window length, per variant the same method, measure and ratios;
+each variant's `per_seed` / `nmse_per_seed` joined over disjoint training seeds and its means
+and standard errors over seeds recomputed as `alignment.alignment` computes them. Every call of
+`alignment` draws its windows and masks from the same fixed key, so on the same data the seeds
+of two files saw the same windows.
 """
 
 from __future__ import annotations
@@ -161,15 +168,94 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
     return out
 
 
+#: alignment-file fields that must agree, at the top and per variant
+SAME_ALIGNMENT = ("scenario", "window", "windows")
+SAME_VARIANT = ("method", "name", "ratios")
+
+
+def _over_seeds(per_seed: dict) -> tuple[list, list]:
+    """Mean over training seeds and its standard error (ddof 1), per ratio."""
+    import numpy as np
+
+    a = np.asarray([per_seed[k] for k in sorted(per_seed, key=int)], dtype=np.float64)
+    return a.mean(0).tolist(), (a.std(0, ddof=1) / np.sqrt(len(a))).tolist()
+
+
+def merge_alignment(paths: Sequence[str], files: Sequence[dict], argv: Sequence[str] = ()) -> dict:
+    """The merged alignment dict of the alignment files at `paths` (ValueError on a mismatch)."""
+    for field in SAME_ALIGNMENT:
+        _check_same(paths, [f.get(field) for f in files], field)
+    _check_same(paths, [sorted(f["variants"]) for f in files], "variants")
+    variants, seen, file_seeds = {}, {}, {}
+    for name in files[0]["variants"]:
+        group = [f["variants"][name] for f in files]
+        for field in SAME_VARIANT:
+            _check_same(paths, [g.get(field) for g in group], f"variants.{name}.{field}")
+        joined = {"per_seed": {}, "nmse_per_seed": {}}
+        for p, g in zip(paths, group):
+            mine = sorted(g.get("per_seed", {}))
+            if mine != sorted(g.get("nmse_per_seed", {})) or mine != file_seeds.setdefault(p, mine):
+                raise ValueError(f"{p}: variants.{name}: per_seed and nmse_per_seed name other seeds "
+                                 "than this file's other variants; expected one set of seeds")
+            for k in g["per_seed"]:
+                if k in seen and seen[k] != p:
+                    raise ValueError(f"{p}: training seed {k} is also in {seen[k]}; expected disjoint seeds")
+                seen[k] = p
+                for field in joined:
+                    v = g[field][k]
+                    if not isinstance(v, list) or len(v) != len(g["ratios"]):
+                        raise ValueError(f"{p}: variants.{name}.{field}.{k}: expected one number per ratio")
+                    joined[field][k] = v
+        if len(joined["per_seed"]) < 2:
+            raise ValueError(f"{', '.join(paths)}: variants.{name}.per_seed: need two training seeds or more")
+        measure, measure_se = _over_seeds(joined["per_seed"])
+        nmse, nmse_se = _over_seeds(joined["nmse_per_seed"])
+        keys = sorted(joined["per_seed"], key=int)
+        variants[name] = {**{k: group[0][k] for k in SAME_VARIANT}, "measure": measure,
+                          "measure_se": measure_se, "nmse": nmse, "nmse_se": nmse_se,
+                          "per_seed": {k: joined["per_seed"][k] for k in keys},
+                          "nmse_per_seed": {k: joined["nmse_per_seed"][k] for k in keys}}
+    return {"command": command_line("python -m order_jax.experiments.merge_seeds", argv),
+            "git_revision": git_revision(), **{k: files[0][k] for k in SAME_ALIGNMENT},
+            "variants": variants,
+            "sources": [{"file": _source_name(p), **{k: f[k] for k in ("git_revision", "command", "revision_note")
+                                                     if k in f}} for p, f in zip(paths, files)]}
+
+
+def _read_json(path: str) -> dict:
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({e})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    return d
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(prog="python -m order_jax.experiments.merge_seeds",
                                 description="Joins reproduce result files trained on disjoint "
                                             "training seeds into one.")
-    p.add_argument("files", nargs="+", metavar="FILE", help="reproduce results.json files")
+    p.add_argument("files", nargs="+", metavar="FILE",
+                   help="reproduce results.json files, or alignment.json files")
     p.add_argument("--out", required=True, help="the merged file (written atomically)")
     a = p.parse_args(argv)
     try:
+        if len(a.files) < 2:
+            raise ValueError("files: give two result files or more")
+        raw = [_read_json(f) for f in a.files]
+        kinds = ["alignment" if "variants" in d else "reproduce" for d in raw]
+        if len(set(kinds)) > 1:
+            raise ValueError(f"{a.files[kinds.index(kinds[-1])]}: a {kinds[-1]} file, {a.files[0]} is "
+                             f"a {kinds[0]} file; expected files of one kind")
+        if kinds[0] == "alignment":
+            merged = merge_alignment(a.files, raw, argv)
+            atomic.write_text(a.out, json.dumps(merged, indent=1))
+            seeds = sorted(next(iter(merged["variants"].values()))["per_seed"], key=int)
+            print(f"wrote {a.out}: {len(merged['variants'])} alignment variants over "
+                  f"{len(seeds)} training seeds [{', '.join(seeds)}]")
+            return 0
         merged = merge(a.files, argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
