@@ -26,6 +26,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from order_jax.choices import check_choice
 from order_jax.input_norm import RAW_INPUTS
 from order_jax.iql import IQLConfig
 from order_jax.proxy import ProxyConfig
@@ -52,9 +53,7 @@ class TrainConfig:
     def __post_init__(self):
         if not self.seeds:
             raise ValueError("TrainConfig.seeds must name at least one seed")
-        if self.raw_input not in RAW_INPUTS:
-            raise ValueError(f"TrainConfig.raw_input: expected one of {', '.join(RAW_INPUTS)}, "
-                             f"got {self.raw_input!r}")
+        check_choice("TrainConfig", "raw_input", self.raw_input, RAW_INPUTS)
         if self.chunk < 1 or self.checkpoint_every < 1:
             raise ValueError("TrainConfig.chunk and checkpoint_every must be >= 1")
         for name, steps in self.phase_steps().items():

@@ -25,6 +25,8 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from order_jax.choices import check_choice
+
 #: TrainConfig.raw_input values: the default first.
 RAW_INPUTS = ("raw", "standardized")
 
@@ -45,8 +47,7 @@ def observation_stats(observations) -> Stats:
 
 def stats_for(raw_input: str, observations) -> Stats | None:
     """The statistics the raw phase standardises by, or None for raw_input="raw"."""
-    if raw_input not in RAW_INPUTS:
-        raise ValueError(f"raw_input: expected one of {', '.join(RAW_INPUTS)}, got {raw_input!r}")
+    check_choice("TrainConfig", "raw_input", raw_input, RAW_INPUTS)
     return observation_stats(observations) if raw_input == "standardized" else None
 
 

@@ -64,7 +64,7 @@ def test_fold_and_options_refuse_what_they_cannot_read():
     params = iql.init(jax.random.PRNGKey(0), iql.IQLConfig(hidden=(8,)), 4, 1).actor.params
     with pytest.raises(ValueError, match="reads 4 inputs, the statistics have 3"):
         input_norm.fold_into_first_layer(params, _stats(3))
-    with pytest.raises(ValueError, match="raw_input: expected one of raw, standardized, got 'scaled'"):
+    with pytest.raises(ValueError, match="TrainConfig.raw_input must be one of raw, standardized; got 'scaled'"):
         input_norm.stats_for("scaled", np.zeros((2, 2)))
     with pytest.raises(ValueError, match="TrainConfig.raw_input"):
         config.preset("tiny", raw_input="scaled")
