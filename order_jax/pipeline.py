@@ -393,12 +393,14 @@ class _Run:
         self.metrics_log = run_log.Log(run_dir / "metrics.jsonl", writer=processes.lead)
         self.eval_log = run_log.Log(run_dir / "eval.jsonl", writer=processes.lead)
         self.chunk_eval, self.evaluator = chunk_eval, None
+        # what the raw phase standardises by (None: raw inputs), for its evaluation and export
+        self.raw_stats = input_norm.stats_for(cfg.raw_input, data.observations)
         if chunk_eval is not None:
             from order_jax.chunk_eval import ChunkEvaluator
 
             self.evaluator = ChunkEvaluator(chunk_eval, cfg, int(data.observations.shape[1]),
                                             int(data.actions.shape[1]), env=eval_env,
-                                            raw_stats=input_norm.stats_for(cfg.raw_input, data.observations))
+                                            raw_stats=self.raw_stats)
         self.deps: dict[str, Any] = {}
         self.wall: dict[str, float] = {}
 
@@ -600,7 +602,7 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
     # while the proxy still trains (a complete phase never changes: a rewrite writes the same bytes).
     summary["policies"] = save_policies(cfg, run_dir, run.deps, obs_dim=int(data.observations.shape[1]),
                                         act_dim=int(data.actions.shape[1]), processes=processes,
-                                        raw_stats=input_norm.stats_for(cfg.raw_input, data.observations))
+                                        raw_stats=run.raw_stats)
     processes.barrier("order_jax.pipeline.policies")   # every seed's policies are on disk
     if pending:
         return {**summary, "pending": pending}

@@ -10,8 +10,8 @@ enter `iql.update` as traced values, so all members train in one scan (on a CPU 
 small kernels are overhead-bound and vmapping amortises that). A seed's members share their
 initial parameters and batches across settings (keys from the seed alone), so a difference
 between settings is not initialisation noise. The rest is the preset's raw-state IQL with
-the env's defaults (config.preset), on states standardised as the pipeline's (`--raw-input`,
-order_jax.input_norm). After every chunk each member's deterministic policy runs
+the env's defaults (config.preset), on the inputs the pipeline's raw phase reads (`--raw-input`:
+unscaled by default, or standardised as order_jax.input_norm does). After every chunk each member's deterministic policy runs
 `--episodes` full-state episodes from the same start states (chunk_eval's episode keys, seed
 `--eval-seed`), scored by envs.normalized_score.
 
@@ -149,7 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        layer_norm=None if a.layer_norm is None else a.layer_norm == "on")
     cfg = dataclasses.replace(cfg, raw=raw)
     data, meta, scale, path = pipeline.load_data(cfg)
-    # as the pipeline's raw phase: trained on standardised states, evaluated with the map folded in
+    # as the pipeline's raw phase: with --raw-input standardized, trained on standardised states
+    # and evaluated with the map folded into the actor (stats None: the data as they are)
     stats = input_norm.stats_for(cfg.raw_input, data.observations)
     data = input_norm.standardize_batch(data, stats)
     members = [(e, b, s) for e, b in settings for s in seeds]
