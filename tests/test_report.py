@@ -152,7 +152,7 @@ def test_the_input_curves_table_joins_two_hand_made_files_by_step():
     render = report._input_curves({"raw": "raw.json", "standardized": "std.json"})
     lines = render(files.__getitem__).splitlines()
     # steps in both files only; (20, 24) -> 22.0 ± 2.0, (50, 60) -> 55.0 ± 5.0, (70, 66) -> 68.0 ± 2.0
-    assert lines == ["| IQL updates | raw states (2 training seeds) | standardized states (2 training seeds) |",
+    assert lines == ["| IQL updates | `--raw-input raw` (2 training seeds) | `--raw-input standardized` (2 training seeds) |",
                      "|---|---|---|", "| 10,000 | 22.0 ± 2.0 | 55.0 ± 5.0 |", "| 20,000 | 30.0 ± 0.0 | 68.0 ± 2.0 |"]
     files["std.json"]["raw_input"] = "raw"   # a column must hold what its label says
     with pytest.raises(ValueError, match="std.json: raw_input 'raw', expected 'standardized'"):

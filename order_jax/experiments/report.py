@@ -725,7 +725,7 @@ def _input_curves(files: dict[str, str]) -> Callable[[Callable[[str], dict]], st
                 raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
             by_step = {c["step"]: c["score"] for c in _field(d, "curve", where=src)}
             steps = sorted(by_step) if steps is None else [t for t in steps if t in by_step]
-            cols.append((f"{label} states ({len(members)} training seeds)", by_step))
+            cols.append((f"`--raw-input {label}` ({len(members)} training seeds)", by_step))
         rows = [[f"{t:,}"] + [_pm(statistics.fmean(c[t]), statistics.stdev(c[t]) / len(c[t]) ** 0.5)
                               for _, c in cols] for t in steps]
         return markdown(["IQL updates"] + [h for h, _ in cols], rows)
