@@ -12,9 +12,10 @@ The raw phase trains on standardised observations; the actor it exports has the 
 folded into its first layer (W' = W / σ, b' = b − μ · W'), so a saved raw-state policy reads
 raw observations whichever way it was trained and everything downstream (fills, eval.py,
 the raw-state proxy) is unchanged. The fold is exact in real arithmetic; in float32 the
-actions agree to ~1e-6.
+actions agree to ~1e-6 for offsets |μ / σ| of order 1 and to ~1e-5 where they reach tens
+(cancellation in x · W' − μ · W'; tests/test_input_norm.py).
 
-Public: RAW_INPUTS, EPS, observation_stats, stats_for, standardize, standardize_batch,
+Public: RAW_INPUTS, EPS, Stats, observation_stats, stats_for, standardize, standardize_batch,
 fold_into_first_layer.
 """
 
