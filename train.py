@@ -239,6 +239,8 @@ def main(argv=None) -> int:
     if summary.get("pending"):
         resume = [f"--env {args.env}", f"--dataset {args.dataset}", f"--preset {args.preset}",
                   "--seeds " + ",".join(map(str, args.seeds)), f"--out {out}", "--resume"]
+        if args.raw_input != "raw":   # part of the run's config: a resume without it is refused
+            resume.insert(3, f"--raw-input {args.raw_input}")
         print(f"[train] phases still to train: {', '.join(summary['pending'])}; "
               f"next: python train.py {' '.join(resume)}")
         if summary["policies"]:

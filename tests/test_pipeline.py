@@ -285,7 +285,8 @@ def _train_script():
 @pytest.mark.slow  # compiles the tiny preset for one seed (the rest of the file trains two)
 def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_path, tmp_path, capsys):
     train_script, out = _train_script(), tmp_path / "cli"
-    base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0"]
+    # a non-default config field (the raw-state IQL's input) must be in the printed command
+    base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0", "--raw-input", "standardized"]
     assert train_script.main([*base, "--phases", "vq", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "phases still to train: head, raw, proxy" in printed and "eval.py" not in printed
