@@ -4,15 +4,22 @@ numpy, and a pipeline run with standardised inputs against a raw-input run on da
 standardised beforehand in numpy."""
 
 import dataclasses
+import json
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from order_jax import config, iql, input_norm, pipeline, policy_io
+from order_jax import chunk_eval, config, iql, input_norm, pipeline, policy_io
 from order_jax.data import formats
 from order_jax.data.synthetic import write_synthetic
+from order_jax.experiments import iql_settings
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_experiments import ToyEnv  # noqa: E402
 
 
 def test_stats_are_each_columns_mean_and_std_plus_eps():
@@ -126,7 +133,6 @@ class _ShiftedToyEnv:
     same actions, observed standardised."""
 
     def __init__(self, mu, sd):
-        from test_experiments import ToyEnv
         self.base, self.mu, self.sd = ToyEnv(), jnp.asarray(mu), jnp.asarray(sd)
         self.action_size = self.base.action_size
 
@@ -145,15 +151,6 @@ def test_iql_settings_standardised_scores_equal_a_raw_study_on_standardised_data
     """Its between-chunk evaluation folds the map into the actor: a standardised study on data
     far from 0 / 1 scores what a raw study on the same data standardised in numpy scores in an
     env that shows it the same states standardised."""
-    import json
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_experiments import ToyEnv
-    from order_jax import chunk_eval
-    from order_jax.experiments import iql_settings
-
     write_synthetic(tmp_path / "s.hdf5")
     src, _ = formats.read_dataset(str(tmp_path / "s.hdf5"))
     scale = np.geomspace(0.2, 5.0, 11).astype(np.float32)
