@@ -11,7 +11,8 @@ training seeds (`reproduce.mean_se_over_seeds`, as `reproduce.aggregate` compute
 
 The files must describe the same experiment, or the union is not a sample of one thing: the same
 env, preset, dataset (its name, and its sha256 where the files record `dataset_fingerprint`, as
-reproduce does), codebook sizes, and per method the same missing ratios, scenarios, episodes
+reproduce does), the raw-state IQL's input (`raw_input`; "raw" where a file does not record it),
+codebook sizes, and per method the same missing ratios, scenarios, episodes
 per seed and episode length; the same fixed observation function (mask, episodes per seed).
 Their training seeds must not overlap. A method missing from some file is left out of the merged
 one and listed in `dropped_methods` (a curve over fewer seeds than the file's `train_seeds`
@@ -124,6 +125,9 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
                                         "episode_length"), ("per_seed_mean",)) for p in paths]
     for field in SAME_TOP:
         _check_same(paths, [f.get(field) for f in files], field)
+    # the raw-state IQL's input (TrainConfig.raw_input); a file from before the field was
+    # recorded trained on raw states
+    _check_same(paths, [f.get("raw_input", "raw") for f in files], "raw_input")
     # The data's own hash, where recorded (reproduce writes it; older files lack it): one dataset
     # name can hold other data on another machine.
     known = [(p, f["dataset_fingerprint"]) for p, f in zip(paths, files) if f.get("dataset_fingerprint")]
@@ -144,7 +148,7 @@ def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
         _check_seeds(p, (f.get("fixed") or {}).get("methods") or {}, seeds, "fixed.methods")
     methods, dropped = _merge_methods(paths, [f["methods"] for f in files], "methods")
     out = {k: files[0][k] for k in SAME_TOP}
-    out.update(train_seeds=sorted(seen), methods=methods,
+    out.update(raw_input=files[0].get("raw_input", "raw"), train_seeds=sorted(seen), methods=methods,
                command=command_line("python -m order_jax.experiments.merge_seeds", argv),
                git_revision=git_revision(),
                **({"dataset_fingerprint": known[0][1]} if known else {}),

@@ -530,6 +530,7 @@ def run(a, env=None, log=print) -> dict:
     wall["total"] = time.time() - t0
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
+               "raw_input": base.raw_input,
                "command": revision.command_line("python -m order_jax.experiments.reproduce",
                                                 getattr(a, "argv", [])),
                "git_revision": git_rev,
