@@ -98,6 +98,7 @@ def parse_args(argv=None):
                         "smoke test of a few steps (sizes below)")
     p.add_argument("--seeds", type=_seeds, default=(0,), metavar="S[,S...]",
                    help="training seeds, e.g. 0,1,2 (default 0); all seeds train in one program (vmapped)")
+    # input_norm.RAW_INPUTS, written out: this module imports no JAX before the XLA flags are set
     p.add_argument("--raw-input", default="raw", choices=["raw", "standardized"],
                    help="the raw-state IQL's inputs (IQL_FZ / IQL_FA / full-state oracle): raw "
                         "(default; unscaled, as the reference IQL) or standardized (by the data's "

@@ -151,7 +151,7 @@ def _chunk_fns(vq_cfg, head_cfg, raw_cfg, pc, chunks) -> dict[str, Callable]:
     return {p: chunk_loop.vmapped_chunk(*steps[p], n[p], DATA_AXES[p]) for p in PHASES}
 
 
-def phase_inits(cfg: TrainConfig, data: ds.Transitions):
+def phase_inits(cfg: TrainConfig, data: ds.Transitions, raw_stats: input_norm.Stats | None = None):
     """phase -> (init(keys[S], deps) -> state[S], phase_data(deps)); deps = earlier phases' states.
 
     Each init is one jitted program, the data it reads passed as arguments (not closed over,
@@ -160,8 +160,11 @@ def phase_inits(cfg: TrainConfig, data: ds.Transitions):
     time (a tiny-preset train.py spent about half its wall time there)."""
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
     batch = iql.as_batch(data)
-    # the raw-state IQL's data, standardised once here (cfg.raw_input; input_norm)
-    raw_batch = input_norm.standardize_batch(batch, input_norm.stats_for(cfg.raw_input, data.observations))
+    # the raw-state IQL's data, standardised once here (cfg.raw_input; input_norm); `raw_stats`
+    # are the statistics when the caller has them (the same as stats_for computes)
+    if raw_stats is None:
+        raw_stats = input_norm.stats_for(cfg.raw_input, data.observations)
+    raw_batch = input_norm.standardize_batch(batch, raw_stats)
 
     @jax.jit
     def _vq_init(keys, observations):
@@ -385,7 +388,9 @@ class _Run:
     def __init__(self, cfg: TrainConfig, run_dir: Path, data: ds.Transitions, resume: bool, log,
                  chunk_eval, eval_env, processes: distributed.Processes):
         self.cfg, self.run_dir, self.data, self.resume, self.log = cfg, run_dir, data, resume, log
-        self.chunks, self.inits = chunk_fns(cfg), phase_inits(cfg, data)
+        # what the raw phase standardises by (None: raw inputs), for its data, evaluation and export
+        self.raw_stats = input_norm.stats_for(cfg.raw_input, data.observations)
+        self.chunks, self.inits = chunk_fns(cfg), phase_inits(cfg, data, self.raw_stats)
         # This process's seeds (all of them for one process); a seed's numbers depend on
         # its value alone, so which process trains it changes nothing.
         self.processes, self.ckpt = processes, checkpoints.checkpoint_dir(run_dir, processes)
@@ -393,8 +398,6 @@ class _Run:
         self.metrics_log = run_log.Log(run_dir / "metrics.jsonl", writer=processes.lead)
         self.eval_log = run_log.Log(run_dir / "eval.jsonl", writer=processes.lead)
         self.chunk_eval, self.evaluator = chunk_eval, None
-        # what the raw phase standardises by (None: raw inputs), for its evaluation and export
-        self.raw_stats = input_norm.stats_for(cfg.raw_input, data.observations)
         if chunk_eval is not None:
             from order_jax.chunk_eval import ChunkEvaluator
 

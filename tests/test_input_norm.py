@@ -77,6 +77,19 @@ def test_fold_and_options_refuse_what_they_cannot_read():
         config.preset("tiny", raw_input="scaled")
 
 
+def test_the_command_lines_offer_the_config_s_choices_with_its_default():
+    """train.py and reproduce write the choices out (they import no JAX before the XLA flags)."""
+    from script_modules import load_script
+    from order_jax.experiments import reproduce
+
+    train = load_script("train.py")
+    for value in input_norm.RAW_INPUTS:
+        assert train.parse_args(["--raw-input", value]).raw_input == value
+    assert train.parse_args([]).raw_input == config.TrainConfig.raw_input == input_norm.RAW_INPUTS[0]
+    action = reproduce.build_parser()._option_string_actions["--raw-input"]
+    assert tuple(action.choices) == input_norm.RAW_INPUTS and action.default == input_norm.RAW_INPUTS[0]
+
+
 def test_the_default_is_the_reference_iqls_raw_input_and_the_option_round_trips():
     assert config.preset("tiny").raw_input == "raw"
     cfg = config.preset("tiny", raw_input="standardized")

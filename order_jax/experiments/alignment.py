@@ -27,6 +27,7 @@ scikit-learn is the optional `figures` extra (pip install -e '.[figures]'), so
 `tsne_points` imports it only when asked.
 
   alignment(run_dir, ratios, scenario, windows, window, key) -> {variant: {"ratios", "measure", "name"}}
+  mean_se_over_seeds(values [S, E]) -> (mean, s.e.) per ratio (also merge_seeds' for these files)
   generate(env, policy, params, masks [B, T, M], key) -> Trajectories [B, T, ...]
   tsne_points(run_dir, ratios, scenario, windows, window, points, key, source,
               trajectories, length, env) -> {"scenario", "source", "ratios", "panels"}
@@ -181,6 +182,14 @@ def _one_seed(run_dir: Path, w, ratios, scenario: str, k_mask) -> dict:
     return out
 
 
+def mean_se_over_seeds(values) -> tuple[list, list]:
+    """Per ratio, the mean over training seeds of values [S, E] and its standard error (ddof 1;
+    0 for one seed)."""
+    a = np.asarray(values)
+    se = (a.std(0, ddof=1) / np.sqrt(len(a))).tolist() if len(a) > 1 else [0.0] * a.shape[1]
+    return a.mean(0).tolist(), se
+
+
 def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows: int = 64,
               window: int = 32, key=None) -> dict:
     """{variant: {"method", "name", "ratios", "measure", "measure_se", "nmse", "nmse_se",
@@ -199,11 +208,10 @@ def alignment(run_dir, ratios=DEFAULT_RATIOS, scenario: str = "dynamic", windows
     for variant in next(iter(per_seed.values())):
         vals = np.array([per_seed[s][variant][0] for s in per_seed])         # [S, E]
         nmse = np.array([per_seed[s][variant][1] for s in per_seed])
-        se = (lambda a: (a.std(0, ddof=1) / np.sqrt(len(a))).tolist() if len(a) > 1
-              else [0.0] * a.shape[1])
+        (measure, measure_se), (nmse_mean, nmse_se) = mean_se_over_seeds(vals), mean_se_over_seeds(nmse)
         out[variant] = {"method": VARIANTS[variant], "name": MEASURES[variant],
-                        "ratios": [float(r) for r in ratios], "measure": vals.mean(0).tolist(),
-                        "measure_se": se(vals), "nmse": nmse.mean(0).tolist(), "nmse_se": se(nmse),
+                        "ratios": [float(r) for r in ratios], "measure": measure,
+                        "measure_se": measure_se, "nmse": nmse_mean, "nmse_se": nmse_se,
                         "per_seed": {str(s): per_seed[s][variant][0] for s in per_seed},
                         "nmse_per_seed": {str(s): per_seed[s][variant][1] for s in per_seed}}
     return out

@@ -22,7 +22,8 @@ would be read as the five-seed number). Each source's revision, command and note
 `experiments.alignment` files (Figure 6a's alignment.json: "variants") are joined the same way:
 the same scenario, windows and window length, per variant the same method, measure and ratios;
 each variant's `per_seed` / `nmse_per_seed` joined over disjoint training seeds and its means
-and standard errors over seeds recomputed as `alignment.alignment` computes them. Every call of
+and standard errors over seeds recomputed by `alignment.mean_se_over_seeds`, as `alignment`
+computes them. Every call of
 `alignment` draws its windows and masks from the same fixed key, so on the same data the seeds
 of two files saw the same windows.
 """
@@ -36,7 +37,7 @@ from pathlib import Path
 from typing import Sequence
 
 from order_jax import atomic
-from order_jax.experiments import reproduce
+from order_jax.experiments import alignment, reproduce
 from order_jax.revision import command_line, git_revision
 
 #: top-level fields that must agree between the files
@@ -117,12 +118,15 @@ def _source_name(path: str) -> str:
     return f"{p.parent.name}/{p.name}" if p.name == "results.json" and p.parent.name else p.name
 
 
-def merge(paths: Sequence[str], argv: Sequence[str] = ()) -> dict:
-    """The merged results dict of the reproduce files at `paths` (ValueError on a mismatch)."""
+def merge(paths: Sequence[str], argv: Sequence[str] = (), contents: Sequence | None = None) -> dict:
+    """The merged results dict of the reproduce files at `paths` (ValueError on a mismatch);
+    `contents`: the files already read (reproduce.read_json), else they are read here."""
     if len(paths) < 2:
         raise ValueError("files: give two result files or more")
-    files = [reproduce.read_results(p, ("ratios", "scenarios", "per_seed_mean", "episodes_per_seed",
-                                        "episode_length"), ("per_seed_mean",)) for p in paths]
+    contents = [reproduce.read_json(p) for p in paths] if contents is None else contents
+    files = [reproduce.check_results(d, p, ("ratios", "scenarios", "per_seed_mean", "episodes_per_seed",
+                                            "episode_length"), ("per_seed_mean",))
+             for p, d in zip(paths, contents)]
     for field in SAME_TOP:
         _check_same(paths, [f.get(field) for f in files], field)
     # the raw-state IQL's input (TrainConfig.raw_input); a file from before the field was
@@ -177,14 +181,6 @@ SAME_ALIGNMENT = ("scenario", "window", "windows")
 SAME_VARIANT = ("method", "name", "ratios")
 
 
-def _over_seeds(per_seed: dict) -> tuple[list, list]:
-    """Mean over training seeds and its standard error (ddof 1), per ratio."""
-    import numpy as np
-
-    a = np.asarray([per_seed[k] for k in sorted(per_seed, key=int)], dtype=np.float64)
-    return a.mean(0).tolist(), (a.std(0, ddof=1) / np.sqrt(len(a))).tolist()
-
-
 def merge_alignment(paths: Sequence[str], files: Sequence[dict], argv: Sequence[str] = ()) -> dict:
     """The merged alignment dict of the alignment files at `paths` (ValueError on a mismatch)."""
     for field in SAME_ALIGNMENT:
@@ -212,9 +208,9 @@ def merge_alignment(paths: Sequence[str], files: Sequence[dict], argv: Sequence[
                     joined[field][k] = v
         if len(joined["per_seed"]) < 2:
             raise ValueError(f"{', '.join(paths)}: variants.{name}.per_seed: need two training seeds or more")
-        measure, measure_se = _over_seeds(joined["per_seed"])
-        nmse, nmse_se = _over_seeds(joined["nmse_per_seed"])
         keys = sorted(joined["per_seed"], key=int)
+        measure, measure_se = alignment.mean_se_over_seeds([joined["per_seed"][k] for k in keys])
+        nmse, nmse_se = alignment.mean_se_over_seeds([joined["nmse_per_seed"][k] for k in keys])
         variants[name] = {**{k: group[0][k] for k in SAME_VARIANT}, "measure": measure,
                           "measure_se": measure_se, "nmse": nmse, "nmse_se": nmse_se,
                           "per_seed": {k: joined["per_seed"][k] for k in keys},
@@ -224,16 +220,6 @@ def merge_alignment(paths: Sequence[str], files: Sequence[dict], argv: Sequence[
             "variants": variants,
             "sources": [{"file": _source_name(p), **{k: f[k] for k in ("git_revision", "command", "revision_note")
                                                      if k in f}} for p, f in zip(paths, files)]}
-
-
-def _read_json(path: str) -> dict:
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a readable JSON file ({e})") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: expected a JSON object")
-    return d
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -248,8 +234,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if len(a.files) < 2:
             raise ValueError("files: give two result files or more")
-        raw = [_read_json(f) for f in a.files]
-        kinds = ["alignment" if "variants" in d else "reproduce" for d in raw]
+        raw = [reproduce.read_json(f) for f in a.files]   # each file read once
+        kinds = ["alignment" if isinstance(d, dict) and "variants" in d else "reproduce" for d in raw]
         if len(set(kinds)) > 1:
             raise ValueError(f"{a.files[kinds.index(kinds[-1])]}: a {kinds[-1]} file, {a.files[0]} is "
                              f"a {kinds[0]} file; expected files of one kind")
@@ -260,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {a.out}: {len(merged['variants'])} alignment variants over "
                   f"{len(seeds)} training seeds [{', '.join(seeds)}]")
             return 0
-        merged = merge(a.files, argv)
+        merged = merge(a.files, argv, raw)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -679,22 +679,29 @@ def _maze_iql_settings(src: str) -> Callable[[Callable[[str], dict]], str]:
     return render
 
 
+def _one_setting(d: dict, src: str) -> tuple[list, list]:
+    """(members, curve) of an experiments.iql_settings file, checked to hold one (expectile, β)."""
+    members = _field(d, "members", where=src)
+    if len({(m["expectile"], m["beta"]) for m in members}) != 1:
+        raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
+    return members, _field(d, "curve", where=src)
+
+
+def _seeds_score(xs: list) -> str:
+    """Scores over training seeds: mean ± s.e.; one seed: its score."""
+    return (f"{xs[0]:.1f}" if len(xs) == 1
+            else _pm(statistics.fmean(xs), statistics.stdev(xs) / len(xs) ** 0.5))
+
+
 def _iql_curve(src: str) -> Callable[[Callable[[str], dict]], str]:
     """An experiments.iql_settings file of one (expectile, β) as a learning curve: per evaluated
     step the full-state score (mean ± s.e. over training seeds; one seed: its score) and the
     learned V averaged over the chunk's training batches (mean over seeds)."""
 
     def render(read) -> str:
-        d = read(src)
-        members = _field(d, "members", where=src)
-        if len({(m["expectile"], m["beta"]) for m in members}) != 1:
-            raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
-        rows = []
-        for c in _field(d, "curve", where=src):
-            xs = c["score"]
-            score = (f"{xs[0]:.1f}" if len(xs) == 1
-                     else _pm(statistics.fmean(xs), statistics.stdev(xs) / len(xs) ** 0.5))
-            rows.append([f"{c['step']:,}", score, f"{statistics.fmean(c['v_mean']):.1f}"])
+        members, curve = _one_setting(read(src), src)
+        rows = [[f"{c['step']:,}", _seeds_score(c["score"]), f"{statistics.fmean(c['v_mean']):.1f}"]
+                for c in curve]
         n = len(members)
         return markdown(["IQL updates", f"full-state score ({n} training seed{'s' * (n > 1)})",
                          "mean V"], rows)
@@ -711,7 +718,7 @@ def _input_curves(files: dict[str, str]) -> Callable[[Callable[[str], dict]], st
     """experiments.iql_settings files of one (expectile, β) each, one per raw-state input
     (`raw_input`, checked against the file's own record; a file from before the field
     existed trained on raw states), side by side: per evaluated step the full-state score,
-    mean ± s.e. over training seeds."""
+    mean ± s.e. over training seeds (one seed: its score)."""
 
     def render(read) -> str:
         cols, steps = [], None
@@ -720,14 +727,12 @@ def _input_curves(files: dict[str, str]) -> Callable[[Callable[[str], dict]], st
             got = d.get("raw_input", "raw")
             if got != label:
                 raise ValueError(f"{src}: raw_input {got!r}, expected {label!r} for this column")
-            members = _field(d, "members", where=src)
-            if len({(m["expectile"], m["beta"]) for m in members}) != 1:
-                raise ValueError(f"{src}: a learning-curve table takes one (expectile, beta) setting")
-            by_step = {c["step"]: c["score"] for c in _field(d, "curve", where=src)}
+            members, curve = _one_setting(d, src)
+            by_step = {c["step"]: c["score"] for c in curve}
             steps = sorted(by_step) if steps is None else [t for t in steps if t in by_step]
-            cols.append((f"`--raw-input {label}` ({len(members)} training seeds)", by_step))
-        rows = [[f"{t:,}"] + [_pm(statistics.fmean(c[t]), statistics.stdev(c[t]) / len(c[t]) ** 0.5)
-                              for _, c in cols] for t in steps]
+            n = len(members)
+            cols.append((f"`--raw-input {label}` ({n} training seed{'s' * (n > 1)})", by_step))
+        rows = [[f"{t:,}"] + [_seeds_score(c[t]) for _, c in cols] for t in steps]
         return markdown(["IQL updates"] + [h for h, _ in cols], rows)
 
     return render

@@ -86,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="episode length (default the env's 1000)")
     p.add_argument("--methods", type=_list(str, "--methods"), default=list(EXTRA_METHODS),
                    help=f"extra methods to train (default {','.join(EXTRA_METHODS)})")
+    # input_norm.RAW_INPUTS, written out: this module imports no JAX before the XLA flags are set
     p.add_argument("--raw-input", default="raw", choices=["raw", "standardized"],
                    help="the raw-state IQL's inputs (TrainConfig.raw_input; default raw)")
     p.add_argument("--block-rows", type=int, default=None,
