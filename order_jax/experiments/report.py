@@ -536,8 +536,9 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
-REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations.json"
-ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}.json" for scen in ("dynamic", "reduction")}
+# hopper's ablations, codebook sweep and alignment: seeds 0-2 and 3-4 joined by merge_seeds
+REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations-5seeds.json"
+ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}-5seeds.json" for scen in ("dynamic", "reduction")}
 REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
 REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
@@ -1091,11 +1092,11 @@ TABLES: dict[str, Table] = {
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
     **reproduce_tables("repro-hopper-medium-quick-5seeds", REPRO_HOPPER_5),
-    **reproduce_tables("repro-hopper-medium-quick-ablations", REPRO_HOPPER_ABLATIONS),
-    "repro-hopper-medium-quick-ablations-codebook": Table(
+    **reproduce_tables("repro-hopper-medium-quick-ablations-5seeds", REPRO_HOPPER_ABLATIONS),
+    "repro-hopper-medium-quick-ablations-5seeds-codebook": Table(
         "docs/RESULTS.md", (str(RESULTS / REPRO_HOPPER_ABLATIONS),),
         lambda read: codebook_table(read, str(RESULTS / REPRO_HOPPER_ABLATIONS))),
-    **{f"alignment-hopper-quick-{scen}": Table("docs/RESULTS.md", (str(RESULTS / f),),
+    **{f"alignment-hopper-quick-{scen}-5seeds": Table("docs/RESULTS.md", (str(RESULTS / f),),
                                                lambda read, f=f: alignment_table(read, str(RESULTS / f)))
        for scen, f in ALIGNMENT_HOPPER.items()},
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
