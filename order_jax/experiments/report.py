@@ -541,6 +541,8 @@ REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations-5seeds.json"
 ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}-5seeds.json" for scen in ("dynamic", "reduction")}
 REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
 REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
+# walker2d's comparison with the raw-state IQL on standardised states (--raw-input standardized)
+REPRO_WALKER2D_STD_34 = "repro-walker2d-medium-quick-std-seeds34.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 
 
@@ -1101,6 +1103,9 @@ TABLES: dict[str, Table] = {
        for scen, f in ALIGNMENT_HOPPER.items()},
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
+    "repro-walker2d-medium-quick-std-seeds34": Table(
+        "docs/RESULTS.md", (str(RESULTS / REPRO_WALKER2D_STD_34),),
+        lambda read: _reproduce_table(read, str(RESULTS / REPRO_WALKER2D_STD_34), (0.0, 0.3, 0.5, 0.7))),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
