@@ -544,6 +544,8 @@ REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
 # walker2d's comparison with the raw-state IQL on standardised states (--raw-input standardized)
 REPRO_WALKER2D_STD_34 = "repro-walker2d-medium-quick-std-seeds34.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
+# halfcheetah seeds 3-4 with IQL_R (both reward inputs) and IQL_R-fixed
+REPRO_HALFCHEETAH_IQLR_34 = "repro-halfcheetah-medium-quick-iqlr-seeds34.json"
 
 
 def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
@@ -1107,6 +1109,7 @@ TABLES: dict[str, Table] = {
         "docs/RESULTS.md", (str(RESULTS / REPRO_WALKER2D_STD_34),),
         lambda read: _reproduce_table(read, str(RESULTS / REPRO_WALKER2D_STD_34), (0.0, 0.3, 0.5, 0.7))),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
+    **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-seeds34", REPRO_HALFCHEETAH_IQLR_34),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
