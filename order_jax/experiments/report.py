@@ -1105,9 +1105,7 @@ TABLES: dict[str, Table] = {
        for scen, f in ALIGNMENT_HOPPER.items()},
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
-    "repro-walker2d-medium-quick-std-seeds34": Table(
-        "docs/RESULTS.md", (str(RESULTS / REPRO_WALKER2D_STD_34),),
-        lambda read: _reproduce_table(read, str(RESULTS / REPRO_WALKER2D_STD_34), (0.0, 0.3, 0.5, 0.7))),
+    **reproduce_tables("repro-walker2d-medium-quick-std-seeds34", REPRO_WALKER2D_STD_34),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-seeds34", REPRO_HALFCHEETAH_IQLR_34),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
