@@ -541,8 +541,9 @@ REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations-5seeds.json"
 ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}-5seeds.json" for scen in ("dynamic", "reduction")}
 REPRO_WALKER2D = "repro-walker2d-medium-quick.json"
 REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
-# walker2d's comparison with the raw-state IQL on standardised states (--raw-input standardized)
-REPRO_WALKER2D_STD_34 = "repro-walker2d-medium-quick-std-seeds34.json"
+# walker2d's comparison with the raw-state IQL on standardised states (--raw-input standardized),
+# seeds 0-2 and 3-4 joined by merge_seeds
+REPRO_WALKER2D_STD_5 = "repro-walker2d-medium-quick-std-5seeds.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 # halfcheetah seeds 3-4 with IQL_R (both reward inputs) and IQL_R-fixed
 REPRO_HALFCHEETAH_IQLR_34 = "repro-halfcheetah-medium-quick-iqlr-seeds34.json"
@@ -753,6 +754,8 @@ INPUT_CURVES = {
 
 
 CLAIMS_FILE = "claims-quick.json"
+#: the same claims on walker2d's comparison whose fills read standardised states
+CLAIMS_WALKER2D_STD = "claims-quick-walker2d-std.json"
 
 
 def _claims_counts(c: dict) -> str:
@@ -774,10 +777,9 @@ def _means(r: dict) -> str:
     return f"{r['x_mean']:{f}} vs {r['y_mean']:{f}}"
 
 
-def claims_matrix(read) -> str:
-    """The paper's §5 claims × environments (experiments.claims): the verdict and how many of
-    its comparisons were for / against / unresolved."""
-    src = str(RESULTS / CLAIMS_FILE)
+def claims_matrix(read, src: str = str(RESULTS / CLAIMS_FILE)) -> str:
+    """The paper's §5 claims × environments (experiments.claims file `src`): the verdict and
+    how many of its comparisons were for / against / unresolved."""
     envs = _field(read(src), "envs", where=src)
     rows = [[c["sentence"]] + [_claims_counts(e["claims"][i]) for e in envs]
             for i, c in enumerate(envs[0]["claims"])]
@@ -785,10 +787,9 @@ def claims_matrix(read) -> str:
                                  f"{e.get('preset') or 'preset not recorded'})" for e in envs], rows)
 
 
-def claims_comparisons(read) -> str:
-    """Every comparison behind the claims matrix: P(X > Y) over training seeds [95 % CI] (a
-    paired one: the share of seeds with X > Y) and the two means."""
-    src = str(RESULTS / CLAIMS_FILE)
+def claims_comparisons(read, src: str = str(RESULTS / CLAIMS_FILE)) -> str:
+    """Every comparison behind a claims matrix (file `src`): P(X > Y) over training seeds
+    [95 % CI] (a paired one: the share of seeds with X > Y) and the two means."""
     envs = _field(read(src), "envs", where=src)
     rows = [[e["env"], c["claim"], r["comparison"], _means(r),
              f"{r['p']:.2f} [{r['p_low']:.2f}, {r['p_high']:.2f}]", r["judged"]]
@@ -1105,7 +1106,7 @@ TABLES: dict[str, Table] = {
        for scen, f in ALIGNMENT_HOPPER.items()},
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
-    **reproduce_tables("repro-walker2d-medium-quick-std-seeds34", REPRO_WALKER2D_STD_34),
+    **reproduce_tables("repro-walker2d-medium-quick-std-5seeds", REPRO_WALKER2D_STD_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-seeds34", REPRO_HALFCHEETAH_IQLR_34),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
@@ -1121,6 +1122,9 @@ TABLES: dict[str, Table] = {
     "readme-claims-hopper": Table("README.md", (str(RESULTS / CLAIMS_FILE),), readme_claims),
     "claims-quick": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_matrix),
     "claims-quick-comparisons": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_FILE),), claims_comparisons),
+    "claims-quick-walker2d-std": Table(
+        "docs/RESULTS.md", (str(RESULTS / CLAIMS_WALKER2D_STD),),
+        lambda read: claims_comparisons(read, str(RESULTS / CLAIMS_WALKER2D_STD))),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
     "multihost-overhead": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
