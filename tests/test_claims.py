@@ -315,3 +315,25 @@ def test_cli_judges_saturation_on_a_separate_sweep_file(tmp_path, capsys):
     assert claims.main([f"hopper={main}", "--codebook", f"maze2d-umaze={sweep}", "--json", str(out2)]) == 2
     assert "--codebook: maze2d-umaze has no result file among hopper" in capsys.readouterr().err
     assert not out2.exists()
+
+
+def test_report_claims_tables_read_the_file_they_name(tmp_path):
+    """The report's claims tables: the main one reads claims-quick.json, the walker2d table of
+    standardised fills its own file; each row names the env of the file read."""
+    from order_jax.experiments import report
+
+    docs = {}
+    for env in ("hopper", "walker2d"):
+        f = tmp_path / f"{env}.json"
+        f.write_text(json.dumps(_results()))
+        out = tmp_path / f"claims-{env}.json"
+        assert claims.main([f"{env}={f}", "--etas", "0.5", "--json", str(out)]) == 0
+        docs[env] = json.loads(out.read_text())
+    by_path = {str(report.RESULTS / report.CLAIMS_FILE): docs["hopper"],
+               str(report.RESULTS / report.CLAIMS_WALKER2D_STD): docs["walker2d"]}
+    main_rows = report.TABLES["claims-quick-comparisons"].render(by_path.__getitem__).splitlines()
+    std_rows = report.TABLES["claims-quick-walker2d-std"].render(by_path.__getitem__).splitlines()
+    body = lambda rows: [r for r in rows[2:] if r.startswith("|")]
+    assert body(main_rows) and all(r.startswith("| hopper |") for r in body(main_rows))
+    assert body(std_rows) and all(r.startswith("| walker2d |") for r in body(std_rows))
+    assert len(body(std_rows)) == len(body(main_rows))
