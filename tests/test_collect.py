@@ -232,22 +232,40 @@ def test_policy_file_with_wrong_env_refused(tmp_path):
         behaviour.load_behaviour("walker2d", "expert", str(tmp_path))
 
 
-@pytest.mark.slow  # two MJX rollout compiles
-def test_rollout_returns_match_a_plain_loop():
+@pytest.mark.slow  # one MJX rollout compile, and the loop's step and policy compiles
+def test_score_cli_returns_match_a_plain_loop(tmp_path, capsys):
+    """`collect score` (behaviour.rollout_returns: vmap over episodes, lax.scan over steps)
+    against an independent loop: one env at a time, Python steps, the evaluator's key schedule.
+    Episodes are capped at 40 steps (--max-steps): the check is per step, and a full 1000-step
+    scan is a compile and a run of its own at the tests' XLA level 0 (the CLI at 1000 steps
+    beside this loop at 40, as two tests: 186 s; this test: 79 s; 2 cores, two trainings beside)."""
+    import json
+    import re
+
     import jax
     import jax.numpy as jnp
 
     from order_jax.data import behaviour
     from order_jax.envs import make_env
 
+    out = tmp_path / "score.json"
+    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--episodes", "2",
+                         "--seed", "7", "--max-steps", "40", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    m = re.fullmatch(_SCORE_RE, printed[-1])
+    assert m, printed[-1]
+    assert "episodes capped at 40 steps" in printed[-2]
+    summary = json.load(open(out))
+    rets = np.array(summary["returns"])
+    assert m.group(4) == "2" and summary["max_steps"] == 40 and rets.shape == (2,)
+    assert float(m.group(3)) == pytest.approx(round(rets.mean(), 1))
+
     pol = behaviour.load_behaviour("hopper", "medium")
-    key = jax.random.PRNGKey(7)
-    rets, lens = behaviour.rollout_returns("hopper", pol, 2, key, episode_length=40)
-    # independent loop: one env at a time, Python steps, the evaluator's key schedule
     env = make_env("hopper")
     step, reset = jax.jit(env.step), jax.jit(env.reset)
     act = jax.jit(pol.act)
-    for i, k in enumerate(jax.random.split(key, 2)):
+    lengths = []
+    for i, k in enumerate(jax.random.split(jax.random.PRNGKey(7), 2)):
         k0, k = jax.random.split(k)
         s = reset(k0)
         total, n = 0.0, 0
@@ -258,26 +276,15 @@ def test_rollout_returns_match_a_plain_loop():
             n += 1
             if float(s.done) > 0:
                 break
-        assert lens[i] == n
+        lengths.append(n)
         assert rets[i] == pytest.approx(total, rel=1e-3, abs=1e-2)
-
-
-@pytest.mark.slow  # a 1000-step MJX rollout compile
-def test_score_cli_last_line(tmp_path, capsys):
-    import json
-    import re
-
-    out = tmp_path / "score.json"
-    assert collect.main(["score", "--env", "hopper", "--level", "medium", "--episodes", "2",
-                         "--json", str(out)]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    m = re.fullmatch(_SCORE_RE, last)
-    assert m, last
-    rets = np.array(json.load(open(out))["returns"])
-    assert m.group(4) == "2"
-    assert float(m.group(3)) == pytest.approx(round(rets.mean(), 1))
+    assert summary["mean_length"] == pytest.approx(np.mean(lengths))
+    # the shipped file's physics and role are checked when loaded: a folder without it is refused
     assert collect.main(["score", "--env", "hopper", "--level", "medium", "--policies",
                          str(tmp_path)]) == 2
+    with pytest.raises(SystemExit) as e:
+        collect.main(["score", "--env", "hopper", "--level", "medium", "--max-steps", "0"])
+    assert e.value.code == 2 and "--max-steps must be >= 1, got 0" in capsys.readouterr().err
 
 
 def _fake_sac_run(run_dir, steps=(1000, 2000, 3000), returns=(100.0, 900.0, 2800.0), run_seed=0):

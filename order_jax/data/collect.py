@@ -6,8 +6,9 @@ CLI (python -m order_jax.data.collect ...):
                                 expert; D4RL's sizes by default) from policy files or a run.
   train --env E --run-dir DIR [--trainer sac|ppo] [--steps N]   a resumable behaviour run
                                 (SAC: order_jax.data.sac).
-  score --env E --level medium|expert [--episodes N]   the shipped policy's normalised score
-                                (last line: `normalised score X ± Y (return R over N episodes)`).
+  score --env E --level medium|expert [--episodes N] [--max-steps N]
+                                the shipped policy's normalised score (last line:
+                                `normalised score X ± Y (return R over N episodes)`).
   stats FILE... [--json OUT]    datasets' statistics.
 
 The command, its level recipes and the policy sources behind them; training behaviour
@@ -506,9 +507,14 @@ def score_main(argv: Sequence[str]) -> int:
     p.add_argument("--policies", default=None,
                    help="folder of ENV-LEVEL policy files (default: the shipped ones)")
     p.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="cap each episode at N steps, for smoke tests (default: the env's full "
+                        "episode; D4RL's normalised score is defined on full episodes only)")
     a = p.parse_args(argv)
     if a.episodes < 2:
         p.error(f"--episodes must be >= 2 (a standard error needs two), got {a.episodes}")
+    if a.max_steps is not None and a.max_steps < 1:
+        p.error(f"--max-steps must be >= 1, got {a.max_steps}")
     try:
         pol = behaviour.load_behaviour(a.env, a.level, a.policies)
     except ValueError as e:
@@ -518,8 +524,13 @@ def score_main(argv: Sequence[str]) -> int:
     print(f"[score] {a.env}-{a.level}: {info.get('trainer', 'ppo')} policy, step "
           f"{info.get('step')}, seed {info.get('seed')}; {a.episodes} episodes", flush=True)
     t0 = time.time()
-    rets, lens = behaviour.rollout_returns(a.env, pol, a.episodes, jax.random.PRNGKey(a.seed))
+    rets, lens = behaviour.rollout_returns(a.env, pol, a.episodes, jax.random.PRNGKey(a.seed),
+                                           episode_length=a.max_steps)
     summary = behaviour.score_summary(a.env, rets)
+    if a.max_steps is not None:   # recorded, so a capped score is never read as D4RL's
+        summary["max_steps"] = a.max_steps
+        print(f"[score] episodes capped at {a.max_steps} steps: not comparable with D4RL's "
+              "full-episode scores", flush=True)
     summary.update(level=a.level, seed=a.seed, mean_length=float(np.mean(lens)),
                    policy_step=info.get("step"), wall_s=round(time.time() - t0, 1),
                    command=" ".join(["python -m order_jax.data.collect score"] + list(argv)),
