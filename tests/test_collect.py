@@ -279,7 +279,7 @@ def test_score_cli_returns_match_a_plain_loop(tmp_path, capsys):
         lengths.append(n)
         assert rets[i] == pytest.approx(total, rel=1e-3, abs=1e-2)
     assert summary["mean_length"] == pytest.approx(np.mean(lengths))
-    # the shipped file's physics and role are checked when loaded: a folder without it is refused
+    # a --policies folder without the ENV-LEVEL policy file is refused
     assert collect.main(["score", "--env", "hopper", "--level", "medium", "--policies",
                          str(tmp_path)]) == 2
     with pytest.raises(SystemExit) as e:
