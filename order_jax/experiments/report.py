@@ -536,8 +536,9 @@ STATS_CELLS = (("full state", "dynamic", 0.0), ("dynamic η = 0.5", "dynamic", 0
 
 REPRO_HOPPER = "repro-hopper-medium-quick.json"
 REPRO_HOPPER_5 = "repro-hopper-medium-quick-5seeds.json"
-# hopper with IQL_R-fixed (trained on the one fixed observation function), seeds 3-4
-REPRO_HOPPER_IQLRF_34 = "repro-hopper-medium-quick-iqlrf-seeds34.json"
+# hopper with IQL_R-fixed (trained on the one fixed observation function), seeds 0-2 and 3-4
+# joined by merge_seeds
+REPRO_HOPPER_IQLRF_5 = "repro-hopper-medium-quick-iqlrf-5seeds.json"
 # hopper's ablations, codebook sweep and alignment: seeds 0-2 and 3-4 joined by merge_seeds
 REPRO_HOPPER_ABLATIONS = "repro-hopper-medium-quick-ablations-5seeds.json"
 ALIGNMENT_HOPPER = {scen: f"alignment-hopper-quick-{scen}-5seeds.json" for scen in ("dynamic", "reduction")}
@@ -1106,7 +1107,7 @@ TABLES: dict[str, Table] = {
     **{f"alignment-hopper-quick-{scen}-5seeds": Table("docs/RESULTS.md", (str(RESULTS / f),),
                                                lambda read, f=f: alignment_table(read, str(RESULTS / f)))
        for scen, f in ALIGNMENT_HOPPER.items()},
-    **reproduce_tables("repro-hopper-medium-quick-iqlrf-seeds34", REPRO_HOPPER_IQLRF_34),
+    **reproduce_tables("repro-hopper-medium-quick-iqlrf-5seeds", REPRO_HOPPER_IQLRF_5),
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
     **reproduce_tables("repro-walker2d-medium-quick-std-5seeds", REPRO_WALKER2D_STD_5),
