@@ -277,6 +277,7 @@ def test_score_cli_returns_match_a_plain_loop(tmp_path, capsys):
             if float(s.done) > 0:
                 break
         lengths.append(n)
+        assert summary["lengths"][i] == n
         assert rets[i] == pytest.approx(total, rel=1e-3, abs=1e-2)
     assert summary["mean_length"] == pytest.approx(np.mean(lengths))
     # a --policies folder without the ENV-LEVEL policy file is refused

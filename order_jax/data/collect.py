@@ -534,7 +534,8 @@ def score_main(argv: Sequence[str]) -> int:
     summary.update(level=a.level, seed=a.seed, mean_length=float(np.mean(lens)),
                    policy_step=info.get("step"), wall_s=round(time.time() - t0, 1),
                    command=" ".join(["python -m order_jax.data.collect score"] + list(argv)),
-                   git_revision=git_revision(), returns=[float(r) for r in rets])
+                   git_revision=git_revision(), returns=[float(r) for r in rets],
+                   lengths=[int(n) for n in lens])
     if a.json:
         atomic.write_json(a.json, summary, indent=1)
     print(behaviour.score_line(summary), flush=True)
