@@ -199,6 +199,10 @@ def test_experiment_config_errors_name_the_field():
     (["--ratios", "0.5,1.5"], "--ratios: expected missing ratios in [0, 1]"),
     (["--max-steps", "0"], "--max-steps: must be >= 1"),
     (["--methods", "iql_r,sac"], "--methods: unknown method(s) ['sac']"),
+    # the quick preset's chunks: 1000 (pipeline) and 500 (extras)
+    (["--iql-updates", "1500"], "--iql-updates: expected a positive multiple of 1000"),
+    (["--iql-updates", "0"], "--iql-updates: expected a positive multiple of 1000"),
+    (["--preset", "paper", "--iql-updates", "2000"], "--iql-updates: expected a positive multiple of 5000"),
 ])
 def test_reproduce_cli_errors_name_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit) as e:
@@ -367,6 +371,28 @@ def test_iql_r_gets_the_decision_heads_update_budget(name):
     assert exp.phase_steps()["iql_r_norew"] == exp.iql_r.steps
 
 
+def test_iql_updates_gives_every_iql_of_the_comparison_one_budget():
+    """--iql-updates N: the decision head, the raw-state IQL, IQL_R (all three variants read
+    iql_r) and the continuous head at N updates, each actor's cosine schedule N long; the encoder
+    and proxy phases keep the preset's lengths (quick: VQ 3000, proxy 4000, VAE 3000)."""
+    import optax
+
+    cfg, exp = reproduce.with_iql_updates(config.preset("quick"), phases.preset("quick"), 100_000)
+    assert (cfg.head.steps, cfg.raw.steps, exp.iql_r.steps, exp.cont_head.steps) == (100_000,) * 4
+    assert set(exp.phase_steps()[m] for m in ("iql_r", "iql_r_norew", "iql_r_fixed")) == {100_000}
+    assert (cfg.vq.steps, cfg.proxy.steps, exp.vae.steps, exp.cont_proxy.steps) == (3000, 4000, 3000, 4000)
+    assert reproduce.iql_updates_of(cfg, exp) == 100_000
+    # the actor's learning rate reaches 0 at N (IQL's cosine schedule over the run's length)
+    lr = optax.cosine_decay_schedule(cfg.head.actor_lr, cfg.head.steps)
+    assert float(lr(50_000)) == pytest.approx(cfg.head.actor_lr / 2, rel=1e-6)
+    # a file from before the field: its preset's budget (quick: 20k for every IQL)
+    assert reproduce.recorded_iql_updates({"preset": "quick"}) == 20_000
+    assert reproduce.recorded_iql_updates({"preset": "quick", "iql_updates": 60}) == 60
+    # tiny's IQL_R trains 20 updates beside its 40-update head: reported per phase
+    assert reproduce.iql_updates_of(config.preset("tiny"), phases.preset("tiny")) == {
+        "head": 40, "raw": 40, "iql_r": 20, "cont_head": 40}
+
+
 def test_the_recorded_command_keeps_empty_and_spaced_arguments():
     assert revision.command_line("python -m order_jax.experiments.reproduce",
                                  ["--methods", "", "--codebook-sizes", "", "--out", "a b"]) == (
@@ -376,15 +402,15 @@ def test_the_recorded_command_keeps_empty_and_spaced_arguments():
 @pytest.mark.slow
 def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     """reproduce.run trains the pipeline, one extra method and one more codebook size at the
-    tiny preset (40 updates a phase), evaluates them on the toy env and writes its outputs; each
-    curve in results.json equals a separate evaluate.evaluate of that seed's saved policy, and
-    results.csv holds the same numbers."""
+    tiny preset (every IQL at --iql-updates 60), evaluates them on the toy env and writes its
+    outputs; each curve in results.json equals a separate evaluate.evaluate of that seed's saved
+    policy, and results.csv holds the same numbers."""
     data = tmp_path / "synthetic.hdf5"
     write_synthetic(data, n=960)
     out = tmp_path / "repro"
     argv = ["--preset", "tiny", "--dataset", str(data), "--seeds", "0,1", "--methods", "iql_r",
             "--codebook-sizes", "5", "--episodes", "2", "--ratios", "0,0.5", "--max-steps", "6",
-            "--block-rows", "8", "--out", str(out)]
+            "--block-rows", "8", "--iql-updates", "60", "--out", str(out)]
     p = reproduce.build_parser()
     a = p.parse_args(argv)
     reproduce.check_args(p, a)
@@ -400,6 +426,12 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     assert (written["git_revision"] or "").split("+")[0] == head     # None outside a git checkout
     assert written["dataset_fingerprint"] == json.loads((out / "main" / "config.json").read_text())["dataset_fingerprint"]
     assert written["dataset_fingerprint"]["transitions"] == 960
+    # the budget the runs trained with, as their own records say
+    assert written["iql_updates"] == 60
+    run_cfg = json.loads((out / "main" / "config.json").read_text())
+    assert run_cfg["head"]["steps"] == run_cfg["raw"]["steps"] == 60
+    assert json.loads((out / "main" / "experiments_config.json").read_text())["iql_r"]["steps"] == 60
+    assert "every IQL at 60 updates" in (out / "results.md").read_text().splitlines()[0]
     for name in ("results.csv", "results.md", "fig4_5.png", "fig6d.png"):
         assert (out / name).stat().st_size > 0, name
     assert set(written["methods"]) >= {"order", "oracle", "iql_fz", "iql_fa", "iql_r", "order_k5"}

@@ -120,6 +120,8 @@ def _with_fixed(d):
     (lambda d: d["methods"]["iql_fz"].update(episodes_per_seed=20), "methods.iql_fz.episodes_per_seed"),
     (lambda d: d.update(preset="paper"), "preset"),
     (lambda d: d.update(raw_input="standardized"), "raw_input"),
+    # the other file records none: the quick preset's 20k
+    (lambda d: d.update(iql_updates=100_000), "iql_updates"),
     (_with_fixed, "no fixed observation function"),
 ])
 def test_refusals_name_file_and_field_exit_2_and_write_nothing(tmp_path, capsys, change, field):

@@ -12,6 +12,7 @@ training seeds (`reproduce.mean_se_over_seeds`, as `reproduce.aggregate` compute
 The files must describe the same experiment, or the union is not a sample of one thing: the same
 env, preset, dataset (its name, and its sha256 where the files record `dataset_fingerprint`, as
 reproduce does), the raw-state IQL's input (`raw_input`; "raw" where a file does not record it),
+the IQL budget (`iql_updates`; the preset's where a file does not record it),
 codebook sizes, and per method the same missing ratios, scenarios, episodes
 per seed and episode length; the same fixed observation function (mask, episodes per seed).
 Their training seeds must not overlap. A method missing from some file is left out of the merged
@@ -132,6 +133,9 @@ def merge(paths: Sequence[str], argv: Sequence[str] = (), contents: Sequence | N
     # the raw-state IQL's input (TrainConfig.raw_input); a file from before the field was
     # recorded trained on raw states
     _check_same(paths, [f.get("raw_input", "raw") for f in files], "raw_input")
+    # the IQL budget (--iql-updates; the preset's where a file does not record it)
+    budgets = [reproduce.recorded_iql_updates(f) for f in files]
+    _check_same(paths, budgets, "iql_updates")
     # The data's own hash, where recorded (reproduce writes it; older files lack it): one dataset
     # name can hold other data on another machine.
     known = [(p, f["dataset_fingerprint"]) for p, f in zip(paths, files) if f.get("dataset_fingerprint")]
@@ -152,7 +156,7 @@ def merge(paths: Sequence[str], argv: Sequence[str] = (), contents: Sequence | N
         _check_seeds(p, (f.get("fixed") or {}).get("methods") or {}, seeds, "fixed.methods")
     methods, dropped = _merge_methods(paths, [f["methods"] for f in files], "methods")
     out = {k: files[0][k] for k in SAME_TOP}
-    out.update(raw_input=files[0].get("raw_input", "raw"), train_seeds=sorted(seen), methods=methods,
+    out.update(raw_input=files[0].get("raw_input", "raw"), iql_updates=budgets[0], train_seeds=sorted(seen), methods=methods,
                command=command_line("python -m order_jax.experiments.merge_seeds", argv),
                git_revision=git_revision(),
                **({"dataset_fingerprint": known[0][1]} if known else {}),

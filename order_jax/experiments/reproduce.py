@@ -4,7 +4,7 @@
         [--preset quick|paper|tiny] [--out DIR] [--dataset FILE]
         [--codebook-sizes 5,10,20,40,80] [--episodes N] [--ratios 0,0.1,...,0.9]
         [--max-steps N] [--methods iql_r,iql_r_norew,iql_r_fixed,continuous,raw_proxy]
-        [--block-rows N] [--host-devices N]
+        [--raw-input raw|standardized] [--iql-updates N] [--block-rows N] [--host-devices N]
 
 What it runs (all training seeds of a run vmapped in one program, see pipeline.py):
   OUT/main     pipeline.train at the preset's codebook size K (ORDER, oracle, IQL_FZ, IQL_FA)
@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     # input_norm.RAW_INPUTS, written out: this module imports no JAX before the XLA flags are set
     p.add_argument("--raw-input", default="raw", choices=["raw", "standardized"],
                    help="the raw-state IQL's inputs (TrainConfig.raw_input; default raw)")
+    p.add_argument("--iql-updates", type=int, default=None,
+                   help="updates of every IQL in the comparison (decision head, raw-state IQL, IQL_R "
+                        "variants, continuous head; default the preset's): one budget for all")
     p.add_argument("--block-rows", type=int, default=None,
                    help="evaluation slots per device (default: the evaluator's, as eval.py; results "
                         "depend on it)")
@@ -123,6 +126,11 @@ def check_args(p: argparse.ArgumentParser, a) -> None:
     bad = [m for m in a.methods if m not in EXTRA_METHODS]
     if bad:
         p.error(f"--methods: unknown method(s) {bad}; expected some of {', '.join(EXTRA_METHODS)}")
+    if a.iql_updates is not None:
+        step = iql_updates_step(a.preset)
+        if a.iql_updates < step or a.iql_updates % step:
+            p.error(f"--iql-updates: expected a positive multiple of {step} (the {a.preset} preset's "
+                    f"chunks), got {a.iql_updates}")
     if a.block_rows is not None and a.block_rows < 1:
         p.error(f"--block-rows: must be >= 1, got {a.block_rows}")
     if a.host_devices is not None and a.host_devices < 1:
@@ -324,7 +332,8 @@ def markdown(results: dict) -> str:
     """The results as Markdown tables: methods × η per scenario, the fixed observation function,
     score vs K, wall times."""
     m = results["methods"]
-    lines = [f"# {results['env']} ({results['preset']} preset), training seeds "
+    budget = f", every IQL at {results['iql_updates']} updates" if "iql_updates" in results else ""
+    lines = [f"# {results['env']} ({results['preset']} preset{budget}), training seeds "
              f"{results['train_seeds']}", "",
              f"Normalised score, mean ± s.e. over {next(iter(m.values()))['se_over']}; "
              f"{next(iter(m.values()))['episodes_per_seed']} episodes per training seed per cell.", ""]
@@ -446,6 +455,46 @@ def _train_order(cfg, run_dir: Path, log, skip=()) -> float:
     return float(summary["wall_seconds"]["total"])
 
 
+def with_iql_updates(cfg, exp_cfg, n: int):
+    """(cfg, exp_cfg) with every IQL of the comparison at n updates: the decision head, the
+    raw-state IQL behind the fills, the IQL_R variants and the continuous head. One budget for
+    all, so no baseline trains longer than ORDER's head (each actor's cosine schedule spans its
+    own n)."""
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, steps=n),
+                              raw=dataclasses.replace(cfg.raw, steps=n))
+    exp_cfg = dataclasses.replace(exp_cfg, iql_r=dataclasses.replace(exp_cfg.iql_r, steps=n),
+                                  cont_head=dataclasses.replace(exp_cfg.cont_head, steps=n))
+    return cfg, exp_cfg
+
+
+def iql_updates_step(preset_name: str) -> int:
+    """What --iql-updates must be a multiple of: the preset's chunks (pipeline and extras), as
+    every phase runs whole chunks."""
+    from order_jax import config
+    from order_jax.experiments import phases
+
+    return math.lcm(config.preset(preset_name).chunk, phases.preset(preset_name).chunk)
+
+
+def iql_updates_of(cfg, exp_cfg) -> int | dict:
+    """The comparison's IQL budget: one number when every IQL phase has the same, else per phase."""
+    steps = {"head": cfg.head.steps, "raw": cfg.raw.steps, "iql_r": exp_cfg.iql_r.steps,
+             "cont_head": exp_cfg.cont_head.steps}
+    return steps["head"] if len(set(steps.values())) == 1 else steps
+
+
+def recorded_iql_updates(results: dict):
+    """A result file's IQL budget: its `iql_updates`, or for a file from before the field was
+    recorded its preset's (what reproduce ran then)."""
+    if "iql_updates" in results:
+        return results["iql_updates"]
+    from order_jax import config
+    from order_jax.experiments import phases
+
+    name = results.get("preset")
+    return iql_updates_of(config.preset(name), phases.preset(name)) if name in config.PRESETS else None
+
+
 def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
     """Trains (or reuses) the extra methods; returns their training wall time (summed phases)."""
     from order_jax.experiments import phases
@@ -476,6 +525,8 @@ def run(a, env=None, log=print) -> dict:
     seeds = tuple(a.seeds)
     base = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds, raw_input=a.raw_input)
     exp_cfg = phases.preset(a.preset, env=a.env)
+    if getattr(a, "iql_updates", None) is not None:
+        base, exp_cfg = with_iql_updates(base, exp_cfg, a.iql_updates)
     default_k = base.vq.num_codes
     wall = {}
 
@@ -532,6 +583,8 @@ def run(a, env=None, log=print) -> dict:
     results = {"env": a.env, "preset": a.preset, "dataset": a.dataset, "train_seeds": list(seeds),
                "default_codebook_size": default_k, "codebook_size_of": size_of,
                "raw_input": base.raw_input,
+               # the comparison's IQL budget: every IQL phase's updates (the preset's or --iql-updates)
+               "iql_updates": iql_updates_of(base, exp_cfg),
                "command": revision.command_line("python -m order_jax.experiments.reproduce",
                                                 getattr(a, "argv", [])),
                "git_revision": git_rev,
