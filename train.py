@@ -103,6 +103,9 @@ def parse_args(argv=None):
                    help="the raw-state IQL's inputs (IQL_FZ / IQL_FA / full-state oracle): raw "
                         "(default; unscaled, as the reference IQL) or standardized (by the data's "
                         "mean and std, as ORDER's head and IQL_R read theirs)")
+    p.add_argument("--iql-updates", type=int, default=None, metavar="N",
+                   help="updates of the decision head and of the raw-state IQL alike (default the "
+                        "preset's: quick 20000); a multiple of the preset's chunk")
     p.add_argument("--out", default=None, metavar="RUN_DIR",
                    help="run directory (default: runs/<env>-<preset>-<timestamp>)")
     p.add_argument("--resume", action="store_true",
@@ -215,6 +218,12 @@ def main(argv=None) -> int:
     out = args.out or os.path.join("runs", f"{args.env}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     cfg = config.preset(args.preset, env=args.env, dataset=args.dataset, seeds=args.seeds,
                         raw_input=args.raw_input)
+    if args.iql_updates is not None:
+        try:
+            cfg = config.with_iql_updates(cfg, args.iql_updates)
+        except ValueError as e:
+            print(f"train.py: error: --iql-updates: {e}", file=sys.stderr)
+            return 2
     procs = distributed.current()
     if procs.count > len(args.seeds):   # --coordinator auto: the count is known only now
         print(f"train.py: error: --seeds: {len(args.seeds)} seed(s) for {procs.count} processes: "
@@ -242,6 +251,8 @@ def main(argv=None) -> int:
                   "--seeds " + ",".join(map(str, args.seeds)), f"--out {out}", "--resume"]
         if args.raw_input != "raw":   # part of the run's config: a resume without it is refused
             resume.insert(3, f"--raw-input {args.raw_input}")
+        if args.iql_updates is not None:   # so is the budget
+            resume.insert(3, f"--iql-updates {args.iql_updates}")
         print(f"[train] phases still to train: {', '.join(summary['pending'])}; "
               f"next: python train.py {' '.join(resume)}")
         if summary["policies"]:

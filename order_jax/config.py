@@ -169,3 +169,13 @@ def preset(name: str, **overrides) -> TrainConfig:
 
 
 PRESETS = ("quick", "paper", "tiny")
+
+
+def with_iql_updates(cfg: TrainConfig, n: int) -> TrainConfig:
+    """`cfg` with the decision head and the raw-state IQL at n updates (train.py / reproduce
+    --iql-updates): one budget for both, each actor's cosine schedule n long. ValueError naming
+    the chunk when n is not a positive multiple of it."""
+    if n < 1 or n % cfg.chunk:
+        raise ValueError(f"expected a positive multiple of {cfg.chunk} (the {cfg.preset} preset's chunk), got {n}")
+    return dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, steps=n),
+                               raw=dataclasses.replace(cfg.raw, steps=n))

@@ -285,8 +285,10 @@ def _train_script():
 @pytest.mark.slow  # compiles the tiny preset for one seed (the rest of the file trains two)
 def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_path, tmp_path, capsys):
     train_script, out = _train_script(), tmp_path / "cli"
-    # a non-default config field (the raw-state IQL's input) must be in the printed command
-    base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0", "--raw-input", "standardized"]
+    # non-default config fields (the raw-state IQL's input, the IQL budget) must be in the
+    # printed command: a resume without them is refused
+    base = ["--preset", "tiny", "--dataset", str(data_path), "--seeds", "0", "--raw-input", "standardized",
+            "--iql-updates", "60"]
     assert train_script.main([*base, "--phases", "vq", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "phases still to train: head, raw, proxy" in printed and "eval.py" not in printed
@@ -294,9 +296,21 @@ def test_train_cli_phases_prints_the_resume_command_that_completes_the_run(data_
     assert train_script.main(command) == 0
     assert f"next: python eval.py {out}" in capsys.readouterr().out
     assert (out / "summary.json").exists()
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["head"]["steps"] == saved["raw"]["steps"] == 60
     assert train_script.main([*base, "--phases", "vq,critic", "--out", str(tmp_path / "bad")]) == 2
     assert "--phases: expected distinct phases" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_train_cli_refuses_an_iql_budget_off_the_chunk(data_path, tmp_path, capsys):
+    """--iql-updates must be whole chunks (tiny: 20 updates): one line, exit 2, no run directory."""
+    out = tmp_path / "run"
+    assert _train_script().main(["--preset", "tiny", "--dataset", str(data_path), "--iql-updates", "30",
+                                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "train.py: error: --iql-updates: expected a positive multiple of 20 (the tiny preset's chunk), got 30"
+    assert not out.exists()
 
 
 @pytest.mark.slow

@@ -460,8 +460,9 @@ def with_iql_updates(cfg, exp_cfg, n: int):
     raw-state IQL behind the fills, the IQL_R variants and the continuous head. One budget for
     all, so no baseline trains longer than ORDER's head (each actor's cosine schedule spans its
     own n)."""
-    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, steps=n),
-                              raw=dataclasses.replace(cfg.raw, steps=n))
+    from order_jax import config
+
+    cfg = config.with_iql_updates(cfg, n)
     exp_cfg = dataclasses.replace(exp_cfg, iql_r=dataclasses.replace(exp_cfg.iql_r, steps=n),
                                   cont_head=dataclasses.replace(exp_cfg.cont_head, steps=n))
     return cfg, exp_cfg
