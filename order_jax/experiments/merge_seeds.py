@@ -156,7 +156,8 @@ def merge(paths: Sequence[str], argv: Sequence[str] = (), contents: Sequence | N
         _check_seeds(p, (f.get("fixed") or {}).get("methods") or {}, seeds, "fixed.methods")
     methods, dropped = _merge_methods(paths, [f["methods"] for f in files], "methods")
     out = {k: files[0][k] for k in SAME_TOP}
-    out.update(raw_input=files[0].get("raw_input", "raw"), iql_updates=budgets[0], train_seeds=sorted(seen), methods=methods,
+    out.update(raw_input=files[0].get("raw_input", "raw"), iql_updates=budgets[0],
+               train_seeds=sorted(seen), methods=methods,
                command=command_line("python -m order_jax.experiments.merge_seeds", argv),
                git_revision=git_revision(),
                **({"dataset_fingerprint": known[0][1]} if known else {}),
