@@ -547,6 +547,8 @@ REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
 # walker2d's comparison with the raw-state IQL on standardised states (--raw-input standardized),
 # seeds 0-2 and 3-4 joined by merge_seeds
 REPRO_WALKER2D_STD_5 = "repro-walker2d-medium-quick-std-5seeds.json"
+# the same pipelines with IQL_R-fixed (trained on the one fixed observation function)
+REPRO_WALKER2D_STD_IQLRF_5 = "repro-walker2d-medium-quick-std-iqlrf-5seeds.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 # halfcheetah seeds 3-4 with IQL_R (both reward inputs) and IQL_R-fixed
 REPRO_HALFCHEETAH_IQLR_34 = "repro-halfcheetah-medium-quick-iqlr-seeds34.json"
@@ -1111,6 +1113,7 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-walker2d-medium-quick", REPRO_WALKER2D),
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
     **reproduce_tables("repro-walker2d-medium-quick-std-5seeds", REPRO_WALKER2D_STD_5),
+    **reproduce_tables("repro-walker2d-medium-quick-std-iqlrf-5seeds", REPRO_WALKER2D_STD_IQLRF_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-seeds34", REPRO_HALFCHEETAH_IQLR_34),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
