@@ -550,8 +550,8 @@ REPRO_WALKER2D_STD_5 = "repro-walker2d-medium-quick-std-5seeds.json"
 # the same pipelines with IQL_R-fixed (trained on the one fixed observation function)
 REPRO_WALKER2D_STD_IQLRF_5 = "repro-walker2d-medium-quick-std-iqlrf-5seeds.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
-# halfcheetah seeds 3-4 with IQL_R (both reward inputs) and IQL_R-fixed
-REPRO_HALFCHEETAH_IQLR_34 = "repro-halfcheetah-medium-quick-iqlr-seeds34.json"
+# halfcheetah with IQL_R (both reward inputs) and IQL_R-fixed: seeds 0-2 and 3-4 joined by merge_seeds
+REPRO_HALFCHEETAH_IQLR_5 = "repro-halfcheetah-medium-quick-iqlr-5seeds.json"
 
 
 def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
@@ -1115,7 +1115,7 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-walker2d-medium-quick-std-5seeds", REPRO_WALKER2D_STD_5),
     **reproduce_tables("repro-walker2d-medium-quick-std-iqlrf-5seeds", REPRO_WALKER2D_STD_IQLRF_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
-    **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-seeds34", REPRO_HALFCHEETAH_IQLR_34),
+    **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-5seeds", REPRO_HALFCHEETAH_IQLR_5),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
