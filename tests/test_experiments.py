@@ -382,7 +382,7 @@ def test_iql_updates_gives_every_iql_of_the_comparison_one_budget():
     assert set(exp.phase_steps()[m] for m in ("iql_r", "iql_r_norew", "iql_r_fixed")) == {100_000}
     assert (cfg.vq.steps, cfg.proxy.steps, exp.vae.steps, exp.cont_proxy.steps) == (3000, 4000, 3000, 4000)
     assert reproduce.iql_updates_of(cfg, exp) == 100_000
-    # the actor's learning rate reaches 0 at N (IQL's cosine schedule over the run's length)
+    # the actor's cosine schedule spans N: half its learning rate at N / 2
     lr = optax.cosine_decay_schedule(cfg.head.actor_lr, cfg.head.steps)
     assert float(lr(50_000)) == pytest.approx(cfg.head.actor_lr / 2, rel=1e-6)
     # a file from before the field: its preset's budget (quick: 20k for every IQL)

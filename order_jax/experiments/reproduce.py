@@ -526,7 +526,7 @@ def run(a, env=None, log=print) -> dict:
     seeds = tuple(a.seeds)
     base = config.preset(a.preset, env=a.env, dataset=a.dataset, seeds=seeds, raw_input=a.raw_input)
     exp_cfg = phases.preset(a.preset, env=a.env)
-    if getattr(a, "iql_updates", None) is not None:
+    if a.iql_updates is not None:
         base, exp_cfg = with_iql_updates(base, exp_cfg, a.iql_updates)
     default_k = base.vq.num_codes
     wall = {}
