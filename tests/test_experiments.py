@@ -399,6 +399,40 @@ def test_the_recorded_command_keeps_empty_and_spaced_arguments():
         "python -m order_jax.experiments.reproduce --methods '' --codebook-sizes '' --out 'a b'")
 
 
+def test_training_seconds_count_every_call_that_trained_a_run(tmp_path):
+    """A run trained over several calls reports its chunks' seconds over all of them: the
+    extras' from their log (each method's phases only, a torn last line dropped), a finished
+    pipeline's from its summary (None for a summary from before the field), hand-summed."""
+    log = tmp_path / "experiments.jsonl"
+    rows = [("iql_r", 0, 1.5), ("iql_r", 1, 2.0), ("vae", 0, 3.0), ("cont_head", 0, 4.0),
+            ("cont_proxy", 0, 0.5), ("raw_proxy", 0, 7.0)]
+    log.write_text("".join(json.dumps({"phase": ph, "chunk": c, "seconds": t}) + "\n" for ph, c, t in rows)
+                   + '{"phase": "iql_r", "chunk": 2, "seco')
+    assert phases.chunk_seconds(tmp_path, ("iql_r",)) == pytest.approx(3.5)
+    assert phases.chunk_seconds(tmp_path, ("continuous",)) == pytest.approx(7.5)
+    assert phases.chunk_seconds(tmp_path, ("iql_r", "continuous", "iql_r_fixed")) == pytest.approx(11.0)
+    assert phases.chunk_seconds(tmp_path / "none", ("iql_r",)) is None
+    run_dir = tmp_path / "main"
+    run_dir.mkdir()
+    summary = {"wall_seconds": {"proxy": 40.0, "total": 41.0},
+               "chunk_seconds": {"vq": 10.0, "head": 200.25, "raw": 190.5, "proxy": 39.5}}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    assert reproduce._train_order(None, run_dir, log=lambda m: None) == (41.0, pytest.approx(440.25))
+    del summary["chunk_seconds"]
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    assert reproduce._train_order(None, run_dir, log=lambda m: None) == (41.0, None)
+    # results.md shows both columns, and a file from before the field still renders
+    curve = {"se_over": "1 training seed", "episodes_per_seed": 1, "scenarios": ["dynamic"],
+             "ratios": [0.0], "score_mean": [[1.0]], "score_se": [[0.0]]}
+    base = {"env": "hopper", "preset": "tiny", "train_seeds": [0], "methods": {"order": curve},
+            "codebook_size_of": {}}
+    md = reproduce.markdown({**base, "wall_seconds": {"train_order_main": 41.0, "evaluate": 3.0},
+                             "train_chunk_seconds": {"train_order_main": 440.25}})
+    assert "| train_order_main | 41 | 440 |" in md and "| evaluate | 3 |  |" in md
+    md = reproduce.markdown({**base, "wall_seconds": {"train_order_main": 41.0}})
+    assert "| train_order_main | 41 |  |" in md
+
+
 @pytest.mark.slow
 def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     """reproduce.run trains the pipeline, one extra method and one more codebook size at the
@@ -432,6 +466,12 @@ def test_reproduce_run_end_to_end_at_a_toy_size(tmp_path):
     assert run_cfg["head"]["steps"] == run_cfg["raw"]["steps"] == 60
     assert json.loads((out / "main" / "experiments_config.json").read_text())["iql_r"]["steps"] == 60
     assert "every IQL at 60 updates" in (out / "results.md").read_text().splitlines()[0]
+    # training seconds: each run's logged chunks (one call trained all of them here)
+    logged = {name: sum(json.loads(x)["seconds"] for x in (out / d / f).read_text().splitlines() if x.strip())
+              for name, d, f in (("train_order_main", "main", "metrics.jsonl"),
+                                 ("train_extras", "main", "experiments.jsonl"),
+                                 ("train_order_k5", "k5", "metrics.jsonl"))}
+    assert written["train_chunk_seconds"] == pytest.approx(logged, abs=0.01)
     for name in ("results.csv", "results.md", "fig4_5.png", "fig6d.png"):
         assert (out / name).stat().st_size > 0, name
     assert set(written["methods"]) >= {"order", "oracle", "iql_fz", "iql_fa", "iql_r", "order_k5"}

@@ -162,7 +162,8 @@ def merge(paths: Sequence[str], argv: Sequence[str] = (), contents: Sequence | N
                git_revision=git_revision(),
                **({"dataset_fingerprint": known[0][1]} if known else {}),
                sources=[{"file": _source_name(p), "train_seeds": f["train_seeds"],
-                         **{k: f[k] for k in ("git_revision", "command", "note", "wall_seconds")
+                         **{k: f[k] for k in ("git_revision", "command", "note", "wall_seconds",
+                                               "train_chunk_seconds")
                             if k in f}} for p, f in zip(paths, files)])
     fixed = [f.get("fixed") for f in files]
     if any(x is not None for x in fixed):

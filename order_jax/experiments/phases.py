@@ -237,6 +237,17 @@ def _run_phase(name: str, chunk_fn: Callable, state, data, keys, total: int, chu
     return state
 
 
+def chunk_seconds(run_dir, methods) -> float | None:
+    """Seconds the chunks of `methods`' phases took, summed over the run's experiments.jsonl:
+    each chunk once, from whichever call trained it, so a phase finished over several calls
+    (resumed from its checkpoints) is counted whole. None without a log."""
+    path = Path(run_dir) / "experiments.jsonl"
+    if not path.exists():
+        return None
+    wanted = {ph for m in methods for ph in _NEEDS[m]}
+    return round(sum(r["seconds"] for r in run_log.read(path) if r["phase"] in wanted), 3)
+
+
 def _keys(seeds, phase: str):
     idx = 100 + PHASES.index(phase)
     return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), idx))(seeds)

@@ -361,10 +361,14 @@ def markdown(results: dict) -> str:
         for n, k in enumerate(ks):
             lines.append(f"| {k} | " + " | ".join(f"{v[1][n]:.1f} ± {v[2][n]:.1f}" for v in kc.values()) + " |")
         lines.append("")
+    chunk_s = results.get("train_chunk_seconds", {})
     lines += ["## wall time (s)", "", "Training rows are each run's own wall time (also when this call "
-              "reused the run); evaluation rows and the total are this call's (a cached evaluation "
-              "costs nothing).", "", "| part | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.0f} |" for k, v in results["wall_seconds"].items()]
+              "reused the run) of the call that finished it; a run resumed over several calls "
+              "shows its chunks' seconds over all of them beside it. Evaluation rows and the total "
+              "are this call's (a cached evaluation costs nothing).", "",
+              "| part | seconds | chunks, every call |", "|---|---|---|"]
+    lines += [f"| {k} | {v:.0f} | {'' if chunk_s.get(k) is None else f'{chunk_s[k]:.0f}'} |"
+              for k, v in results["wall_seconds"].items()]
     return "\n".join(lines) + "\n"
 
 
@@ -442,17 +446,20 @@ def write_figures(results: dict, out: Path, env: str, prefix: str = "") -> list[
 # ---------------------------------------------------------------------------------- main
 
 
-def _train_order(cfg, run_dir: Path, log, skip=()) -> float:
-    """Trains (or reuses) a pipeline run; returns its training wall time from summary.json, so
-    a reused run reports what it took when it was trained."""
+def _train_order(cfg, run_dir: Path, log, skip=()) -> tuple[float, float | None]:
+    """Trains (or reuses) a pipeline run; returns (the wall time of the call that finished it,
+    its chunks' seconds over every call) from summary.json, so a reused run reports what it
+    took when it was trained and a resumed one what all its calls took."""
     from order_jax import pipeline
 
     done = (run_dir / "summary.json").exists()
     if done:
         log(f"[reproduce] {run_dir}: pipeline run already finished, reusing it")
-        return float(json.loads((run_dir / "summary.json").read_text())["wall_seconds"]["total"])
-    summary = pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log, skip=skip)
-    return float(summary["wall_seconds"]["total"])
+        summary = json.loads((run_dir / "summary.json").read_text())
+    else:
+        summary = pipeline.train(cfg, run_dir, resume=(run_dir / "config.json").exists(), log=log, skip=skip)
+    chunks = summary.get("chunk_seconds")     # absent from summaries written before it was
+    return float(summary["wall_seconds"]["total"]), (None if chunks is None else round(sum(chunks.values()), 3))
 
 
 def with_iql_updates(cfg, exp_cfg, n: int):
@@ -496,8 +503,9 @@ def recorded_iql_updates(results: dict):
     return iql_updates_of(config.preset(name), phases.preset(name)) if name in config.PRESETS else None
 
 
-def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
-    """Trains (or reuses) the extra methods; returns their training wall time (summed phases)."""
+def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> tuple[float, float | None]:
+    """Trains (or reuses) the extra methods; returns (their training wall time, summed phases
+    of the calls that finished them; their chunks' seconds over every call)."""
     from order_jax.experiments import phases
 
     summ, conf = run_dir / "experiments_summary.json", run_dir / "experiments_config.json"
@@ -506,9 +514,9 @@ def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> float:
         if (phases.ExperimentConfig.complete(json.loads(conf.read_text())) == exp_cfg.to_dict()
                 and set(methods) <= set(old["methods"])):
             log(f"[reproduce] {run_dir}: extra methods {methods} already trained, reusing them")
-            return float(sum(old["wall_seconds"].values()))
+            return float(sum(old["wall_seconds"].values())), phases.chunk_seconds(run_dir, methods)
     summary = phases.train_extras(cfg, exp_cfg, run_dir, methods=methods, log=log)
-    return float(sum(summary["wall_seconds"].values()))
+    return float(sum(summary["wall_seconds"].values())), phases.chunk_seconds(run_dir, methods)
 
 
 def run(a, env=None, log=print) -> dict:
@@ -529,18 +537,21 @@ def run(a, env=None, log=print) -> dict:
     if a.iql_updates is not None:
         base, exp_cfg = with_iql_updates(base, exp_cfg, a.iql_updates)
     default_k = base.vq.num_codes
-    wall = {}
+    wall, chunk_s = {}, {}
 
-    # Training walls are the runs' own (a reused run reports what it took when trained).
-    wall["train_order_main"] = _train_order(base, out / "main", log)
+    # Training walls are the runs' own (a reused run reports what it took when trained); a
+    # run trained over several calls also reports its chunks' seconds over all of them.
+    wall["train_order_main"], chunk_s["train_order_main"] = _train_order(base, out / "main", log)
     if a.methods:
-        wall["train_extras"] = _train_extras(base, exp_cfg, out / "main", tuple(a.methods), log)
+        wall["train_extras"], chunk_s["train_extras"] = _train_extras(base, exp_cfg, out / "main",
+                                                                      tuple(a.methods), log)
     k_dirs = {default_k: out / "main"}
     for k in a.codebook_sizes:
         if k == default_k:
             continue
         cfg_k = dataclasses.replace(base, vq=dataclasses.replace(base.vq, num_codes=k))
-        wall[f"train_order_k{k}"] = _train_order(cfg_k, out / f"k{k}", log, skip=("raw",))
+        wall[f"train_order_k{k}"], chunk_s[f"train_order_k{k}"] = _train_order(cfg_k, out / f"k{k}", log,
+                                                                            skip=("raw",))
         k_dirs[k] = out / f"k{k}"
 
     sweep_kw = dict(ratios=tuple(a.ratios), episodes=a.episodes, episode_length=a.max_steps,
@@ -591,7 +602,10 @@ def run(a, env=None, log=print) -> dict:
                "git_revision": git_rev,
                # what the main run was trained on (its config.json's record; None if absent)
                "dataset_fingerprint": pipeline.read_run_config(out / "main")[1],
-               "devices": len(jax.devices()), "wall_seconds": wall, "methods": methods,
+               "devices": len(jax.devices()), "wall_seconds": wall,
+               # each training row's chunks over every call that trained it (None: a run from
+               # before its log kept them)
+               "train_chunk_seconds": chunk_s, "methods": methods,
                "fixed": fixed}
     written = write_outputs(results, out, a.env)
     log(f"[reproduce] wrote {', '.join(str(p) for p in written)} (total {wall['total']:.0f} s)")
