@@ -549,6 +549,8 @@ REPRO_WALKER2D_5 = "repro-walker2d-medium-quick-5seeds.json"
 REPRO_WALKER2D_STD_5 = "repro-walker2d-medium-quick-std-5seeds.json"
 # the same pipelines with IQL_R-fixed (trained on the one fixed observation function)
 REPRO_WALKER2D_STD_IQLRF_5 = "repro-walker2d-medium-quick-std-iqlrf-5seeds.json"
+# walker2d's comparison with every IQL at 100k updates (--iql-updates 100000), seeds 0-2
+REPRO_WALKER2D_100K = "repro-walker2d-medium-quick-100k.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 # halfcheetah with IQL_R (both reward inputs) and IQL_R-fixed: seeds 0-2 and 3-4 joined by merge_seeds
 REPRO_HALFCHEETAH_IQLR_5 = "repro-halfcheetah-medium-quick-iqlr-5seeds.json"
@@ -1114,6 +1116,7 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-walker2d-medium-quick-5seeds", REPRO_WALKER2D_5),
     **reproduce_tables("repro-walker2d-medium-quick-std-5seeds", REPRO_WALKER2D_STD_5),
     **reproduce_tables("repro-walker2d-medium-quick-std-iqlrf-5seeds", REPRO_WALKER2D_STD_IQLRF_5),
+    **reproduce_tables("repro-walker2d-medium-quick-100k", REPRO_WALKER2D_100K),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-5seeds", REPRO_HALFCHEETAH_IQLR_5),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
