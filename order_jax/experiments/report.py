@@ -554,6 +554,8 @@ REPRO_WALKER2D_100K = "repro-walker2d-medium-quick-100k.json"
 REPRO_HALFCHEETAH_5 = "repro-halfcheetah-medium-quick-5seeds.json"
 # halfcheetah with IQL_R (both reward inputs) and IQL_R-fixed: seeds 0-2 and 3-4 joined by merge_seeds
 REPRO_HALFCHEETAH_IQLR_5 = "repro-halfcheetah-medium-quick-iqlr-5seeds.json"
+# halfcheetah with every IQL at 100k updates and the raw-state IQL on standardised states, seeds 0-2
+REPRO_HALFCHEETAH_100K_STD = "repro-halfcheetah-medium-quick-100k-std.json"
 
 
 def reproduce_tables(name: str, file: str, etas=(0.0, 0.3, 0.5, 0.7)) -> dict[str, "Table"]:
@@ -1119,6 +1121,7 @@ TABLES: dict[str, Table] = {
     **reproduce_tables("repro-walker2d-medium-quick-100k", REPRO_WALKER2D_100K),
     **reproduce_tables("repro-halfcheetah-medium-quick-5seeds", REPRO_HALFCHEETAH_5),
     **reproduce_tables("repro-halfcheetah-medium-quick-iqlr-5seeds", REPRO_HALFCHEETAH_IQLR_5),
+    **reproduce_tables("repro-halfcheetah-medium-quick-100k-std", REPRO_HALFCHEETAH_100K_STD),
     "repro-halfcheetah-medium-quick-stats": Table("docs/RESULTS.md",
                                                   (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                                   repro_halfcheetah_medium_quick_stats),
