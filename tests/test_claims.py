@@ -123,6 +123,14 @@ def test_report_tables_of_a_claims_file(tmp_path):
     read = lambda path: doc  # noqa: E731  the tables' reader, given the file by hand
     matrix = report.claims_matrix(read).splitlines()
     assert matrix[0] == "| claim | hopper (3 seeds, quick) |"
+    assert doc["envs"][0]["iql_updates"] == 20_000           # the quick preset's, not recorded in f
+    # a comparison at another IQL budget (reproduce --iql-updates) says so in its column
+    f.write_text(json.dumps(dict(_results(), iql_updates=100_000)))
+    assert claims.main([f"hopper={f}", "--etas", "0.3,0.5", "--json", str(out)]) == 0
+    other = json.loads(out.read_text())
+    assert other["envs"][0]["iql_updates"] == 100_000
+    assert report.claims_matrix(lambda path: other).splitlines()[0] == (
+        "| claim | hopper (3 seeds, quick, 100,000 IQL updates) |")
     assert "| IQL_FA ≥ IQL_FZ under dynamic missing | holds (2 for, 0 against, 0 unresolved) |" in matrix
     assert "| performance saturates above ~40 codes | not measured |" in matrix
     rows = report.claims_comparisons(read).splitlines()

@@ -362,6 +362,7 @@ def main(argv: Sequence[str] | None = None) -> int:
            # a list, in the order given (the file is written with sorted keys)
            "envs": [{"env": env, "file": path.rsplit("/", 1)[-1],
                      "train_seeds": read[env].get("train_seeds"), "preset": read[env].get("preset"),
+                     "iql_updates": reproduce.recorded_iql_updates(read[env]),
                      "claims": [_sourced(judge(read[env], c, etas, align.get(env, (None, None))[1],
                                                sweeps.get(env, (None, None))[1]),
                                          c, align.get(env), sweeps.get(env)) for c in CLAIMS]}

@@ -765,6 +765,8 @@ INPUT_CURVES = {
 CLAIMS_FILE = "claims-quick.json"
 #: the same claims on walker2d's comparison whose fills read standardised states
 CLAIMS_WALKER2D_STD = "claims-quick-walker2d-std.json"
+# the claims on walker2d's and halfcheetah's comparisons with every IQL at 100k updates
+CLAIMS_100K = "claims-quick-100k.json"
 
 
 def _claims_counts(c: dict) -> str:
@@ -793,7 +795,19 @@ def claims_matrix(read, src: str = str(RESULTS / CLAIMS_FILE)) -> str:
     rows = [[c["sentence"]] + [_claims_counts(e["claims"][i]) for e in envs]
             for i, c in enumerate(envs[0]["claims"])]
     return markdown(["claim"] + [f"{e['env']} ({len(e.get('train_seeds') or [])} seeds, "
-                                 f"{e.get('preset') or 'preset not recorded'})" for e in envs], rows)
+                                 f"{e.get('preset') or 'preset not recorded'}{_budget_label(e)})"
+                                 for e in envs], rows)
+
+
+def _budget_label(e: dict) -> str:
+    """', N IQL updates' for a claims entry whose comparison ran another IQL budget than its
+    preset's (`reproduce --iql-updates`); '' for the preset's own or one not recorded."""
+    from order_jax.experiments import reproduce
+
+    n = e.get("iql_updates")
+    if n is None or n == reproduce.recorded_iql_updates({"preset": e.get("preset")}):
+        return ""
+    return f", {n:,} IQL updates" if isinstance(n, int) else f", IQL updates {n}"
 
 
 def claims_comparisons(read, src: str = str(RESULTS / CLAIMS_FILE)) -> str:
@@ -1138,6 +1152,8 @@ TABLES: dict[str, Table] = {
     "claims-quick-walker2d-std": Table(
         "docs/RESULTS.md", (str(RESULTS / CLAIMS_WALKER2D_STD),),
         lambda read: claims_comparisons(read, str(RESULTS / CLAIMS_WALKER2D_STD))),
+    "claims-quick-100k": Table("docs/RESULTS.md", (str(RESULTS / CLAIMS_100K),),
+                               lambda read: claims_matrix(read, str(RESULTS / CLAIMS_100K))),
     "maze-planner-score": Table("docs/RESULTS.md", (str(RESULTS / "maze-score-umaze-expert.json"),),
                                 maze_planner_score),
     "multihost-overhead": Table("docs/SCALING.md", (str(RESULTS / "multihost_overhead.json"),),
