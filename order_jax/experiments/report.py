@@ -480,9 +480,9 @@ def maze_umaze_quick_defaults(read) -> str:
 MAZE_QUICK_LN = {"maze-umaze-quick-ln": "maze-umaze-quick-ln.json",
                  "maze-umaze-quick-ln-5seeds": "maze-umaze-quick-ln-5seeds.json",
                  "maze-medium-quick-ln": "maze-medium-quick-ln.json",
-                 "maze-medium-quick-ln-5seeds": "maze-medium-quick-ln-5seeds.json",
-                 # seeds 3-4 with IQL_R without r_{t-1} and IQL_R-fixed beside IQL_R
-                 "maze-umaze-quick-ln-iqlr-seeds34": "maze-umaze-quick-ln-iqlr-seeds34.json"}
+                 "maze-medium-quick-ln-5seeds": "maze-medium-quick-ln-5seeds.json"}
+# umaze seeds 3-4 with IQL_R without r_{t-1} and IQL_R-fixed beside IQL_R (its fixed table too)
+MAZE_UMAZE_IQLR_34 = "maze-umaze-quick-ln-iqlr-seeds34.json"
 
 
 def repro_halfcheetah_medium_quick(read) -> str:
@@ -1118,9 +1118,7 @@ TABLES: dict[str, Table] = {
     **{f"{name}-stats": Table("docs/RESULTS.md", (str(RESULTS / f),),
                               lambda read, f=f: _seed_stats_table(read, str(RESULTS / f), STATS_CELLS))
        for name, f in MAZE_QUICK_LN.items()},
-    "maze-umaze-quick-ln-iqlr-seeds34-fixed": Table(
-        "docs/RESULTS.md", (str(RESULTS / MAZE_QUICK_LN["maze-umaze-quick-ln-iqlr-seeds34"]),),
-        lambda read: _fixed_table(read, str(RESULTS / MAZE_QUICK_LN["maze-umaze-quick-ln-iqlr-seeds34"]))),
+    **reproduce_tables("maze-umaze-quick-ln-iqlr-seeds34", MAZE_UMAZE_IQLR_34, etas=MAZE_ETAS),
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
