@@ -481,8 +481,9 @@ MAZE_QUICK_LN = {"maze-umaze-quick-ln": "maze-umaze-quick-ln.json",
                  "maze-umaze-quick-ln-5seeds": "maze-umaze-quick-ln-5seeds.json",
                  "maze-medium-quick-ln": "maze-medium-quick-ln.json",
                  "maze-medium-quick-ln-5seeds": "maze-medium-quick-ln-5seeds.json"}
-# umaze seeds 3-4 with IQL_R without r_{t-1} and IQL_R-fixed beside IQL_R (its fixed table too)
+# umaze and medium seeds 3-4 with IQL_R without r_{t-1} and IQL_R-fixed beside IQL_R (their fixed tables too)
 MAZE_UMAZE_IQLR_34 = "maze-umaze-quick-ln-iqlr-seeds34.json"
+MAZE_MEDIUM_IQLR_34 = "maze-medium-quick-ln-iqlr-seeds34.json"
 
 
 def repro_halfcheetah_medium_quick(read) -> str:
@@ -574,7 +575,10 @@ def repro_halfcheetah_medium_quick_stats(read) -> str:
     return _seed_stats_table(read, str(RESULTS / "repro-halfcheetah-medium-quick.json"), STATS_CELLS)
 
 
+# the quick start's eval.py at an earlier revision with its per-method timings (docs/EVAL.md)
 QUICKSTART = str(RESULTS / "quickstart-hopper.json")
+# the quick start at the current defaults, on another CPU kind: the README's table
+README_QUICKSTART = str(RESULTS / "quickstart-hopper-amd.json")
 QUICKSTART_ETAS = (0.3, 0.5, 0.7)
 # method -> (label, its full-state row): ORDER's oracle is its head on Φ(s), the fills' IQL on s
 QUICKSTART_ROWS = {"order": ("ORDER", "oracle"), "iql_fa": ("IQL_FA (last value)", "iql_oracle"),
@@ -584,8 +588,8 @@ QUICKSTART_ROWS = {"order": ("ORDER", "oracle"), "iql_fa": ("IQL_FA (last value)
 def readme_quickstart(read) -> str:
     """What the quick start's `eval.py` prints, cut to a few η: one training seed, 5 eval
     seeds x 10 episodes per cell; the full-state rows once."""
-    d = read(QUICKSTART)
-    methods = _field(d, "eval", "methods", where=QUICKSTART)
+    d = read(README_QUICKSTART)
+    methods = _field(d, "eval", "methods", where=README_QUICKSTART)
     curves = {k: dict(v, scenarios=d["eval"]["scenarios"], ratios=d["eval"]["ratios"])
               for k, v in methods.items()}
     rows = [[label, _cell(curves, full, "dynamic", 0.0)]
@@ -728,6 +732,7 @@ def _iql_curve(src: str) -> Callable[[Callable[[str], dict]], str]:
 
 IQL_CURVES = {"halfcheetah-medium-iql-100k": "halfcheetah-medium-iql-100k.json",
               "halfcheetah-medium-iql-300k": "halfcheetah-medium-iql-300k.json",
+              "halfcheetah-medium-iql-1m-std": "iql-halfcheetah-std-1m.json",
               "walker2d-medium-iql-100k": "walker2d-medium-iql-100k.json"}
 
 
@@ -1093,7 +1098,7 @@ TABLES: dict[str, Table] = {
     "deviations-scores": Table("docs/RESULTS.md",
                                tuple(str(RESULTS / n) for _, n, _ in DEVIATION_SCORE_RUNS),
                                deviations_scores),
-    "readme-quickstart": Table("README.md", (QUICKSTART,), readme_quickstart),
+    "readme-quickstart": Table("README.md", (README_QUICKSTART,), readme_quickstart),
     "deviations-positions-rerun": Table("docs/RESULTS.md", (str(RESULTS / POSITIONS_RERUN_FILE),),
                                         deviations_positions_rerun),
     "deviations-head-rerun": Table("docs/RESULTS.md",
@@ -1119,6 +1124,7 @@ TABLES: dict[str, Table] = {
                               lambda read, f=f: _seed_stats_table(read, str(RESULTS / f), STATS_CELLS))
        for name, f in MAZE_QUICK_LN.items()},
     **reproduce_tables("maze-umaze-quick-ln-iqlr-seeds34", MAZE_UMAZE_IQLR_34, etas=MAZE_ETAS),
+    **reproduce_tables("maze-medium-quick-ln-iqlr-seeds34", MAZE_MEDIUM_IQLR_34, etas=MAZE_ETAS),
     "repro-halfcheetah-medium-quick": Table("docs/RESULTS.md", (str(RESULTS / "repro-halfcheetah-medium-quick.json"),),
                                             repro_halfcheetah_medium_quick),
     **reproduce_tables("repro-hopper-medium-quick", REPRO_HOPPER),
