@@ -812,7 +812,7 @@ def _budget_label(e: dict) -> str:
     from order_jax.experiments import reproduce
 
     n = e.get("iql_updates")
-    if n is None or n == reproduce.recorded_iql_updates({"preset": e.get("preset")}):
+    if n is None or n == reproduce.preset_iql_updates(e.get("preset")):
         return ""
     return f", {n:,} IQL updates" if isinstance(n, int) else f", IQL updates {n}"
 

@@ -491,16 +491,21 @@ def iql_updates_of(cfg, exp_cfg) -> int | dict:
     return steps["head"] if len(set(steps.values())) == 1 else steps
 
 
+def preset_iql_updates(name: str | None):
+    """The IQL budget reproduce runs at preset `name` without --iql-updates; None for a name
+    that is no preset (or none recorded)."""
+    from order_jax import config
+    from order_jax.experiments import phases
+
+    return iql_updates_of(config.preset(name), phases.preset(name)) if name in config.PRESETS else None
+
+
 def recorded_iql_updates(results: dict):
     """A result file's IQL budget: its `iql_updates`, or for a file from before the field was
     recorded its preset's (what reproduce ran then)."""
     if "iql_updates" in results:
         return results["iql_updates"]
-    from order_jax import config
-    from order_jax.experiments import phases
-
-    name = results.get("preset")
-    return iql_updates_of(config.preset(name), phases.preset(name)) if name in config.PRESETS else None
+    return preset_iql_updates(results.get("preset"))
 
 
 def _train_extras(cfg, exp_cfg, run_dir: Path, methods, log) -> tuple[float, float | None]:
